@@ -1,0 +1,264 @@
+"""Frames, units and angle signs for all of Popup, written once.
+
+Everything else in ``popup/`` works in the frames defined here; exporters
+convert *from* these at their edges.
+
+Image
+    Pixels, origin at the top-left corner of the top-left pixel, x right,
+    y down.  A point ``(u, v)`` lies inside an image of size ``(W, H)`` when
+    ``0 <= u <= W`` and ``0 <= v <= H``.
+
+Camera frame
+    The KITTI rectified colour camera (``image_02``): x right, y down,
+    z forward, metres.  Intrinsics ``K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]``
+    (square pixels, no skew, no distortion); ``f`` in pixels may be unknown and
+    estimated.  A KITTI ``P2`` matrix is ``K [I | t]`` with ``t`` the offset of
+    camera 2 from the rectified reference camera 0: KITTI labels are in camera
+    0 coordinates, so :func:`read_kitti_calib` returns ``t`` and states in this
+    frame are ``location + t``.
+
+Vehicle state
+    ``(x, y, z)`` is the *bottom centre* of the 3D box in the camera frame
+    (KITTI ``location``), ``yaw`` is the rotation about the camera y axis
+    (KITTI ``rotation_y``, radians): the heading is ``(cos yaw, 0, -sin yaw)``,
+    so ``yaw = 0`` points along camera +x and ``yaw = -pi/2`` straight away
+    from the camera.  The box has ``length`` along the heading, ``width``
+    and ``height``, metres.  Corners are ordered exactly as the KITTI devkit
+    builds them (see :func:`cuboid_corners`).
+
+World frame (scenes and exporters)
+    Right-handed, z up, metres; origin on the ground under the camera at the
+    first frame; +x the camera's forward direction projected on the ground,
+    +y to the left; yaw counter-clockwise from +x, radians.
+    :func:`world_from_camera` is the one place this is defined.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+ENTRIES = ("length", "width", "height")
+"""Dimension-line entry names, in the order used for arrays everywhere."""
+
+# Corner indices of the four parallel cuboid edges of each entry (KITTI
+# devkit corner order: 0-3 bottom face, 4-7 top face; 0, 1, 5, 4 the front).
+EDGES = np.array(
+    [
+        [[0, 3], [1, 2], [4, 7], [5, 6]],  # length: along the heading
+        [[0, 1], [3, 2], [4, 5], [7, 6]],  # width
+        [[4, 0], [5, 1], [6, 2], [7, 3]],  # height: top to bottom
+    ],
+    dtype=np.intp,
+)
+FRONT_FACE = np.array([0, 1, 5, 4], dtype=np.intp)
+
+
+class Camera(NamedTuple):
+    """Pinhole camera: focal length ``f`` [px], principal point [px], size [px]."""
+
+    f: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> NDArray[np.float64]:
+        return np.array([[self.f, 0.0, self.cx], [0.0, self.f, self.cy], [0.0, 0.0, 1.0]])
+
+
+class Dimensions(NamedTuple):
+    """Vehicle box size [m]."""
+
+    length: float
+    width: float
+    height: float
+
+
+def cuboid_corners(
+    x: NDArray | float,
+    y: NDArray | float,
+    z: NDArray | float,
+    yaw: NDArray | float,
+    dims: Dimensions,
+) -> NDArray[np.float64]:
+    """The 8 box corners in the camera frame [m], shape ``(..., 8, 3)``.
+
+    ``x, y, z`` is the bottom centre and ``yaw`` the KITTI ``rotation_y``;
+    the arguments broadcast against each other.
+    """
+    length, width, height = dims
+    xc = 0.5 * length * np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=float)
+    yc = -height * np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=float)
+    zc = 0.5 * width * np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)
+    x, y, z, yaw = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, z, yaw)))
+    c = np.cos(yaw)[..., None]
+    s = np.sin(yaw)[..., None]
+    out = np.empty(x.shape + (8, 3))
+    out[..., 0] = c * xc + s * zc + x[..., None]
+    out[..., 1] = yc + y[..., None]
+    out[..., 2] = -s * xc + c * zc + z[..., None]
+    return out
+
+
+def project_points(
+    points: NDArray, f: NDArray | float, cx: float, cy: float
+) -> NDArray[np.float64]:
+    """Pinhole projection of camera-frame points ``(..., 3)`` to pixels ``(..., 2)``.
+
+    ``f`` broadcasts against ``points[..., 0]``.  Points at or behind the
+    camera (z <= 0) project to NaN.
+    """
+    points = np.asarray(points, dtype=float)
+    z = points[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(z > 0, np.asarray(f, dtype=float) / z, np.nan)
+    return np.stack([points[..., 0] * inv + cx, points[..., 1] * inv + cy], axis=-1)
+
+
+def project_cuboid(
+    x: NDArray | float,
+    y: NDArray | float,
+    z: NDArray | float,
+    yaw: NDArray | float,
+    dims: Dimensions,
+    f: NDArray | float,
+    cx: float,
+    cy: float,
+) -> NDArray[np.float64]:
+    """The 8 projected corners [px] of boxes, shape ``(..., 8, 2)``."""
+    corners = cuboid_corners(x, y, z, yaw, dims)
+    return project_points(corners, np.asarray(f, dtype=float)[..., None], cx, cy)
+
+
+def entry_edges(corners_px: NDArray, entry: int) -> NDArray[np.float64]:
+    """The four parallel projected edges of one entry, shape ``(..., 4, 2, 2)``.
+
+    ``corners_px`` has shape ``(..., 8, 2)``; ``entry`` indexes :data:`ENTRIES`.
+    """
+    return corners_px[..., EDGES[entry], :]
+
+
+# --- KITTI calibration -----------------------------------------------------
+
+# KITTI image sizes by focal length: the tracking benchmark's four recording days.
+_KITTI_IMAGE_SIZE = {721.5377: (1242, 375), 707.0493: (1224, 370), 718.3351: (1238, 374), 718.856: (1241, 376)}
+
+
+class KittiCalib(NamedTuple):
+    """Camera 2 of a KITTI calibration file.
+
+    ``P2`` is the 3x4 projection from rectified camera-0 coordinates;
+    ``t_cam2`` [m] the position of rectified camera 0's origin in camera 2
+    (add it to a KITTI ``location`` to get the camera-frame state);
+    ``camera`` the pinhole with the image size of the recording day.
+    """
+
+    P2: NDArray[np.float64]
+    t_cam2: NDArray[np.float64]
+    camera: Camera
+
+
+def kitti_calib_from_P2(P2: NDArray, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Split ``P2 = K [I | t]`` into the pinhole and ``t`` [m]."""
+    P2 = np.asarray(P2, dtype=float).reshape(3, 4)
+    K = P2[:, :3]
+    t = np.linalg.solve(K, P2[:, 3])
+    f = float(K[0, 0])
+    if image_size is None:
+        image_size = min(_KITTI_IMAGE_SIZE.items(), key=lambda kv: abs(kv[0] - f))[1]
+    camera = Camera(f=f, cx=float(K[0, 2]), cy=float(K[1, 2]), width=image_size[0], height=image_size[1])
+    return KittiCalib(P2=P2, t_cam2=t, camera=camera)
+
+
+def read_kitti_calib(path: str | Path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Read ``P2`` from a KITTI tracking (``P2:``) or object (``P2:``) calib file."""
+    from .errors import InputError
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(path, "", f"cannot read calibration: {exc.strerror}") from None
+    for line in text.splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() == "P2":
+            try:
+                numbers = [float(v) for v in values.split()]
+            except ValueError:
+                raise InputError(path, "P2", "expected 12 numbers") from None
+            if len(numbers) != 12:
+                raise InputError(path, "P2", f"expected 12 numbers, found {len(numbers)}")
+            return kitti_calib_from_P2(np.array(numbers), image_size)
+    raise InputError(path, "P2", "no P2 line in the calibration file")
+
+
+# --- world frame ------------------------------------------------------------
+
+def world_from_camera_rotation(pitch: float = 0.0, roll: float = 0.0) -> NDArray[np.float64]:
+    """Rotation taking camera-frame vectors to the world frame, shape ``(3, 3)``.
+
+    With ``pitch = roll = 0`` the camera looks along world +x with its y axis
+    pointing down: camera (x, y, z) -> world (z, -x, -y).  ``pitch`` [rad]
+    tilts the optical axis down (positive = looking down), ``roll`` [rad]
+    turns the image clockwise about the optical axis.
+    """
+    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    # Pitch about camera x (down is positive), roll about camera z.
+    r_pitch = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+    r_roll = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+    return base @ r_pitch @ r_roll
+
+
+def yaw_world_from_camera(
+    yaw_cam: NDArray | float, rotation: NDArray | None = None
+) -> NDArray | float:
+    """World yaw [rad] of a box whose camera-frame yaw is KITTI ``rotation_y``.
+
+    ``rotation`` is the world-from-camera rotation (default: level camera,
+    for which world yaw ``= -yaw_cam - pi/2``).  Wrapped to ``(-pi, pi]``.
+    """
+    r = world_from_camera_rotation() if rotation is None else np.asarray(rotation)
+    h = heading_vector_camera(yaw_cam) @ r.T
+    return wrap_angle(np.arctan2(h[..., 1], h[..., 0]))
+
+
+def yaw_camera_from_world(yaw_world: NDArray | float, rotation: NDArray | None = None) -> NDArray | float:
+    """Inverse of :func:`yaw_world_from_camera` for boxes upright in the camera frame."""
+    r = world_from_camera_rotation() if rotation is None else np.asarray(rotation)
+    yaw_world = np.asarray(yaw_world, dtype=float)
+    h_world = np.stack([np.cos(yaw_world), np.sin(yaw_world), np.zeros_like(yaw_world)], axis=-1)
+    h = h_world @ r  # camera-frame heading
+    return wrap_angle(np.arctan2(-h[..., 2], h[..., 0]))
+
+
+def heading_vector_camera(yaw: NDArray | float) -> NDArray[np.float64]:
+    """Unit heading of a box in the camera frame, shape ``(..., 3)``."""
+    yaw = np.asarray(yaw, dtype=float)
+    return np.stack([np.cos(yaw), np.zeros_like(yaw), -np.sin(yaw)], axis=-1)
+
+
+def wrap_angle(a: NDArray | float) -> NDArray | float:
+    """Wrap angles [rad] to ``(-pi, pi]``."""
+    a = np.asarray(a, dtype=float)
+    out = np.pi - np.mod(np.pi - a, 2 * np.pi)
+    return out if out.ndim else float(out)
+
+
+def orientation_error(yaw_true: NDArray | float, yaw_est: NDArray | float) -> NDArray | float:
+    """Orientation error modulo pi [rad], in ``[0, pi/2]`` (front and back are alike)."""
+    d = np.mod(np.asarray(yaw_true, dtype=float) - np.asarray(yaw_est, dtype=float), np.pi)
+    out = np.minimum(d, np.pi - d)
+    return out if out.ndim else float(out)
+
+
+def paper_angular_diff(yaw_true: NDArray | float, yaw_est: NDArray | float) -> NDArray | float:
+    """The paper's AngularDiff, ``|(theta_g - theta_e) mod pi/2|`` [rad], for comparison only."""
+    out = np.abs(np.mod(np.asarray(yaw_true, dtype=float) - np.asarray(yaw_est, dtype=float), np.pi / 2))
+    return out if out.ndim else float(out)

@@ -1,0 +1,155 @@
+"""Per-frame 3D vehicle states: ``popup.tracks/1`` (estimates) and ``popup.truth/1``.
+
+A :class:`Track` holds one target's states as arrays over its frames, in the
+camera frame of :mod:`popup.geometry`.  Underdetermined states are NaN in the
+arrays and ``null`` in the file; they are never dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .annotations import _Doc, check_format
+from .errors import InputError
+from .files import read_json, write_json
+from .geometry import ENTRIES, Camera, Dimensions
+
+STATE_FIELDS = ("x", "y", "z", "yaw", "f")
+"""Columns of :attr:`Track.states`: bottom centre [m], yaw [rad], focal length [px]."""
+
+OK, UNDERDETERMINED = "ok", "underdetermined"
+
+
+class Track(NamedTuple):
+    """One target's states over its frames.
+
+    ``states`` and ``std`` have shape ``(n, 5)`` in :data:`STATE_FIELDS` order
+    (NaN where underdetermined or unknown); ``frames`` are frame indices,
+    ``times`` seconds from the first frame.
+    """
+
+    target: str
+    dimensions: Dimensions
+    frames: NDArray[np.int64]
+    times: NDArray[np.float64]
+    states: NDArray[np.float64]
+    std: NDArray[np.float64]
+    status: tuple[str, ...]
+    lines_used: NDArray[np.int64]
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        return np.array([s == OK for s in self.status], dtype=bool)
+
+
+class Tracks(NamedTuple):
+    """All tracks of one video with the shared camera (``camera.f`` is the estimate)."""
+
+    method: str
+    params: dict[str, Any]
+    camera: Camera
+    tracks: tuple[Track, ...]
+    format: str = "popup.tracks/1"
+
+    def by_target(self) -> dict[str, Track]:
+        return {t.target: t for t in self.tracks}
+
+
+def _num(v: float) -> float | None:
+    return None if not math.isfinite(v) else round(float(v), 6)
+
+
+def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
+    """The JSON document of ``tracks`` in the format DESIGN.md fixes."""
+    cam = tracks.camera
+    out_tracks = []
+    for t in tracks.tracks:
+        states = []
+        for i in range(len(t.frames)):
+            state: dict[str, Any] = {"frame": int(t.frames[i]), "time": _num(t.times[i]), "status": t.status[i]}
+            for j, name in enumerate(STATE_FIELDS):
+                state[name] = _num(t.states[i, j]) if t.status[i] == OK else None
+            if t.status[i] == OK and np.any(np.isfinite(t.std[i])):
+                state["std"] = {name: _num(t.std[i, j]) for j, name in enumerate(STATE_FIELDS)}
+            else:
+                state["std"] = None
+            state["lines_used"] = int(t.lines_used[i])
+            states.append(state)
+        out_tracks.append({"target": t.target, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions))),
+                           "states": states})
+    return {
+        "format": tracks.format,
+        "method": tracks.method,
+        "params": tracks.params,
+        "camera": {"f": _num(cam.f), "cx": cam.cx, "cy": cam.cy, "image_size": [cam.width, cam.height]},
+        "tracks": out_tracks,
+    }
+
+
+def save_tracks(tracks: Tracks, path: str | Path) -> None:
+    """Write ``popup.tracks/1`` (or ``popup.truth/1``) atomically."""
+    write_json(path, tracks_to_json(tracks))
+
+
+def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.tracks") -> Tracks:
+    """Validate a parsed tracks or truth document."""
+    if not isinstance(doc, dict):
+        raise InputError(source, "$", "expected a JSON object")
+    check_format(doc, source, family)
+    root = _Doc(source, doc)
+    c = root["camera"]
+    size = c["image_size"].items()
+    if len(size) != 2:
+        raise c["image_size"].fail("expected [width, height]")
+    f = c.get("f")
+    camera = Camera(f.number(positive=True) if f else math.nan, c["cx"].number(), c["cy"].number(),
+                    size[0].integer(), size[1].integer())
+    tracks = []
+    for td in root["tracks"].items():
+        d = td["dimensions"]
+        dims = Dimensions(*(d[k].number(positive=True) for k in ENTRIES))
+        rows = td["states"].items()
+        n = len(rows)
+        states = np.full((n, 5), np.nan)
+        std = np.full((n, 5), np.nan)
+        frames = np.zeros(n, dtype=np.int64)
+        times = np.zeros(n)
+        used = np.zeros(n, dtype=np.int64)
+        status = []
+        for i, sd in enumerate(rows):
+            frames[i] = sd["frame"].integer()
+            times[i] = sd["time"].number()
+            st = sd["status"].str()
+            if st not in (OK, UNDERDETERMINED):
+                raise sd["status"].fail(f"expected 'ok' or 'underdetermined', found '{st}'")
+            status.append(st)
+            if st == OK:
+                for j, name in enumerate(STATE_FIELDS):
+                    v = sd.get(name)
+                    if v is None and name == "f":
+                        states[i, j] = camera.f
+                    elif v is None:
+                        raise InputError(source, f"{sd.path}.{name}", "missing number in an 'ok' state")
+                    else:
+                        states[i, j] = v.number()
+                sdd = sd.get("std")
+                if sdd is not None:
+                    for j, name in enumerate(STATE_FIELDS):
+                        v = sdd.get(name)
+                        std[i, j] = v.number(nonnegative=True) if v is not None else np.nan
+            lu = sd.get("lines_used")
+            used[i] = lu.integer() if lu is not None else 0
+        tracks.append(Track(td["target"].str(), dims, frames, times, states, std, tuple(status), used))
+    params = doc.get("params") or {}
+    return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"])
+
+
+def load_tracks(path: str | Path, family: str = "popup.tracks") -> Tracks:
+    """Read ``popup.tracks/1`` (``family="popup.truth"`` for a ground-truth sidecar)."""
+    path = Path(path)
+    return parse_tracks(read_json(path), path, family)
