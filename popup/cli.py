@@ -1,0 +1,255 @@
+"""The ``popup`` command: one subcommand per stage of the flow.
+
+Each subcommand parses its arguments and calls one entry function.  A user's
+mistake (:class:`~popup.errors.InputError`) is printed on one line and the
+exit code is 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import InputError
+
+
+def _parse_sequences(text: str) -> list[str]:
+    """``"0011-0020"`` or ``"0001,0004"`` to a list of 4-digit sequence names."""
+    out: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        try:
+            if sep:
+                out += [f"{i:04d}" for i in range(int(lo), int(hi) + 1)]
+            else:
+                out.append(f"{int(part):04d}")
+        except ValueError:
+            raise InputError(None, "--sequences", f"expected e.g. 0011-0020 or 0001,0004, found '{text}'") from None
+    return out
+
+
+# --- reconstruct ---------------------------------------------------------------
+
+def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reconstruct", help="annotations -> outlier filter -> 3D tracks (tracks.json, filtering.json)")
+    p.add_argument("annotations", type=Path)
+    p.add_argument("--method", choices=("pf", "paper-pf", "baseline"), default="pf")
+    p.add_argument("--window", type=int, default=3, help="paper-pf: sampled frames per window (1, 3, 5, 10)")
+    p.add_argument("--particles", type=int, default=None, help="particles per filter (default: the method's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--engine", choices=("auto", "numpy", "numba"), default="auto",
+                   help="likelihood kernel: numba when installed (auto), or force one")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_reconstruct)
+
+
+def _run_reconstruct(args: argparse.Namespace) -> int:
+    from .annotations import load_annotations
+    from .files import write_json
+    from .reconstruct import reconstruct
+    from .tracks import save_tracks
+
+    ann = load_annotations(args.annotations)
+    result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
+                         engine=args.engine, progress=not args.quiet)
+    args.out.mkdir(parents=True, exist_ok=True)
+    save_tracks(result.tracks, args.out / "tracks.json")
+    write_json(args.out / "filtering.json", result.filtering.to_json())
+    for line in result.summary():
+        print(line)
+    print(f"wrote {args.out / 'tracks.json'} and {args.out / 'filtering.json'}")
+    return 0
+
+
+# --- simulate-crowd / evaluate (issue: KITTI study) ------------------------------
+
+def _add_simulate_crowd(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate-crowd", help="KITTI ground truth -> simulated crowd annotations (popup.annotations/1)")
+    p.add_argument("--kitti", type=Path, required=True, help="KITTI tracking root (label_02, calib, oxts, image_02)")
+    p.add_argument("--sequence", required=True, help="tracking sequence, e.g. 0004")
+    p.add_argument("--out", type=Path, required=True, help="annotations file to write; truth goes beside it")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--self-filter", type=float, default=None, help="force this fraction of entries self-filtered")
+    p.set_defaults(run=_run_simulate_crowd)
+
+
+def _run_simulate_crowd(args: argparse.Namespace) -> int:
+    from .crowd import simulate_kitti_sequence
+
+    written = simulate_kitti_sequence(args.kitti, args.sequence, args.out, seed=args.seed,
+                                      self_filter=args.self_filter)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="the paper's KITTI study: all conditions, metrics, figures, REPORT.md")
+    p.add_argument("--kitti", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--sequences", default="0000-0020")
+    p.add_argument("--conditions", default=None, help="comma list, e.g. baseline,paper-pf:w3,pf (default: all)")
+    p.add_argument("--quick", action="store_true", help="fewer particles and clips (CI)")
+    p.add_argument("--particles", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing report folder")
+    p.set_defaults(run=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+
+    conditions = args.conditions.split(",") if args.conditions else None
+    report = evaluate(args.kitti, args.out, sequences=_parse_sequences(args.sequences), conditions=conditions,
+                      quick=args.quick, particles=args.particles, seed=args.seed, force=args.force)
+    print(f"wrote {report}")
+    return 0
+
+
+# --- scene / export / replay / demo (issue: scene builder and exporters) --------
+
+def _add_scene(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("scene", help="camera-frame tracks -> world-frame scene (popup.scene/1)")
+    p.add_argument("tracks", type=Path)
+    cam = p.add_mutually_exclusive_group(required=True)
+    cam.add_argument("--camera-height", type=float, help="static camera: height above the ground [m]")
+    cam.add_argument("--ego-poses", type=Path, help="moving camera: KITTI oxts file or poses CSV")
+    p.add_argument("--pitch", type=float, default=None, help="static camera pitch [deg, down positive]; default: estimated")
+    p.add_argument("--roll", type=float, default=None, help="static camera roll [deg]; default: estimated")
+    p.add_argument("--rate", type=float, default=10.0, help="scene rate [Hz]")
+    p.add_argument("--road", type=Path, default=None, help="a SUMO .net.xml or OpenDRIVE .xodr to use as the road")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(run=_run_scene)
+
+
+def _run_scene(args: argparse.Namespace) -> int:
+    from .scene import build_scene_cli
+
+    path = build_scene_cli(args.tracks, out=args.out, camera_height=args.camera_height, ego_poses=args.ego_poses,
+                           pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road)
+    print(f"wrote {path}")
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="scene -> simulator files (sumo, mujoco, usd, openscenario, highway, kitti)")
+    p.add_argument("scene", type=Path)
+    p.add_argument("--to", default="sumo,mujoco,usd,openscenario,highway,kitti")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--usd-format", choices=("usda", "usdc", "usdz"), default="usda")
+    p.set_defaults(run=_run_export)
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from .export import export_scene
+
+    for name, path in export_scene(args.scene, args.out, [t.strip() for t in args.to.split(",") if t.strip()],
+                                   force=args.force, usd_format=args.usd_format):
+        print(f"{name}: {path}")
+    return 0
+
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="run a simulator on an export folder (e.g. out/export/sumo)")
+    p.add_argument("export", type=Path)
+    p.add_argument("--mode", default=None, help="sumo: 'traci' (moveToXY, default) or 'fcd-replay'")
+    p.set_defaults(run=_run_replay)
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from .export import replay_export
+
+    for line in replay_export(args.export, mode=args.mode):
+        print(line)
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the whole flow on the shipped sample scenes")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--scenes", default=None, help="comma list of scene names under scenes/ (default: all)")
+    p.set_defaults(run=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    for line in run_demo(args.out, scenes=args.scenes.split(",") if args.scenes else None):
+        print(line)
+    return 0
+
+
+# --- overlay / verify (issue: verification) --------------------------------------
+
+def _add_overlay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("overlay", help="draw tracks, lines and truth back onto the source frames")
+    p.add_argument("tracks", type=Path)
+    p.add_argument("--annotations", type=Path, default=None, help="default: found beside the tracks")
+    p.add_argument("--truth", type=Path, default=None, help="default: truth.json beside the annotations")
+    p.add_argument("--interpolate", action="store_true", help="also draw the frames between annotated ones")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(run=_run_overlay)
+
+
+def _run_overlay(args: argparse.Namespace) -> int:
+    from .overlay import overlay_cli
+
+    for line in overlay_cli(args.tracks, args.out, annotations=args.annotations, truth=args.truth,
+                            interpolate=args.interpolate):
+        print(line)
+    return 0
+
+
+def _add_verify(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("verify", help="read every export back, project it, compare with the tracks")
+    p.add_argument("export", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--threshold", type=float, default=2.0, help="largest allowed discrepancy [px]")
+    p.set_defaults(run=_run_verify)
+
+
+def _run_verify(args: argparse.Namespace) -> int:
+    from .verify import verify_cli
+
+    ok, lines = verify_cli(args.export, args.out, threshold_px=args.threshold)
+    for line in lines:
+        print(line)
+    return 0 if ok else 1
+
+
+# --- serve / job (issue: annotation web app) -------------------------------------
+
+def _add_annotate(sub: argparse._SubParsersAction) -> None:
+    from .annotate.cli import add_commands
+
+    add_commands(sub)
+
+
+COMMANDS = [_add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_scene, _add_export, _add_replay, _add_demo,
+            _add_overlay, _add_verify, _add_annotate]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="popup", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in COMMANDS:
+        add(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except InputError as exc:
+        print(f"popup {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
