@@ -1,0 +1,445 @@
+"""World-frame scenes: the ``popup.scene/1`` types, reader and writer.
+
+A :class:`Scene` is everything an exporter needs: the source camera
+(intrinsics and its world pose at every scene time), one :class:`Actor` per
+reconstructed vehicle (and the ego vehicle when the camera moved with it)
+resampled to the scene rate, the road, and the scene's own collision
+analysis.  :func:`popup.scene_builder.build_scene` makes one from tracks;
+exporters read it with :func:`load_scene` and need nothing else.
+
+Frames and units
+----------------
+World frame as fixed in :mod:`popup.geometry`: right-handed, z up, metres;
+origin on the ground under the camera at the first frame; +x the camera's
+forward direction projected onto the ground, +y to the left; yaw [rad]
+counter-clockwise from +x about +z, *unwrapped* along a trajectory.  Scene
+time ``k`` is ``times[k] = t0 + k / rate`` seconds on the tracks' clock
+(seconds from the video's first frame); ``frames[k]`` is the matching
+(fractional) source-video frame index.
+
+Actor reference point
+---------------------
+``pose[k] = (x, y, z, yaw)``: ``x, y`` the *bottom centre* of the box, ``z``
+the height of its bottom face, in the world frame.  The box centre is at
+``z + height / 2``; the heading ``(cos yaw, sin yaw, 0)`` is the direction of
+travel.  Every per-time array of an actor has one row per scene time; rows
+where ``present`` is false (before the track starts, after it ends) are NaN.
+Exporters convert from this once, at their edge (SUMO: front-bumper centre;
+OpenSCENARIO: rear axle; MuJoCo/USD: box centre).
+
+The ``popup.scene/1`` document
+------------------------------
+::
+
+    {"format": "popup.scene/1",
+     "rate": 10.0, "t0": 0.0,
+     "times": [0.0, 0.1, ...], "frames": [0.0, 1.0, ...],
+     "source": {"tracks": "...", "method": "pf", "annotations": "...", "video": "kitti-0001", "fps": 10.0},
+     "camera": {"f": 721.54, "cx": 609.56, "cy": 172.85, "image_size": [1242, 375],
+                "position": [[0, 0, 1.65], ...],               # one per scene time [m]
+                "rotation": [[[r00, r01, r02], [...], [...]], ...]},   # world_from_camera, one per scene time
+     "actors": [{"id": "car-1", "kind": "car" | "ego",
+                 "dimensions": {"length": 3.9, "width": 1.6, "height": 1.5},
+                 "present": [true, ...],
+                 "x": [...], "y": [...], "z": [...], "yaw": [...],     # null where not present
+                 "speed": [...], "yaw_rate": [...],                   # [m/s], [rad/s]
+                 "std": {"x": [...], "y": [...], "yaw": [...]}}],       # 1-sigma, null where unknown
+     "road": {"centerline": [[x, y], ...], "lane_width": 3.5, "lanes_left": 1, "lanes_right": 1,
+              "source": null | "path/of/user.net.xml or .xodr"},       # relative to the scene file
+     "collisions": [{"time": 3.2, "actors": ["car-1", "car-2"], "position": [x, y]}]}
+
+Exporters (``exporters/<name>.py``) share one interface: ``export(scene, out,
+**opts) -> Path`` writes into the existing, empty folder ``out`` and returns
+the main file; ``read_back(out) -> dict[str, ActorPoses]`` reads the export
+back (through the simulator where it runs one) to world poses; optional
+``replay(out, **opts) -> list[str]`` and ``camera_read_back(out) ->
+CameraTrack | None``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .annotations import _Doc, check_format
+from .errors import InputError
+from .files import read_json, write_json
+from .geometry import ENTRIES, Camera, Dimensions, project_points
+
+FORMAT = "popup.scene/1"
+CAR, EGO = "car", "ego"
+POSE_FIELDS = ("x", "y", "z", "yaw")
+"""Columns of :attr:`Actor.pose`: bottom centre x, y [m], bottom face z [m], yaw [rad]."""
+STD_FIELDS = ("x", "y", "yaw")
+"""Columns of :attr:`Actor.std`: 1-sigma of x, y [m] and yaw [rad]."""
+
+
+class Actor(NamedTuple):
+    """One vehicle over the scene's times (rows where not ``present`` are NaN)."""
+
+    id: str
+    kind: str  # "car" (reconstructed) or "ego" (the camera vehicle)
+    dimensions: Dimensions
+    present: NDArray[np.bool_]  # (n,)
+    pose: NDArray[np.float64]  # (n, 4) x, y, z, yaw
+    speed: NDArray[np.float64]  # (n,) [m/s]
+    yaw_rate: NDArray[np.float64]  # (n,) [rad/s]
+    std: NDArray[np.float64]  # (n, 3) x, y [m], yaw [rad]
+
+
+class CameraTrack(NamedTuple):
+    """The source camera: intrinsics, and its centre [m] and world_from_camera rotation at each scene time."""
+
+    camera: Camera
+    position: NDArray[np.float64]  # (n, 3)
+    rotation: NDArray[np.float64]  # (n, 3, 3)
+
+
+class Road(NamedTuple):
+    """A flat road along a centreline polyline; ``source`` names a user-supplied .net.xml / .xodr."""
+
+    centerline: NDArray[np.float64]  # (m, 2) [m]
+    lane_width: float
+    lanes_left: int
+    lanes_right: int
+    source: str | None = None
+
+
+class Collision(NamedTuple):
+    """First contact of two actors: time [s], their ids, and the overlap centroid ``(2,)`` [m]."""
+
+    time: float
+    actors: tuple[str, str]
+    position: NDArray[np.float64]
+
+
+class Scene(NamedTuple):
+    """A world-frame scene (``popup.scene/1``)."""
+
+    rate: float
+    times: NDArray[np.float64]  # (n,)
+    frames: NDArray[np.float64]  # (n,)
+    camera: CameraTrack
+    actors: tuple[Actor, ...]
+    road: Road
+    collisions: tuple[Collision, ...]
+    source: dict[str, Any]
+
+    def actor(self, actor_id: str) -> Actor:
+        for a in self.actors:
+            if a.id == actor_id:
+                return a
+        raise KeyError(actor_id)
+
+
+class ActorPoses(NamedTuple):
+    """Poses read back from an export: times ``(m,)`` [s] and world ``pose (m, 4)`` as in :class:`Actor`."""
+
+    times: NDArray[np.float64]
+    pose: NDArray[np.float64]
+
+
+# --- helpers over the types ------------------------------------------------------
+
+def camera_from_world(scene: Scene, k: int) -> NDArray[np.float64]:
+    """4x4 transform taking world points to the source camera's frame at scene time ``k``."""
+    r = scene.camera.rotation[k]
+    out = np.eye(4)
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ scene.camera.position[k]
+    return out
+
+
+def project_world(scene: Scene, k: int, points: NDArray) -> NDArray[np.float64]:
+    """Pixels ``(..., 2)`` of world points ``(..., 3)`` seen by the source camera at time ``k`` (NaN behind it)."""
+    t = camera_from_world(scene, k)
+    p = np.asarray(points, dtype=float) @ t[:3, :3].T + t[:3, 3]
+    c = scene.camera.camera
+    return project_points(p, c.f, c.cx, c.cy)
+
+
+def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
+    """World box corners ``(..., 8, 3)`` of poses ``(..., 4)``, in the KITTI devkit's corner order.
+
+    Corners 0-3 are the bottom face, 4-7 the top; 0, 1, 5, 4 the front
+    (0 front-left, 1 front-right seen from behind the vehicle).
+    """
+    pose = np.asarray(pose, dtype=float)
+    length, width, height = dims
+    along = 0.5 * length * np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=float)
+    left = 0.5 * width * np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)
+    up = height * np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=float)
+    c, s = np.cos(pose[..., 3])[..., None], np.sin(pose[..., 3])[..., None]
+    return np.stack([pose[..., :1] + c * along - s * left,
+                     pose[..., 1:2] + s * along + c * left,
+                     pose[..., 2:3] + up + 0 * c], axis=-1)
+
+
+def actor_corners_world(actor: Actor, k: int) -> NDArray[np.float64]:
+    """The 8 world corners ``(8, 3)`` [m] of ``actor`` at scene time ``k`` (NaN when not present)."""
+    return box_corners_world(actor.pose[k], actor.dimensions)
+
+
+def footprints(actor: Actor) -> NDArray[np.float64]:
+    """Ground-plane box outlines ``(n, 4, 2)`` [m], counter-clockwise, one per scene time."""
+    return box_corners_world(actor.pose, actor.dimensions)[:, [0, 3, 2, 1], :2]
+
+
+def _overlap(a: NDArray, b: NDArray) -> NDArray[np.float64] | None:
+    """Intersection polygon of two convex counter-clockwise polygons (Sutherland-Hodgman), or None."""
+    poly = [tuple(p) for p in a]
+    for i in range(len(b)):
+        e0, e1 = b[i], b[(i + 1) % len(b)]
+        ex, ey = e1 - e0
+        inside = lambda p: ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]) >= 0  # noqa: E731
+        out = []
+        for j in range(len(poly)):
+            p, q = np.array(poly[j]), np.array(poly[(j + 1) % len(poly)])
+            pin, qin = inside(p), inside(q)
+            if pin:
+                out.append(tuple(p))
+            if pin != qin:
+                d = q - p
+                den = ex * d[1] - ey * d[0]
+                t = (ex * (e0[1] - p[1]) - ey * (e0[0] - p[0])) / den
+                out.append(tuple(p + t * d))
+        poly = out
+        if not poly:
+            return None
+    return np.array(poly) if len(poly) >= 3 else None
+
+
+def _area_centroid(poly: NDArray) -> tuple[float, NDArray[np.float64]]:
+    x, y = poly[:, 0], poly[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = 0.5 * cross.sum()
+    if abs(area) < 1e-12:
+        return 0.0, poly.mean(axis=0)
+    return float(area), np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
+
+
+def scene_collisions(actors: tuple[Actor, ...] | list[Actor], times: NDArray) -> tuple[Collision, ...]:
+    """First oriented-box overlap (ground footprints) of each actor pair, sorted by time.
+
+    Two boxes touch when their footprints intersect with positive area at a
+    scene time where both are present; the position is the centroid of the
+    intersection.
+    """
+    found = []
+    prints = [footprints(a) for a in actors]
+    for i in range(len(actors)):
+        for j in range(i + 1, len(actors)):
+            both = np.flatnonzero(actors[i].present & actors[j].present)
+            if not len(both):
+                continue
+            pi, pj = prints[i][both], prints[j][both]
+            # Cheap pre-check on the centre distance against the sum of half diagonals.
+            reach = 0.5 * (np.hypot(*actors[i].dimensions[:2]) + np.hypot(*actors[j].dimensions[:2]))
+            near = np.linalg.norm(pi.mean(axis=1) - pj.mean(axis=1), axis=1) <= reach
+            for m in np.flatnonzero(near):
+                poly = _overlap(pi[m], pj[m])
+                if poly is None:
+                    continue
+                area, centroid = _area_centroid(poly)
+                if area > 1e-6:
+                    found.append(Collision(float(times[both[m]]), (actors[i].id, actors[j].id), centroid))
+                    break
+    return tuple(sorted(found, key=lambda c: (c.time, c.actors)))
+
+
+# --- JSON ---------------------------------------------------------------------------
+
+def _nums(a: NDArray, nd: int = 6) -> list:
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        return round(float(a), nd) if math.isfinite(a) else None  # type: ignore[return-value]
+    return [_nums(v, nd) for v in a]
+
+
+def scene_to_json(scene: Scene, relative_to: Path | None = None) -> dict[str, Any]:
+    """The ``popup.scene/1`` document; a road file path is made relative to ``relative_to``."""
+    cam = scene.camera.camera
+    actors = []
+    for a in scene.actors:
+        doc: dict[str, Any] = {"id": a.id, "kind": a.kind,
+                               "dimensions": dict(zip(ENTRIES, (float(v) for v in a.dimensions))),
+                               "present": [bool(v) for v in a.present]}
+        for j, name in enumerate(POSE_FIELDS):
+            doc[name] = _nums(a.pose[:, j], 8 if name == "yaw" else 6)
+        doc["speed"] = _nums(a.speed)
+        doc["yaw_rate"] = _nums(a.yaw_rate)
+        doc["std"] = {name: _nums(a.std[:, j]) for j, name in enumerate(STD_FIELDS)}
+        actors.append(doc)
+    road_source = scene.road.source
+    if road_source is not None and relative_to is not None and Path(road_source).is_absolute():
+        road_source = os.path.relpath(road_source, relative_to)
+    return {
+        "format": FORMAT,
+        "rate": float(scene.rate),
+        "t0": float(scene.times[0]),
+        "times": _nums(scene.times),
+        "frames": _nums(scene.frames),
+        "source": scene.source,
+        "camera": {"f": float(cam.f), "cx": float(cam.cx), "cy": float(cam.cy),
+                   "image_size": [int(cam.width), int(cam.height)],
+                   "position": _nums(scene.camera.position), "rotation": _nums(scene.camera.rotation, 9)},
+        "actors": actors,
+        "road": {"centerline": _nums(scene.road.centerline), "lane_width": float(scene.road.lane_width),
+                 "lanes_left": int(scene.road.lanes_left), "lanes_right": int(scene.road.lanes_right),
+                 "source": road_source},
+        "collisions": [{"time": round(c.time, 6), "actors": list(c.actors), "position": _nums(c.position)}
+                       for c in scene.collisions],
+    }
+
+
+def save_scene(scene: Scene, path: str | Path) -> Path:
+    """Write ``popup.scene/1`` atomically; returns the path."""
+    path = Path(path)
+    write_json(path, scene_to_json(scene, relative_to=path.resolve().parent))
+    return path
+
+
+def _column(d: _Doc, n: int, present: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+    """A list of ``n`` numbers; null is allowed (NaN) where ``present`` is false, or anywhere if None."""
+    items = d.items()
+    if len(items) != n:
+        raise d.fail(f"expected {n} values (one per scene time), found {len(items)}")
+    out = np.full(n, np.nan)
+    for i, v in enumerate(items):
+        if v.value is None:
+            if present is not None and present[i]:
+                raise v.fail("expected a number where the actor is present")
+            continue
+        out[i] = v.number()
+    return out
+
+
+def _rows(d: _Doc, n: int, width: int) -> NDArray[np.float64]:
+    rows = d.items()
+    if len(rows) != n:
+        raise d.fail(f"expected {n} rows (one per scene time), found {len(rows)}")
+    out = np.empty((n, width))
+    for i, r in enumerate(rows):
+        vals = r.items()
+        if len(vals) != width:
+            raise r.fail(f"expected {width} numbers")
+        out[i] = [v.number() for v in vals]
+    return out
+
+
+def parse_scene(doc: Any, source: Path | None = None) -> Scene:
+    """Validate a parsed ``popup.scene/1`` document; a relative road file resolves against the file's folder."""
+    if not isinstance(doc, dict):
+        raise InputError(source, "$", "expected a JSON object")
+    check_format(doc, source, "popup.scene")
+    root = _Doc(source, doc)
+    rate = root["rate"].number(positive=True)
+    n = len(root["times"].items())
+    if n == 0:
+        raise root["times"].fail("expected at least one scene time")
+    times = _column(root["times"], n)
+    if np.isnan(times).any():
+        raise root["times"].fail("expected numbers")
+    if n > 1 and not np.allclose(np.diff(times), 1.0 / rate, atol=1e-5):
+        raise root["times"].fail(f"expected times spaced 1/rate = {1.0 / rate:g} s apart")
+    frames = _column(root["frames"], n)
+
+    c = root["camera"]
+    size = c["image_size"].items()
+    if len(size) != 2:
+        raise c["image_size"].fail("expected [width, height]")
+    intr = Camera(c["f"].number(positive=True), c["cx"].number(), c["cy"].number(), size[0].integer(),
+                  size[1].integer())
+    position = _rows(c["position"], n, 3)
+    rot_rows = c["rotation"].items()
+    if len(rot_rows) != n:
+        raise c["rotation"].fail(f"expected {n} rotations (one per scene time), found {len(rot_rows)}")
+    rotation = np.stack([_rows(r, 3, 3) for r in rot_rows])
+    bad = np.flatnonzero(~np.all(np.isclose(rotation @ rotation.transpose(0, 2, 1), np.eye(3), atol=1e-5),
+                                 axis=(1, 2)) | (np.linalg.det(rotation) < 0))
+    if len(bad):
+        raise InputError(source, f"camera.rotation[{bad[0]}]", "expected a rotation matrix")
+
+    actors = []
+    for ad in root["actors"].items():
+        aid = ad["id"].str()
+        if any(a.id == aid for a in actors):
+            raise ad["id"].fail(f"duplicate actor id '{aid}'")
+        kind = ad["kind"].str()
+        if kind not in (CAR, EGO):
+            raise ad["kind"].fail(f"expected 'car' or 'ego', found '{kind}'")
+        d = ad["dimensions"]
+        dims = Dimensions(*(d[k].number(positive=True) for k in ENTRIES))
+        pres_items = ad["present"].items()
+        if len(pres_items) != n:
+            raise ad["present"].fail(f"expected {n} booleans (one per scene time), found {len(pres_items)}")
+        if any(not isinstance(v.value, bool) for v in pres_items):
+            raise ad["present"].fail("expected booleans")
+        present = np.array([v.value for v in pres_items], dtype=bool)
+        pose = np.stack([_column(ad[k], n, present) for k in POSE_FIELDS], axis=1)
+        speed = _column(ad["speed"], n, present)
+        yaw_rate = _column(ad["yaw_rate"], n, present)
+        std = np.full((n, 3), np.nan)
+        sd = ad.get("std")
+        if sd is not None:
+            for j, name in enumerate(STD_FIELDS):
+                if sd.get(name) is not None:
+                    std[:, j] = _column(sd[name], n)
+        actors.append(Actor(aid, kind, dims, present, np.where(present[:, None], pose, np.nan),
+                            np.where(present, speed, np.nan), np.where(present, yaw_rate, np.nan),
+                            np.where(present[:, None], std, np.nan)))
+
+    r = root["road"]
+    pts = r["centerline"].items()
+    if len(pts) < 2:
+        raise r["centerline"].fail("expected at least two points")
+    centerline = np.array([p.point() for p in pts])
+    road_source = r.get("source")
+    road_path = None
+    if road_source is not None:
+        road_path = road_source.str()
+        if not Path(road_path).is_absolute() and source is not None:
+            road_path = str(Path(source).resolve().parent / road_path)
+    lanes = [r[k].integer() for k in ("lanes_left", "lanes_right")]
+    if min(lanes) < 0 or sum(lanes) == 0:
+        raise r.fail("expected non-negative lane counts, at least one lane")
+    road = Road(centerline, r["lane_width"].number(positive=True), lanes[0], lanes[1], road_path)
+
+    ids = {a.id for a in actors}
+    collisions = []
+    for cd in root["collisions"].items():
+        pair = [v.str() for v in cd["actors"].items()]
+        if len(pair) != 2 or not set(pair) <= ids:
+            raise cd["actors"].fail("expected two ids of actors in this scene")
+        collisions.append(Collision(cd["time"].number(), (pair[0], pair[1]), np.array(cd["position"].point())))
+    src = doc.get("source") or {}
+    if not isinstance(src, dict):
+        raise root["source"].fail("expected an object")
+    return Scene(rate, times, frames, CameraTrack(intr, position, rotation), tuple(actors), road,
+                 tuple(collisions), src)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a ``popup.scene/1`` file."""
+    path = Path(path)
+    return parse_scene(read_json(path), path)
+
+
+def build_scene(tracks: Any, **kwargs: Any) -> Scene:
+    """Tracks (camera frame) to a world-frame scene; see :func:`popup.scene_builder.build_scene`."""
+    from .scene_builder import build_scene as _build
+
+    return _build(tracks, **kwargs)
+
+
+def build_scene_cli(tracks_path: Path, out: Path, **kwargs: Any) -> Path:
+    """``popup scene``: read tracks, build the scene and write it; see :mod:`popup.scene_builder`."""
+    from .scene_builder import build_scene_cli as _cli
+
+    return _cli(tracks_path, out, **kwargs)
