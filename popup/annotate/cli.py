@@ -3,7 +3,218 @@
 from __future__ import annotations
 
 import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+FRAMES_HELP = ("with --video: how many frames to sample (a number; default: the whole video); "
+               "without --video: a folder of .png/.jpg frames (named by frame number, e.g. KITTI's 000000.png)")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``serve`` and ``job`` (written by the web-app work)."""
+    """Register ``serve`` and ``job``."""
+    p = sub.add_parser("serve", help="run the annotation web app (workers draw lines, requesters export)")
+    p.add_argument("--db", default="popup.db", help="SQLite file (default popup.db) or postgresql:// URL")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.set_defaults(run=_run_serve)
+
+    job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
+    jsub = job.add_subparsers(dest="job_command", required=True)
+
+    c = jsub.add_parser("create", help="sample frames, register targets, make one task link per worker",
+                        description="Sample frames (from a video with OpenCV, or a folder of images), register the "
+                                    "target vehicles with their real dimensions and make one link per worker.")
+    c.add_argument("--db", default="popup.db")
+    c.add_argument("--video", type=Path, default=None, help="video file to sample frames from")
+    c.add_argument("--frames", default=None, metavar="N|DIR", help=FRAMES_HELP)
+    c.add_argument("--count", type=int, default=None, help="with --video: same as --frames N")
+    c.add_argument("--fps", type=float, default=None,
+                   help="with --video: sampling rate in frames per second (default 2); "
+                        "with a folder: the frame rate the images were taken at (default 10)")
+    c.add_argument("--every", type=int, default=1, help="with a folder: keep every n-th image (default 1)")
+    c.add_argument("--target", action="append", required=True, metavar="ID=MODEL|ID=LxWxH",
+                   help="a vehicle to annotate, e.g. car-1=toyota-corolla-2019 or car-1=3.9x1.6x1.5 (metres); "
+                        "repeat for several; 'popup job vehicles' lists the known models")
+    c.add_argument("--workers", type=int, default=10, help="number of worker links (default 10)")
+    c.add_argument("--assignment", choices=("alternate", "all"), default="alternate",
+                   help="alternate (the paper's protocol, default): each worker does every other frame, so each "
+                        "frame gets half the workers; all: every worker does every frame")
+    c.add_argument("--focal", type=float, default=None, help="known focal length [px] (default: estimated)")
+    c.add_argument("--cx", type=float, default=None, help="principal point x [px] (default: image centre)")
+    c.add_argument("--cy", type=float, default=None, help="principal point y [px] (default: image centre)")
+    c.add_argument("--id", default=None, help="job id (default: generated)")
+    c.add_argument("--name", default=None, help="video id in the export (default: the video or folder name)")
+    c.add_argument("--store", type=Path, default=None, help="folder for the sampled frames (default: <db>.frames)")
+    c.add_argument("--url", default="http://127.0.0.1:8000", help="server address used in the printed links")
+    c.set_defaults(run=_run_create)
+
+    s = jsub.add_parser("status", help="progress of a job: frames x workers done, skips, time per entry")
+    s.add_argument("--db", default="popup.db")
+    s.add_argument("job")
+    s.add_argument("--json", action="store_true", help="print the status as JSON")
+    s.set_defaults(run=_run_status)
+
+    e = jsub.add_parser("export", help="write the job's popup.annotations/1 file")
+    e.add_argument("--db", default="popup.db")
+    e.add_argument("job")
+    e.add_argument("--out", type=Path, required=True)
+    e.set_defaults(run=_run_export)
+
+    ln = jsub.add_parser("links", help="print each worker's task link")
+    ln.add_argument("--db", default="popup.db")
+    ln.add_argument("job")
+    ln.add_argument("--url", default="http://127.0.0.1:8000")
+    ln.set_defaults(run=_run_links)
+
+    ls = jsub.add_parser("list", help="list the jobs in a database")
+    ls.add_argument("--db", default="popup.db")
+    ls.set_defaults(run=_run_list)
+
+    v = jsub.add_parser("vehicles", help="list the built-in vehicle sizes and their sources")
+    v.set_defaults(run=_run_vehicles)
+
+
+def _open(target: str, must_exist: bool = True):  # noqa: ANN202
+    from .db import open_db
+
+    if must_exist and not target.startswith(("postgres://", "postgresql://")) and not Path(target).is_file():
+        raise InputError(target, "", "database not found (create a job first: popup job create --db ...)")
+    return open_db(target)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .app import create_app
+
+    app = create_app(args.db)
+    db = app.state.db
+    host = args.host
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    print(f"popup serve: database {args.db} (schema v{db.schema_version()})")
+    print(f"requester token: {db.requester_token()}")
+    print(f"requester page:  http://{shown}:{args.port}/requester#token={db.requester_token()}", flush=True)
+    uvicorn.run(app, host=host, port=args.port, log_level="warning", timeout_graceful_shutdown=5)
+    return 0
+
+
+def _run_create(args: argparse.Namespace) -> int:
+    from .jobs import create_job, folder_frames, frame_store, sample_video
+    from .vehicles import parse_target
+
+    targets = [parse_target(t) for t in args.target]  # fail on a bad target before any work
+    if args.workers < 1:
+        raise InputError(None, "--workers", "expected at least one worker")
+    if args.id is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", args.id):
+        raise InputError(None, "--id", "expected letters, digits, '-', '_' or '.'")
+    db = _open(args.db, must_exist=False)
+    job_id = args.id or None
+    import secrets
+
+    job_id = job_id or "job-" + secrets.token_hex(4)
+    if db.job(job_id) is not None:
+        raise InputError(None, "--id", f"a job '{job_id}' already exists")
+    store = frame_store(args.db, args.store) / job_id
+    if args.video is not None:
+        count = args.count
+        if args.frames is not None:
+            if not re.fullmatch(r"\d+", args.frames):
+                raise InputError(None, "--frames", f"with --video, --frames is how many frames to sample, "
+                                                   f"found '{args.frames}'")
+            count = int(args.frames)
+        if count is not None and count < 1:
+            raise InputError(None, "--frames", "expected at least one frame")
+        frames, fps, size = sample_video(args.video, args.fps or 2.0, count, store)
+        source = f"video {args.video} sampled at {args.fps or 2.0:g}/s"
+        name = args.name or args.video.stem
+    else:
+        if args.frames is None:
+            raise InputError(None, "--frames", "give --video FILE or --frames DIR")
+        if re.fullmatch(r"\d+", args.frames) and not Path(args.frames).is_dir():
+            raise InputError(None, "--frames", "a frame count needs --video; without it --frames is a folder")
+        folder = Path(args.frames)
+        fps = args.fps or 10.0
+        if fps <= 0:
+            raise InputError(None, "--fps", "expected a positive frame rate")
+        frames, size = folder_frames(folder, fps, args.every, store)
+        source = f"folder {folder}" + (f", every {args.every}th image" if args.every > 1 else "")
+        name = args.name or folder.resolve().name
+        if name == "frames":
+            name = folder.resolve().parent.name
+    for key, value in (("--focal", args.focal), ("--cx", args.cx), ("--cy", args.cy)):
+        if value is not None and not (value > 0 and value < 1e6):
+            raise InputError(None, key, f"expected a positive number of pixels, found {value}")
+    job_id, tokens = create_job(db, frames=frames, size=size, fps=fps, video_id=name, source=source,
+                                targets=targets, workers=args.workers, mode=args.assignment,
+                                camera=(args.focal, args.cx, args.cy), job_id=job_id)
+    print(f"job {job_id}: {len(frames)} frames ({size[0]}x{size[1]}), targets "
+          + ", ".join(f"{t}={v.label} {v.dimensions.length:g}x{v.dimensions.width:g}x{v.dimensions.height:g} m"
+                      for t, v in targets)
+          + f", {args.workers} workers ({args.assignment})")
+    base = args.url.rstrip("/")
+    for name_, token in tokens.items():
+        print(f"{name_}: {base}/task/{token}")
+    return 0
+
+
+def _run_status(args: argparse.Namespace) -> int:
+    from .jobs import job_status
+
+    st = job_status(_open(args.db), args.job)
+    if args.json:
+        print(json.dumps(st, indent=1))
+        return 0
+    print(f"job {st['job']} ({st['video']}): {st['done']}/{st['assigned']} assignments done "
+          f"({st['frames']} frames x {st['workers']} workers, targets {', '.join(st['targets'])})")
+    for name, w in st["per_worker"].items():
+        print(f"  {name}: {w['done']}/{w['assigned']}")
+    print("  lines: " + ", ".join(f"{e} {n}" for e, n in st["lines"].items()) + f"; skipped entries: {len(st['skips'])}")
+    for e, t in st["time_per_entry"].items():
+        if t["n"]:
+            print(f"  time per {e}: median {t['median_s']} s over {t['n']}")
+    return 0
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from ..files import write_json
+    from .jobs import export_document
+
+    out: Path = args.out
+    doc = export_document(_open(args.db), args.job, relative_to=out.parent.resolve())
+    write_json(out, doc)
+    print(f"wrote {out}: {len(doc['submissions'])} submissions on {len(doc['video']['frames'])} frames")
+    return 0
+
+
+def _run_links(args: argparse.Namespace) -> int:
+    db = _open(args.db)
+    if db.job(args.job) is None:
+        raise InputError(None, "JOB", f"no job '{args.job}'")
+    for w in db.workers(args.job):
+        print(f"{w['name']}: {args.url.rstrip('/')}/task/{w['token']}")
+    return 0
+
+
+def _run_list(args: argparse.Namespace) -> int:
+    for j in _open(args.db).jobs():
+        print(f"{j['id']}: {j['video_id']} ({j['source']})")
+    return 0
+
+
+def _run_vehicles(args: argparse.Namespace) -> int:
+    from .vehicles import VEHICLES
+
+    for v in VEHICLES.values():
+        d = v.dimensions
+        print(f"{v.key:32s} {d.length:6.3f} x {d.width:5.3f} x {d.height:5.3f} m  {v.label}; source: {v.source}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from ..cli import main
+
+    sys.exit(main())

@@ -1,0 +1,294 @@
+"""Storage for the annotation app: SQLite (WAL) or PostgreSQL behind one small layer.
+
+:func:`open_db` takes a SQLite file path or a ``postgresql://`` URL.  The
+schema is created by the app from :data:`MIGRATIONS`, a versioned list applied
+in order and recorded in ``schema_migrations``; a database written by a newer
+Popup (a version this code does not know) is refused.
+
+Every write is one transaction committed before the function returns, so a
+caller that replies after it returns has made the work durable.  SQLite runs
+in WAL mode with ``synchronous=FULL``: a committed transaction survives a
+SIGKILL of the server (and a power cut).  ``psycopg`` is imported only when a
+PostgreSQL URL is opened.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+
+MIGRATIONS: list[tuple[int, str, list[str]]] = [
+    (1, "jobs, frames, targets, workers, assignments, submissions", [
+        """CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
+        """CREATE TABLE jobs (
+            id TEXT PRIMARY KEY, video_id TEXT NOT NULL, fps DOUBLE PRECISION NOT NULL,
+            width INTEGER NOT NULL, height INTEGER NOT NULL,
+            f DOUBLE PRECISION, cx DOUBLE PRECISION, cy DOUBLE PRECISION,
+            source TEXT NOT NULL, created DOUBLE PRECISION NOT NULL)""",
+        """CREATE TABLE frames (
+            id TEXT PRIMARY KEY, job_id TEXT NOT NULL REFERENCES jobs(id), idx INTEGER NOT NULL,
+            time DOUBLE PRECISION NOT NULL, path TEXT NOT NULL, UNIQUE (job_id, idx))""",
+        """CREATE TABLE targets (
+            job_id TEXT NOT NULL REFERENCES jobs(id), id TEXT NOT NULL, label TEXT NOT NULL,
+            length DOUBLE PRECISION NOT NULL, width DOUBLE PRECISION NOT NULL, height DOUBLE PRECISION NOT NULL,
+            source TEXT NOT NULL, PRIMARY KEY (job_id, id))""",
+        """CREATE TABLE workers (
+            token TEXT PRIMARY KEY, job_id TEXT NOT NULL REFERENCES jobs(id), name TEXT NOT NULL,
+            UNIQUE (job_id, name))""",
+        """CREATE TABLE assignments (
+            worker_token TEXT NOT NULL REFERENCES workers(token), frame_id TEXT NOT NULL REFERENCES frames(id),
+            target_id TEXT NOT NULL, position INTEGER NOT NULL, PRIMARY KEY (worker_token, frame_id, target_id))""",
+        """CREATE TABLE submissions (
+            id TEXT PRIMARY KEY, worker_token TEXT NOT NULL REFERENCES workers(token),
+            frame_id TEXT NOT NULL REFERENCES frames(id), target_id TEXT NOT NULL,
+            body TEXT NOT NULL, created DOUBLE PRECISION NOT NULL,
+            UNIQUE (worker_token, frame_id, target_id))""",
+        """CREATE INDEX submissions_by_frame ON submissions (frame_id)""",
+    ]),
+]
+SCHEMA_VERSION = MIGRATIONS[-1][0]
+
+
+class Conflict(Exception):
+    """The assignment already has a submission under another id."""
+
+
+class Database:
+    """A connection factory plus the queries the app needs (thread-safe)."""
+
+    def __init__(self, target: str | Path):
+        self.target = str(target)
+        self.postgres = self.target.startswith(("postgres://", "postgresql://"))
+        self._local = threading.local()
+        self._write_lock = threading.Lock()
+        if not self.postgres:
+            path = Path(self.target)
+            if path.is_dir():
+                raise InputError(path, "", "expected a database file, found a folder")
+            path.parent.mkdir(parents=True, exist_ok=True)
+        self._migrate()
+
+    # --- connections ---------------------------------------------------------------
+
+    def _connect(self) -> Any:
+        if self.postgres:
+            try:
+                import psycopg
+            except ImportError:
+                raise InputError(None, "--db", "a PostgreSQL URL needs the 'psycopg' package (pip install psycopg)") \
+                    from None
+            try:
+                return psycopg.connect(self.target)
+            except psycopg.Error as exc:
+                raise InputError(None, "--db", f"cannot connect to PostgreSQL: {exc}".splitlines()[0]) from None
+        try:
+            con = sqlite3.connect(self.target, timeout=30.0, isolation_level=None, check_same_thread=False)
+            con.execute("PRAGMA journal_mode=WAL")
+            con.execute("PRAGMA synchronous=FULL")
+            con.execute("PRAGMA foreign_keys=ON")
+            con.execute("PRAGMA busy_timeout=30000")
+        except sqlite3.DatabaseError as exc:
+            raise InputError(self.target, "", f"not a usable SQLite database: {exc}") from None
+        return con
+
+    def _con(self) -> Any:
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = self._local.con = self._connect()
+        return con
+
+    def close(self) -> None:
+        con = getattr(self._local, "con", None)
+        if con is not None:
+            con.close()
+            self._local.con = None
+
+    def _sql(self, sql: str) -> str:
+        return sql.replace("?", "%s") if self.postgres else sql
+
+    def query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple]:
+        con = self._con()
+        cur = con.execute(self._sql(sql), tuple(params))
+        rows = cur.fetchall() if cur.description else []
+        if self.postgres:
+            con.commit()  # end the read transaction
+        return rows
+
+    @contextmanager
+    def transaction(self) -> Iterator[Any]:
+        """One committed write transaction; yields ``execute(sql, params)``."""
+        con = self._con()
+        with self._write_lock:
+            if not self.postgres:
+                con.execute("BEGIN IMMEDIATE")
+
+            def execute(sql: str, params: Sequence[Any] = ()) -> list[tuple]:
+                cur = con.execute(self._sql(sql), tuple(params))
+                return cur.fetchall() if cur.description else []
+
+            try:
+                yield execute
+            except BaseException:
+                con.rollback() if self.postgres else con.execute("ROLLBACK")
+                raise
+            con.commit() if self.postgres else con.execute("COMMIT")
+
+    def _migrate(self) -> None:
+        con = self._con()
+        try:
+            con.execute(self._sql("CREATE TABLE IF NOT EXISTS schema_migrations "
+                                  "(version INTEGER PRIMARY KEY, name TEXT NOT NULL, applied DOUBLE PRECISION NOT NULL)"))
+            if self.postgres:
+                con.commit()
+        except sqlite3.DatabaseError as exc:
+            raise InputError(self.target, "", f"not a usable SQLite database: {exc}") from None
+        done = {r[0] for r in self.query("SELECT version FROM schema_migrations")}
+        newer = [v for v in done if v > SCHEMA_VERSION]
+        if newer:
+            raise InputError(self.target, "", f"database schema version {max(newer)} is newer than this Popup "
+                                              f"({SCHEMA_VERSION}); upgrade Popup")
+        for version, name, statements in MIGRATIONS:
+            if version in done:
+                continue
+            with self.transaction() as ex:
+                for stmt in statements:
+                    ex(stmt)
+                ex("INSERT INTO schema_migrations (version, name, applied) VALUES (?, ?, ?)", (version, name, time.time()))
+                if version == 1:
+                    ex("INSERT INTO meta (key, value) VALUES (?, ?)", ("requester_token", secrets.token_urlsafe(24)))
+
+    # --- queries ---------------------------------------------------------------------
+
+    def schema_version(self) -> int:
+        return max(r[0] for r in self.query("SELECT version FROM schema_migrations"))
+
+    def requester_token(self) -> str:
+        return self.query("SELECT value FROM meta WHERE key = ?", ("requester_token",))[0][0]
+
+    def jobs(self) -> list[dict[str, Any]]:
+        rows = self.query("SELECT id, video_id, fps, width, height, f, cx, cy, source, created FROM jobs ORDER BY created")
+        return [_job(r) for r in rows]
+
+    def job(self, job_id: str) -> dict[str, Any] | None:
+        rows = self.query("SELECT id, video_id, fps, width, height, f, cx, cy, source, created FROM jobs WHERE id = ?",
+                          (job_id,))
+        return _job(rows[0]) if rows else None
+
+    def frames(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self.query("SELECT id, idx, time, path FROM frames WHERE job_id = ? ORDER BY idx", (job_id,))
+        return [{"id": r[0], "index": r[1], "time": r[2], "path": r[3]} for r in rows]
+
+    def frame(self, frame_id: str) -> dict[str, Any] | None:
+        rows = self.query("SELECT id, job_id, idx, time, path FROM frames WHERE id = ?", (frame_id,))
+        if not rows:
+            return None
+        r = rows[0]
+        return {"id": r[0], "job_id": r[1], "index": r[2], "time": r[3], "path": r[4]}
+
+    def targets(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self.query("SELECT id, label, length, width, height, source FROM targets WHERE job_id = ? ORDER BY id",
+                          (job_id,))
+        return [{"id": r[0], "label": r[1], "dimensions": {"length": r[2], "width": r[3], "height": r[4]},
+                 "source": r[5]} for r in rows]
+
+    def workers(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self.query("SELECT token, name FROM workers WHERE job_id = ? ORDER BY name", (job_id,))
+        return [{"token": r[0], "name": r[1]} for r in rows]
+
+    def worker(self, token: str) -> dict[str, Any] | None:
+        rows = self.query("SELECT token, job_id, name FROM workers WHERE token = ?", (token,))
+        return {"token": rows[0][0], "job_id": rows[0][1], "name": rows[0][2]} if rows else None
+
+    def assignments(self, token: str) -> list[dict[str, Any]]:
+        rows = self.query(
+            "SELECT a.frame_id, f.idx, a.target_id, a.position, s.id FROM assignments a "
+            "JOIN frames f ON f.id = a.frame_id "
+            "LEFT JOIN submissions s ON s.worker_token = a.worker_token AND s.frame_id = a.frame_id "
+            "AND s.target_id = a.target_id WHERE a.worker_token = ? ORDER BY a.position", (token,))
+        return [{"frame": r[0], "index": r[1], "target": r[2], "position": r[3], "submission": r[4]} for r in rows]
+
+    def is_assigned(self, token: str, frame_id: str, target_id: str | None = None) -> bool:
+        if target_id is None:
+            rows = self.query("SELECT 1 FROM assignments WHERE worker_token = ? AND frame_id = ?", (token, frame_id))
+        else:
+            rows = self.query("SELECT 1 FROM assignments WHERE worker_token = ? AND frame_id = ? AND target_id = ?",
+                              (token, frame_id, target_id))
+        return bool(rows)
+
+    def all_assignments(self, job_id: str) -> list[tuple[str, str, str]]:
+        """``(worker name, frame id, target id)`` of every assignment in a job."""
+        rows = self.query("SELECT w.name, a.frame_id, a.target_id FROM assignments a "
+                          "JOIN workers w ON w.token = a.worker_token WHERE w.job_id = ?", (job_id,))
+        return [(r[0], r[1], r[2]) for r in rows]
+
+    def submissions(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self.query(
+            "SELECT s.id, w.name, f.idx, s.target_id, s.body, s.created, s.frame_id FROM submissions s "
+            "JOIN workers w ON w.token = s.worker_token JOIN frames f ON f.id = s.frame_id "
+            "WHERE w.job_id = ? ORDER BY f.idx, w.name, s.target_id", (job_id,))
+        return [{"id": r[0], "worker": r[1], "frame": r[2], "target": r[3], "body": json.loads(r[4]),
+                 "created": r[5], "frame_id": r[6]} for r in rows]
+
+    def add_submission(self, sub_id: str, token: str, frame_id: str, target_id: str, body: dict[str, Any]) -> bool:
+        """Store a submission; True if new, False if this id was stored before (a retry).
+
+        Raises :class:`Conflict` when the assignment already holds a different submission.
+        """
+        text = json.dumps(body, sort_keys=True, allow_nan=False)
+        with self.transaction() as ex:
+            prior = ex("SELECT id, worker_token, frame_id, target_id FROM submissions WHERE id = ? OR "
+                       "(worker_token = ? AND frame_id = ? AND target_id = ?)", (sub_id, token, frame_id, target_id))
+            for pid, ptoken, pframe, ptarget in prior:
+                if pid == sub_id and (ptoken, pframe, ptarget) == (token, frame_id, target_id):
+                    return False
+                if pid == sub_id:
+                    raise Conflict("this submission id is already used for another assignment")
+                raise Conflict("this frame was already submitted for this vehicle")
+            ex("INSERT INTO submissions (id, worker_token, frame_id, target_id, body, created) VALUES (?, ?, ?, ?, ?, ?)",
+               (sub_id, token, frame_id, target_id, text, time.time()))
+        return True
+
+    def create_job(self, job: dict[str, Any], frames: list[dict[str, Any]], targets: list[dict[str, Any]],
+                   workers: list[str], assignments: list[tuple[int, int, str]]) -> dict[str, str]:
+        """Insert a whole job in one transaction; returns worker name -> token.
+
+        ``assignments`` holds ``(worker number, frame number, target id)`` with numbers indexing the lists.
+        """
+        tokens = {name: secrets.token_urlsafe(18) for name in workers}
+        with self.transaction() as ex:
+            ex("INSERT INTO jobs (id, video_id, fps, width, height, f, cx, cy, source, created) "
+               "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+               (job["id"], job["video_id"], job["fps"], job["width"], job["height"], job["f"], job["cx"], job["cy"],
+                job["source"], time.time()))
+            for fr in frames:
+                ex("INSERT INTO frames (id, job_id, idx, time, path) VALUES (?, ?, ?, ?, ?)",
+                   (fr["id"], job["id"], fr["index"], fr["time"], fr["path"]))
+            for t in targets:
+                d = t["dimensions"]
+                ex("INSERT INTO targets (job_id, id, label, length, width, height, source) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                   (job["id"], t["id"], t["label"], d["length"], d["width"], d["height"], t["source"]))
+            for name in workers:
+                ex("INSERT INTO workers (token, job_id, name) VALUES (?, ?, ?)", (tokens[name], job["id"], name))
+            for pos, (w, f, tid) in enumerate(assignments):
+                ex("INSERT INTO assignments (worker_token, frame_id, target_id, position) VALUES (?, ?, ?, ?)",
+                   (tokens[workers[w]], frames[f]["id"], tid, pos))
+        return tokens
+
+
+def _job(r: tuple) -> dict[str, Any]:
+    return {"id": r[0], "video_id": r[1], "fps": r[2], "width": r[3], "height": r[4], "f": r[5], "cx": r[6],
+            "cy": r[7], "source": r[8], "created": r[9]}
+
+
+def open_db(target: str | Path) -> Database:
+    """Open (and create or migrate) the database at a SQLite path or PostgreSQL URL."""
+    return Database(target)

@@ -1,0 +1,127 @@
+"""A small knowledge base of vehicle sizes: common makes and models, and generic classes.
+
+``popup job create --target car-1=toyota-corolla-2019`` looks the name up
+here; ``--target car-1=3.9x1.6x1.5`` gives length x width x height in metres
+instead.  Each entry notes where its numbers come from.  Model figures are the
+manufacturer's published exterior dimensions for the base body style of that
+model year (width without mirrors); they vary by a few centimetres between
+trims and markets, which is well inside what dimension lines can resolve.
+Generic classes are typical sizes for the class, for when the model is not
+known.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from typing import NamedTuple
+
+from ..errors import InputError
+from ..geometry import Dimensions
+
+
+class Vehicle(NamedTuple):
+    key: str
+    label: str
+    dimensions: Dimensions  # length, width, height [m]
+    source: str
+
+
+_MAKER = "manufacturer specification sheet"
+
+VEHICLES: dict[str, Vehicle] = {v.key: v for v in [
+    # --- makes and models -------------------------------------------------------------
+    Vehicle("toyota-corolla-2019", "Toyota Corolla sedan (2019-)", Dimensions(4.630, 1.780, 1.435),
+            f"{_MAKER}, Toyota Corolla sedan E210, model years 2019-2022"),
+    Vehicle("toyota-corolla-hatchback-2019", "Toyota Corolla hatchback (2019-)", Dimensions(4.370, 1.790, 1.435),
+            f"{_MAKER}, Toyota Corolla hatchback E210"),
+    Vehicle("toyota-camry-2018", "Toyota Camry (2018-)", Dimensions(4.880, 1.840, 1.445),
+            f"{_MAKER}, Toyota Camry XV70"),
+    Vehicle("toyota-prius-2016", "Toyota Prius (2016-2022)", Dimensions(4.540, 1.760, 1.470),
+            f"{_MAKER}, Toyota Prius XW50"),
+    Vehicle("toyota-rav4-2019", "Toyota RAV4 (2019-)", Dimensions(4.600, 1.855, 1.685),
+            f"{_MAKER}, Toyota RAV4 XA50"),
+    Vehicle("honda-civic-2016", "Honda Civic sedan (2016-2021)", Dimensions(4.630, 1.800, 1.415),
+            f"{_MAKER}, Honda Civic sedan, 10th generation"),
+    Vehicle("honda-accord-2018", "Honda Accord (2018-2022)", Dimensions(4.882, 1.862, 1.450),
+            f"{_MAKER}, Honda Accord, 10th generation"),
+    Vehicle("honda-cr-v-2017", "Honda CR-V (2017-2022)", Dimensions(4.586, 1.855, 1.689),
+            f"{_MAKER}, Honda CR-V, 5th generation"),
+    Vehicle("nissan-altima-2019", "Nissan Altima (2019-)", Dimensions(4.901, 1.850, 1.445),
+            f"{_MAKER}, Nissan Altima L34"),
+    Vehicle("hyundai-elantra-2017", "Hyundai Elantra (2017-2020)", Dimensions(4.570, 1.800, 1.450),
+            f"{_MAKER}, Hyundai Elantra AD"),
+    Vehicle("chevrolet-malibu-2016", "Chevrolet Malibu (2016-)", Dimensions(4.923, 1.854, 1.466),
+            f"{_MAKER}, Chevrolet Malibu, 9th generation"),
+    Vehicle("chevrolet-silverado-2019", "Chevrolet Silverado 1500 crew cab, short box (2019-)",
+            Dimensions(5.886, 2.063, 1.917), f"{_MAKER}, Chevrolet Silverado 1500 T1XX crew cab 5'8\" box"),
+    Vehicle("ford-f-150-2015", "Ford F-150 SuperCrew, 5.5 ft box (2015-2020)", Dimensions(5.890, 2.029, 1.961),
+            f"{_MAKER}, Ford F-150 P552 SuperCrew 145\" wheelbase"),
+    Vehicle("ford-focus-2012", "Ford Focus hatchback (2011-2018)", Dimensions(4.358, 1.823, 1.484),
+            f"{_MAKER}, Ford Focus Mk3 5-door"),
+    Vehicle("volkswagen-golf-2013", "Volkswagen Golf (Mk7, 2013-2020)", Dimensions(4.255, 1.799, 1.452),
+            f"{_MAKER}, Volkswagen Golf Mk7 5-door"),
+    Vehicle("volkswagen-passat-2005", "Volkswagen Passat sedan (B6, 2005-2010)", Dimensions(4.765, 1.820, 1.472),
+            f"{_MAKER}, Volkswagen Passat B6 saloon"),
+    Vehicle("bmw-3-series-2012", "BMW 3 Series sedan (F30, 2012-2019)", Dimensions(4.624, 1.811, 1.429),
+            f"{_MAKER}, BMW 3 Series F30 saloon"),
+    Vehicle("mercedes-c-class-2014", "Mercedes-Benz C-Class sedan (W205, 2014-2021)", Dimensions(4.686, 1.810, 1.442),
+            f"{_MAKER}, Mercedes-Benz W205 saloon"),
+    Vehicle("tesla-model-3-2017", "Tesla Model 3 (2017-2023)", Dimensions(4.694, 1.849, 1.443),
+            f"{_MAKER}, Tesla Model 3"),
+    Vehicle("tesla-model-y-2020", "Tesla Model Y (2020-)", Dimensions(4.751, 1.921, 1.624),
+            f"{_MAKER}, Tesla Model Y"),
+    # --- generic classes -----------------------------------------------------------------
+    Vehicle("car", "car (unknown model)", Dimensions(3.88, 1.63, 1.53),
+            "mean size of the 'Car' class in the KITTI object training labels (Geiger et al. 2012)"),
+    Vehicle("compact-car", "compact car / hatchback", Dimensions(4.30, 1.78, 1.46),
+            "typical of the class: median of the compact models listed here (Golf, Focus, Corolla hatchback)"),
+    Vehicle("sedan", "mid-size sedan", Dimensions(4.85, 1.84, 1.45),
+            "typical of the class: median of the mid-size sedans listed here (Camry, Accord, Altima, Malibu)"),
+    Vehicle("suv", "compact SUV / crossover", Dimensions(4.60, 1.86, 1.69),
+            "typical of the class: the compact SUVs listed here (RAV4, CR-V)"),
+    Vehicle("pickup", "full-size pickup truck", Dimensions(5.89, 2.05, 1.94),
+            "typical of the class: the full-size pickups listed here (F-150, Silverado)"),
+    Vehicle("van", "full-size van", Dimensions(5.93, 2.03, 2.50),
+            "typical of the class: long-wheelbase panel vans (Ford Transit / Mercedes Sprinter class), rounded"),
+    Vehicle("bus", "city bus (12 m)", Dimensions(12.00, 2.55, 3.00),
+            "standard 12 m single-deck city bus at the EU maximum width of 2.55 m (Directive 96/53/EC)"),
+    Vehicle("truck", "tractor with semi-trailer", Dimensions(16.50, 2.55, 4.00),
+            "EU maximum length, width and height for an articulated vehicle (Directive 96/53/EC)"),
+    Vehicle("motorcycle", "motorcycle", Dimensions(2.10, 0.80, 1.20),
+            "typical of mid-size road motorcycles, rounded"),
+]}
+
+_LWH = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*[xX*]\s*([0-9]*\.?[0-9]+)\s*[xX*]\s*([0-9]*\.?[0-9]+)\s*$")
+
+
+def lookup(name: str) -> Vehicle:
+    """A vehicle by key, by a unique key prefix (``toyota-corolla``), or ``LxWxH`` in metres."""
+    m = _LWH.match(name)
+    if m:
+        dims = Dimensions(*(float(g) for g in m.groups()))
+        if not all(0.3 <= d <= 30 for d in dims):
+            raise InputError(None, "--target", f"dimensions {name} are not a plausible vehicle (0.3-30 m each)")
+        return Vehicle(name, "vehicle of the given size", dims,
+                       "given by the requester (length x width x height, metres)")
+    key = name.strip().lower().replace(" ", "-").replace("_", "-")
+    if key in VEHICLES:
+        return VEHICLES[key]
+    starts = [k for k in VEHICLES if k.startswith(key + "-")]
+    if len(starts) == 1:
+        return VEHICLES[starts[0]]
+    hint = starts or difflib.get_close_matches(key, VEHICLES, n=3, cutoff=0.5)
+    more = f" (did you mean {', '.join(hint)}?)" if hint else " (see 'popup job vehicles', or give LxWxH in metres)"
+    raise InputError(None, "--target", f"unknown vehicle '{name}'{more}")
+
+
+def parse_target(spec: str) -> tuple[str, Vehicle]:
+    """``car-1=toyota-corolla-2019`` or ``car-1=3.9x1.6x1.5`` to ``(target id, vehicle)``."""
+    tid, sep, what = spec.partition("=")
+    tid = tid.strip()
+    if not sep or not tid or not what.strip():
+        raise InputError(None, "--target", f"expected ID=MODEL or ID=LxWxH (e.g. car-1=toyota-corolla-2019), "
+                                           f"found '{spec}'")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", tid):
+        raise InputError(None, "--target", f"target id '{tid}' must be letters, digits, '-', '_' or '.'")
+    return tid, lookup(what)
