@@ -35,16 +35,23 @@ carry only their dimensions.  All randomness comes from one seed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import argparse
+import shutil
+import sys
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .annotations import Annotations, CameraSpec, DimensionLine, Frame, Skip, Submission, Target, Video
-from .geometry import EDGES, ENTRIES, Dimensions, cuboid_corners, project_cuboid
-from .tracks import Tracks
+from .annotations import (Annotations, CameraSpec, DimensionLine, Frame, Skip, Submission, Target, Video,
+                          save_annotations)
+from .errors import InputError
+from .files import write_text
+from .geometry import EDGES, ENTRIES, Camera, Dimensions, cuboid_corners, project_cuboid, read_kitti_calib
+from .kitti import KittiLabels, read_labels, read_oxts, sequence_paths, truth_tracks
+from .tracks import Tracks, save_tracks
 
 KITTI_FPS = 10.0
 """Frame rate of KITTI tracking videos [Hz]."""
@@ -317,3 +324,255 @@ def _decide_skips(p: NDArray, model: CrowdModel, rng: np.random.Generator) -> ND
     chosen = np.zeros(len(p), dtype=bool)
     chosen[np.argsort(-keys)[:k]] = True
     return chosen | forced
+
+
+# --- KITTI clips: target selection and simulated annotations -----------------
+
+SAMPLED_FRAMES = 10
+SAMPLE_STEP = 5
+"""The paper's protocol on KITTI: 10 frames at 2 fps, i.e. every 5th frame of the 10 Hz video."""
+TARGET_KINDS = ("Car", "Van")
+DISTRACTOR_KINDS = ("Car", "Van", "Truck")
+MIN_TRAVEL_M = 3.0
+"""A target is *moving* when its bottom centre travels more than this in the world over the sampled span [m]."""
+
+
+class TargetChoice(NamedTuple):
+    """The target selected in one clip (``track_id`` None when the clip is excluded) and why.
+
+    ``excluded`` lists every other Car/Van track with the reason it was not chosen.
+    """
+
+    sequence: str
+    track_id: int | None
+    frames: tuple[int, ...]
+    reason: str
+    excluded: tuple[tuple[int, str], ...]
+
+
+class KittiClip(NamedTuple):
+    """Everything the simulator needs about one clip, read once."""
+
+    sequence: str
+    camera: Camera
+    choice: TargetChoice
+    truth: Tracks | None
+    visibility: dict[tuple[str, int], Visibility]
+    distractors: dict[int, tuple[Distractor, ...]]
+    frame_images: dict[int, Path]
+
+
+def _calib_matrix(text: str, key: str, shape: tuple[int, int]) -> NDArray[np.float64]:
+    for line in text.splitlines():
+        parts = line.replace(":", " ").split()
+        if parts and parts[0] == key:
+            return np.array(parts[1:1 + shape[0] * shape[1]], dtype=float).reshape(shape)
+    raise KeyError(key)
+
+
+def imu_from_cam0(calib_path: str | Path) -> NDArray[np.float64]:
+    """The 4x4 transform from rectified camera-0 coordinates to the IMU (oxts) frame [m].
+
+    Built from the tracking calib's ``R_rect``, ``Tr_velo_cam`` and ``Tr_imu_velo``.
+    """
+    path = Path(calib_path)
+    text = path.read_text()
+    try:
+        r_rect = np.eye(4)
+        r_rect[:3, :3] = _calib_matrix(text, "R_rect", (3, 3))
+        velo_to_cam, imu_to_velo = np.eye(4), np.eye(4)
+        velo_to_cam[:3] = _calib_matrix(text, "Tr_velo_cam", (3, 4))
+        imu_to_velo[:3] = _calib_matrix(text, "Tr_imu_velo", (3, 4))
+    except (KeyError, ValueError) as exc:
+        raise InputError(path, str(exc).strip("'"), "missing or malformed calibration matrix") from None
+    return np.linalg.inv(r_rect @ velo_to_cam @ imu_to_velo)
+
+
+def world_from_imu(oxts: NDArray) -> NDArray[np.float64]:
+    """Ego poses ``(n, 4, 4)`` from oxts rows, as the KITTI devkit builds them [m].
+
+    Mercator east/north/up with the scale of the first row's latitude; rotation
+    ``Rz(yaw) Ry(pitch) Rx(roll)``.
+    """
+    lat, lon, alt, roll, pitch, yaw = oxts[:, :6].T
+    earth = 6378137.0
+    scale = np.cos(np.radians(lat[0]))
+    t = np.stack([scale * np.radians(lon) * earth, scale * earth * np.log(np.tan(np.radians(90 + lat) / 2)), alt], 1)
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    poses = np.zeros((len(oxts), 4, 4))
+    poses[:, 0, :3] = np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], 1)
+    poses[:, 1, :3] = np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], 1)
+    poses[:, 2, :3] = np.stack([-sp, cp * sr, cp * cr], 1)
+    poses[:, :3, 3] = t
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
+    """The paper's target rule, made deterministic.
+
+    Candidates are Car/Van tracks labelled in all 10 frames ``s, s+5, ..., s+45``
+    for some start ``s`` (the earliest such ``s`` is used) that are *moving*:
+    their bottom centre travels more than :data:`MIN_TRAVEL_M` in the world
+    between the first and last sampled frame (ego motion removed with the oxts
+    poses).  Of the candidates, the one with the tallest median 2D box over its
+    sampled frames (the most visible vehicle) is chosen; ties go to the lowest id.
+    """
+    span = SAMPLE_STEP * (SAMPLED_FRAMES - 1)
+    candidates, excluded = [], []
+    kinds = np.isin(labels.kind, TARGET_KINDS)
+    for tid in np.unique(labels.track_id[kinds]):
+        rows = labels.select(kinds & (labels.track_id == tid))
+        labelled = set(rows.frame.tolist())
+        starts = [s for s in sorted(labelled) if all(s + k * SAMPLE_STEP in labelled for k in range(SAMPLED_FRAMES))]
+        if not starts:
+            excluded.append((int(tid), f"not labelled in {SAMPLED_FRAMES} frames at 2 fps "
+                                       f"(labelled frames {rows.frame.min()}-{rows.frame.max()}, {len(labelled)} in all)"))
+            continue
+        frames = tuple(starts[0] + k * SAMPLE_STEP for k in range(SAMPLED_FRAMES))
+        ends = [int(np.flatnonzero(rows.frame == fr)[0]) for fr in (frames[0], frames[-1])]
+        world = [world_from_cam0[fr] @ np.append(rows.location[k], 1.0) for fr, k in zip((frames[0], frames[-1]), ends)]
+        travel = float(np.linalg.norm(world[1][:3] - world[0][:3]))
+        if travel <= MIN_TRAVEL_M:
+            excluded.append((int(tid), f"not moving ({travel:.1f} m in {span / KITTI_FPS:.1f} s)"))
+            continue
+        sampled = np.isin(rows.frame, frames)
+        height = float(np.median(rows.bbox[sampled, 3] - rows.bbox[sampled, 1]))
+        candidates.append((-height, int(tid), frames, travel))
+    if not candidates:
+        return TargetChoice(sequence, None, (), "no moving Car/Van labelled in 10 frames at 2 fps", tuple(excluded))
+    candidates.sort()
+    neg_h, tid, frames, travel = candidates[0]
+    for h, other, _, _ in candidates[1:]:
+        excluded.append((other, f"moving, but smaller (median box {-h:.0f} px vs {-neg_h:.0f} px)"))
+    reason = (f"{labels.kind[labels.track_id == tid][0]}, moves {travel:.1f} m, median box height {-neg_h:.0f} px, "
+              f"frames {frames[0]}-{frames[-1]}")
+    return TargetChoice(sequence, tid, frames, reason, tuple(sorted(excluded)))
+
+
+def _check_sequence(kitti_root: str | Path, sequence: str):
+    root = Path(kitti_root)
+    if not root.is_dir():
+        raise InputError(root, "--kitti", "no such KITTI tracking folder")
+    try:
+        seq = f"{int(sequence):04d}"
+    except ValueError:
+        raise InputError(None, "--sequence", f"expected a sequence number like 0004, found '{sequence}'") from None
+    paths = sequence_paths(root, seq)
+    for p in (paths.labels, paths.calib, paths.oxts):
+        if not p.is_file():
+            raise InputError(p, "--sequence", f"sequence {seq} not found (missing {p.parent.name}/{p.name})")
+    return seq, paths
+
+
+def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None = None,
+              frames: list[int] | None = None) -> KittiClip:
+    """Read one KITTI clip, select its target (or use ``track_ids`` at ``frames``) and gather
+    the truth, KITTI visibility, distractor vehicles and frame images."""
+    seq, paths = _check_sequence(kitti_root, sequence)
+    labels = read_labels(paths.labels)
+    calib = read_kitti_calib(paths.calib)
+    poses = world_from_imu(read_oxts(paths.oxts)) @ imu_from_cam0(paths.calib)
+    choice = select_target(labels, poses, seq)
+    if track_ids is None:
+        track_ids = [] if choice.track_id is None else [choice.track_id]
+        frames = list(choice.frames)
+    if not track_ids:
+        return KittiClip(seq, calib.camera, choice, None, {}, {}, {})
+    truth = truth_tracks(labels, calib, track_ids, frames, fps=KITTI_FPS)
+    visibility, distractors, images = {}, {}, {}
+    for fr in frames:
+        here = labels.select(labels.frame == fr)
+        for tid, trunc, occ in zip(here.track_id, here.truncated, here.occluded):
+            if tid in track_ids:
+                visibility[(f"kitti-{tid}", fr)] = Visibility(float(trunc), int(occ))
+        others = np.isin(here.kind, DISTRACTOR_KINDS) & ~np.isin(here.track_id, track_ids)
+        found = []
+        for k in np.flatnonzero(others):
+            state = np.append(here.location[k] + calib.t_cam2, here.rotation_y[k])
+            dims = Dimensions(*here.dimensions[k])
+            if np.all(cuboid_corners(*state, dims)[:, 2] > 0.5):
+                found.append(Distractor(state, dims))
+        distractors[fr] = tuple(found)
+        image = paths.images / f"{fr:06d}.png"
+        if image.is_file():
+            images[fr] = image
+    return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images)
+
+
+def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:
+    """Simulated crowd work on a loaded clip (its target must have been found)."""
+    if clip.truth is None:
+        raise InputError(None, f"sequence {clip.sequence}", f"no target: {clip.choice.reason}")
+    cam = clip.truth.camera
+    return simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
+                                 frame_images=clip.frame_images, visibility=clip.visibility,
+                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}")
+
+
+def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Path, *, seed: int = 0,
+                            self_filter: float | None = None) -> list[Path]:
+    """``popup simulate-crowd``: write simulated ``annotations`` to ``out`` and ``truth.json`` beside it.
+
+    ``self_filter`` forces that fraction of entries self-filtered (the
+    missing-annotation study).  Returns the paths written.
+    """
+    if self_filter is not None and not 0.0 <= self_filter < 1.0:
+        raise InputError(None, "--self-filter", f"expected a fraction in [0, 1), found {self_filter}")
+    clip = load_clip(kitti_root, sequence)
+    sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), seed)
+    out = Path(out)
+    truth_path = out.parent / "truth.json"
+    save_annotations(sim.annotations, out)
+    save_tracks(clip.truth, truth_path)
+    return [out, truth_path]
+
+
+# --- the sample scene (scenes/kitti-0001) -------------------------------------
+
+SAMPLE_SEQUENCE, SAMPLE_TRACKS, SAMPLE_LAST_FRAME = "0001", [4, 5, 6], 30
+
+
+def make_sample_scene(kitti_root: str | Path, out: str | Path, seed: int = 0) -> Path:
+    """Build ``scenes/kitti-0001``: frames 0-30 of KITTI tracking 0001, calib, oxts rows,
+    the truth of tracks 4, 5, 6 at every frame, and simulated annotations of the frames
+    0, 5, ..., 30 (2 fps).  Returns the annotations path."""
+    out = Path(out)
+    seq, paths = _check_sequence(kitti_root, SAMPLE_SEQUENCE)
+    all_frames = list(range(SAMPLE_LAST_FRAME + 1))
+    sampled = all_frames[::SAMPLE_STEP]
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    for fr in all_frames:
+        src = paths.images / f"{fr:06d}.png"
+        if not src.is_file():
+            raise InputError(src, "", "sample-scene frame missing")
+        shutil.copyfile(src, out / "frames" / src.name)
+    shutil.copyfile(paths.calib, out / "calib.txt")
+    oxts_rows = paths.oxts.read_text().splitlines()[: SAMPLE_LAST_FRAME + 1]
+    write_text(out / "oxts.txt", "\n".join(oxts_rows) + "\n")
+    save_tracks(load_clip(kitti_root, seq, SAMPLE_TRACKS, all_frames).truth, out / "truth.json")
+    clip = load_clip(kitti_root, seq, SAMPLE_TRACKS, sampled)
+    clip = clip._replace(frame_images={fr: out / "frames" / f"{fr:06d}.png" for fr in sampled})
+    sim = simulate_clip(clip, CrowdModel.paper(), seed)
+    save_annotations(sim.annotations, out / "annotations.json")
+    return out / "annotations.json"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m popup.crowd --make-sample-scene --kitti ROOT --out scenes/kitti-0001``."""
+    parser = argparse.ArgumentParser(prog="python -m popup.crowd", description=main.__doc__)
+    parser.add_argument("--make-sample-scene", action="store_true", required=True)
+    parser.add_argument("--kitti", type=Path, required=True)
+    parser.add_argument("--out", type=Path, default=Path("scenes/kitti-0001"))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        print(f"wrote {make_sample_scene(args.kitti, args.out, args.seed)}")
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
