@@ -232,9 +232,6 @@ def create_app(db_target: str | Path) -> Starlette:
         await worker_of(request)
         return page("task.html")
 
-    async def instructions_page(request: Request) -> Response:
-        return page("instructions.html")
-
     # --- requester API ------------------------------------------------------------------
 
     async def api_jobs(request: Request) -> Response:
@@ -323,7 +320,6 @@ def create_app(db_target: str | Path) -> Starlette:
         Route("/healthz", handler(healthz)),
         Route("/", handler(requester_page)),
         Route("/requester", handler(requester_page)),
-        Route("/instructions", handler(instructions_page)),
         Route("/api/jobs", handler(api_jobs)),
         Route("/api/jobs/{job}", handler(api_job)),
         Route("/api/jobs/{job}/workers", handler(api_workers)),

@@ -1,0 +1,76 @@
+"""Run ``popup serve`` as a child process (for tests, benchmarks and scripts).
+
+:class:`ServerProcess` starts the server on a free loopback port, waits until
+``/healthz`` answers, and can be killed hard (SIGKILL) and restarted on the
+same database and port.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ServerProcess:
+    def __init__(self, db: str | Path, port: int | None = None, log: Path | None = None):
+        self.db, self.port = str(db), port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = log
+        self.proc: subprocess.Popen | None = None
+        self.token: str | None = None
+
+    def start(self, timeout: float = 20.0) -> ServerProcess:
+        out = open(self.log, "ab") if self.log else subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
+             "--port", str(self.port)], stdout=subprocess.PIPE, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        for _ in range(3):
+            line = self.proc.stdout.readline().decode()
+            if line.startswith("requester token:"):
+                self.token = line.split(":", 1)[1].strip()
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"popup serve exited with code {self.proc.returncode}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError("popup serve did not come up")
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown handlers, no flushing; what is committed is all that survives."""
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
