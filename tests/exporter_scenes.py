@@ -1,0 +1,85 @@
+"""Small hand-made scenes for the MuJoCo, USD and highway-env exporter tests.
+
+``crossing_scene`` is two cars meeting at a junction 30 m in front of an
+elevated traffic camera: car ``a`` drives along +x, car ``b`` appears at step 5
+and drives along +y while weaving (so its yaw changes).  The first contact is
+computed here with an oriented-box overlap test on the footprints (shapely),
+independently of any exporter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely.geometry
+
+from popup.geometry import Camera, Dimensions
+from popup.scene import Actor, CameraTrack, Collision, Road, Scene
+
+KITTI_CAMERA = Camera(f=721.5377, cx=609.5593, cy=172.854, width=1242, height=375)
+
+
+def footprint(pose: np.ndarray, dims: Dimensions) -> shapely.geometry.Polygon:
+    """Ground footprint of a box at world pose (x, y, z, yaw) as a polygon [m]."""
+    x, y, _, yaw = pose
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = 0.5 * np.array([[dims.length, dims.width], [-dims.length, dims.width],
+                            [-dims.length, -dims.width], [dims.length, -dims.width]])
+    return shapely.geometry.Polygon(local @ np.array([[c, s], [-s, c]]) + [x, y])
+
+
+def first_contacts(times: np.ndarray, actors: tuple[Actor, ...]) -> tuple[Collision, ...]:
+    """First step at which each pair of actors' footprints overlap (area > 1 cm^2)."""
+    out = []
+    for i, a in enumerate(actors):
+        for b in actors[i + 1:]:
+            for k in np.flatnonzero(a.present & b.present):
+                overlap = footprint(a.pose[k], a.dimensions).intersection(footprint(b.pose[k], b.dimensions))
+                if overlap.area > 1e-4:
+                    out.append(Collision(float(times[k]), (a.id, b.id), np.array(overlap.centroid.coords[0])))
+                    break
+    return tuple(sorted(out, key=lambda c: c.time))
+
+
+def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-from-camera rotation (3, 3) of a level-horizon camera at ``position`` looking at ``target``."""
+    forward = (target - position) / np.linalg.norm(target - position)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    return np.column_stack([right, np.cross(forward, right), forward])
+
+
+def _actor(actor_id: str, kind: str, dims: Dimensions, present: np.ndarray, xy: np.ndarray,
+           yaw: np.ndarray, rate: float) -> Actor:
+    n = len(yaw)
+    pose = np.column_stack([xy, np.zeros(n), yaw])
+    pose[~present] = np.nan
+    speed = np.linalg.norm(np.gradient(xy, axis=0), axis=1) * rate
+    yaw_rate = np.gradient(np.unwrap(yaw)) * rate
+    std = np.tile([0.2, 0.1, 0.05], (n, 1))
+    std[~present] = np.nan
+    return Actor(actor_id, kind, dims, present, pose, speed, yaw_rate, std)
+
+
+def crossing_scene(moving_camera: bool = False, rate: float = 10.0, n: int = 41) -> Scene:
+    """Two cars crossing in front of a camera 6 m up, looking at the junction 30 m ahead.
+
+    With ``moving_camera`` the camera drives forward along +x at 1 m/s while
+    its aim point slides sideways at 0.5 m/s, as a turning dash cam would.
+    """
+    times = np.arange(n) / rate
+    a_xy = np.column_stack([14.0 + 8.0 * times, np.full(n, 0.3)])
+    a = _actor("car-1", "car", Dimensions(4.5, 1.8, 1.5), np.ones(n, bool), a_xy, np.zeros(n), rate)
+    b_yaw = np.pi / 2 + 0.15 * np.sin(1.5 * times)
+    b_xy = np.column_stack([30.0 + 0.4 * np.sin(1.5 * times), -16.0 + 8.0 * times])
+    b = _actor("car-2", "car", Dimensions(4.0, 1.7, 1.45), times >= 0.5, b_xy, b_yaw, rate)
+
+    speed = 1.0 if moving_camera else 0.0
+    position = np.column_stack([speed * times, np.zeros(n), np.full(n, 6.0)])
+    target = np.column_stack([np.full(n, 30.0), 0.5 * speed * times, np.zeros(n)])
+    rotation = np.array([look_at(p, q) for p, q in zip(position, target)])
+    camera = CameraTrack(KITTI_CAMERA, position, rotation)
+
+    road = Road(np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.5]]), 3.5, 1, 1, None)
+    actors = (a, b)
+    return Scene(rate, times, times * rate, camera, actors, road, first_contacts(times, actors),
+                 {"method": "test", "video": "crossing"})
