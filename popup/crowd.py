@@ -6,6 +6,11 @@ worker ``w`` annotating the sampled frames ``i`` with ``i % 2 == w % 2`` (so
 dimension lines per entry, drawn on the projected ground-truth cuboid
 (camera 2, true focal length) and then corrupted by :class:`CrowdModel`:
 
+* **shared perception error** -- in each frame, every projected corner of the
+  target is displaced by a Gaussian offset (scale ``shared_px + shared_rel *``
+  the box's pixel height) that all workers share: where a rounded car body
+  "ends" is ambiguous in the same way for everyone, so this error survives
+  the median-based filters;
 * **worker skill** -- each worker has an error scale drawn from a log-normal
   (``skill_spread``); the endpoint error of a line is Student-t with
   ``tail_df`` degrees of freedom (heavy tails) and scale
@@ -88,23 +93,25 @@ class CrowdModel:
     """Parameters of the simulated crowd (probabilities, pixels, seconds); see the module docstring."""
 
     workers: int = 10
-    endpoint_px: float = 1.6
-    endpoint_rel: float = 0.045
-    skill_spread: float = 0.45
-    tail_df: float = 3.0
+    endpoint_px: float = 0.3
+    endpoint_rel: float = 0.005
+    skill_spread: float = 0.5
+    tail_df: float = 2.5
+    shared_px: float = 2.3
+    shared_rel: float = 0.075
     crop_rel: float = 0.04
-    sloppy_crop: float = 0.035
-    wrong_vehicle: float = 0.035
-    hidden_edge: float = 0.15
-    skip_base: float = 0.015
-    skip_truncated: float = 0.5
-    skip_occluded: float = 0.09
-    skip_short: float = 0.5
+    sloppy_crop: float = 0.045
+    wrong_vehicle: float = 0.02
+    hidden_edge: float = 0.02
+    skip_base: float = 0.007
+    skip_truncated: float = 0.05
+    skip_occluded: float = 0.015
+    skip_short: float = 0.15
     short_px: float = 8.0
     skip_propensity_spread: float = 0.6
-    entry_swap: float = 0.025
-    stray_line: float = 0.02
-    second_line: float = 0.2
+    entry_swap: float = 0.012
+    stray_line: float = 0.01
+    second_line: float = 0.03
     closer_end_correct: float = 0.7
     seconds_median: float = 8.0
     self_filter: float | None = None
@@ -113,7 +120,7 @@ class CrowdModel:
     @classmethod
     def perfect(cls) -> CrowdModel:
         """Zero-noise workers: every line exactly on a visible projected edge, no skips or mistakes."""
-        return cls(endpoint_px=0.0, endpoint_rel=0.0, skill_spread=0.0, crop_rel=0.0, sloppy_crop=0.0,
+        return cls(endpoint_px=0.0, endpoint_rel=0.0, skill_spread=0.0, shared_px=0.0, shared_rel=0.0, crop_rel=0.0, sloppy_crop=0.0,
                    wrong_vehicle=0.0, hidden_edge=0.0, skip_base=0.0, skip_truncated=0.0, skip_occluded=0.0,
                    skip_short=0.0, entry_swap=0.0, stray_line=0.0, second_line=0.0, closer_end_correct=1.0)
 
@@ -210,19 +217,22 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
         for i in np.flatnonzero(track.ok):
             frame = int(track.frames[i])
             vis = visibility.get((track.target, frame), Visibility(0.0, 0))
+            true_corners = project_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy)
+            box_height = np.ptp(true_corners[:, 1])
+            shared = (model.shared_px + model.shared_rel * box_height) * draw_rng.standard_normal((8, 2))
             for k, worker in enumerate(workers):
                 if slot[frame] % 2 != k % 2:
                     continue
-                state, dims = track.states[i, :4], track.dimensions
+                state, dims, offset = track.states[i, :4], track.dimensions, shared
                 others = distractors.get(frame, ())
                 if others and draw_rng.random() < model.wrong_vehicle:
                     other = others[draw_rng.integers(len(others))]
-                    state, dims = other.state, other.dimensions
+                    state, dims, offset = other.state, other.dimensions, np.zeros((8, 2))
                 corners_cam = cuboid_corners(*state, dims)
                 corners = project_cuboid(*state, dims, cam.f, cam.cx, cam.cy)
                 crop = _crop(corners, image_size, model, draw_rng)
                 for entry in range(3):
-                    entries.append(_draw_entry(len(sets), entry, corners, corners_cam, crop, vis, image_size,
+                    entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, crop, vis, image_size,
                                                model, skill[k], propensity[k], draw_rng))
                 sets.append((worker, frame, track.target, crop))
 
@@ -254,10 +264,13 @@ def _crop(corners: NDArray, size: tuple[int, int], model: CrowdModel, rng: np.ra
     return box if np.all(box[2:] - box[:2] >= 2.0) else _box(corners, size)
 
 
-def _draw_entry(set_index: int, entry: int, corners: NDArray, corners_cam: NDArray, crop: NDArray,
+def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, corners_cam: NDArray, crop: NDArray,
                 vis: Visibility, size: tuple[int, int], model: CrowdModel, skill: float, propensity: float,
                 rng: np.random.Generator) -> _Entry:
-    """The lines one worker draws for one entry, and how likely they are to press "I cannot draw"."""
+    """The lines one worker draws for one entry, and how likely they are to press "I cannot draw".
+
+    ``corners`` are the projected true corners (which edges can be drawn), ``offset`` the
+    frame's shared perception error of each corner [px]."""
     seconds = float(model.seconds_median * np.exp(0.4 * rng.standard_normal() + 0.5 * vis.occluded / 3))
     edges_px = corners[EDGES]  # (3, 4, 2, 2)
     drawable = _inside(edges_px, size).all(-1)  # (3, 4)
@@ -275,7 +288,7 @@ def _draw_entry(set_index: int, entry: int, corners: NDArray, corners_cam: NDArr
         return None if weights.sum() == 0 else int(rng.choice(4, p=weights / weights.sum()))
 
     def draw(e: int, edge: int) -> DimensionLine | None:
-        ends = edges_px[e, edge]
+        ends = edges_px[e, edge] + offset[EDGES[e, edge]]
         scale = skill * (model.endpoint_px + model.endpoint_rel * lengths[e, edge])
         points = _clip(ends + scale * rng.standard_t(model.tail_df, (2, 2)), size)
         if np.hypot(*(points[1] - points[0])) < 1.0:
@@ -526,6 +539,88 @@ def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Pa
     save_annotations(sim.annotations, out)
     save_tracks(clip.truth, truth_path)
     return [out, truth_path]
+
+
+# --- realised crowd statistics against the paper's --------------------------
+
+PAPER_STATISTICS = {"sets_dropped_pct": 7.0, "entries_self_filtered_pct": 7.0, "lines_dropped_pct": 13.0,
+                    "height_error_after_px": 9.8, "height_error_reduction_pct": 20.0}
+"""The crowd figures the paper reports (Results of filtering; Figure 7)."""
+
+
+class CrowdStatistics(NamedTuple):
+    """Realised crowd figures, defined as the paper counts them.
+
+    Sets dropped by step 1 out of all sets; self-filtered entries out of the
+    entries of the sets that survived step 1; lines dropped by step 2 out of
+    the lines that reached it; height-line errors [px] of every height line
+    drawn (including those drawn after "I cannot draw") and of the lines left
+    after both filters and self-filtering.
+    """
+
+    sets: int
+    sets_dropped: int
+    entries: int
+    entries_self_filtered: int
+    lines: int
+    lines_dropped: int
+    height_error_before: NDArray[np.float64]
+    height_error_after: NDArray[np.float64]
+
+    def figures(self) -> dict[str, float]:
+        before, after = float(np.mean(self.height_error_before)), float(np.mean(self.height_error_after))
+        return {"sets_dropped_pct": 100.0 * self.sets_dropped / self.sets,
+                "entries_self_filtered_pct": 100.0 * self.entries_self_filtered / self.entries,
+                "lines_dropped_pct": 100.0 * self.lines_dropped / self.lines,
+                "height_error_after_px": after, "height_error_reduction_pct": 100.0 * (1.0 - after / before)}
+
+
+def height_line_errors(submissions: tuple[Submission, ...] | list[Submission], truth: Tracks) -> NDArray[np.float64]:
+    """Error [px] of every height line: the mean distance of its two endpoints to the nearest of
+    the target's four projected true height edges (either orientation), as the paper measured
+    height lines against the projected true height."""
+    cam = truth.camera
+    by_target = truth.by_target()
+    out = []
+    for s in submissions:
+        track = by_target[s.target]
+        i = int(np.flatnonzero(track.frames == s.frame)[0])
+        edges = project_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy)[EDGES[2]]
+        for ln in s.lines:
+            if ln.entry == 2:
+                d = np.linalg.norm(edges - ln.points, axis=-1).mean(-1)
+                d_rev = np.linalg.norm(edges - ln.points[::-1], axis=-1).mean(-1)
+                out.append(min(d.min(), d_rev.min()))
+    return np.array(out)
+
+
+def crowd_statistics(simulations: list[tuple[CrowdSimulation, Tracks]]) -> CrowdStatistics:
+    """Run the outlier filter on each simulated clip and pool the paper's crowd figures."""
+    from .filtering import filter_outliers
+
+    totals = np.zeros(6, dtype=np.int64)
+    before, after = [], []
+    for sim, truth in simulations:
+        clean, report = filter_outliers(sim.annotations)
+        kept = {(d.frame, d.target, d.worker) for d in report.dropped_sets}
+        survivors = [s for s in sim.annotations.submissions if (s.frame, s.target, s.worker) not in kept]
+        totals += [report.sets_total, len(report.dropped_sets), 3 * len(survivors),
+                   sum(len({sk.entry for sk in s.skips}) for s in survivors),
+                   report.lines_total - report.lines_in_dropped_sets, len(report.dropped_lines)]
+        before.append(height_line_errors(sim.annotations.submissions + sim.withheld, truth))
+        after.append(height_line_errors(clean.submissions, truth))
+    return CrowdStatistics(*map(int, totals), np.concatenate(before), np.concatenate(after))
+
+
+def statistics_table(stats: CrowdStatistics) -> str:
+    """Markdown table of the realised crowd figures beside the paper's."""
+    names = {"sets_dropped_pct": "sets dropped by step 1 [%]",
+             "entries_self_filtered_pct": "entries self-filtered [%]",
+             "lines_dropped_pct": "lines dropped by step 2 [%]",
+             "height_error_after_px": "mean height-line error after filtering [px]",
+             "height_error_reduction_pct": "height-line error reduction by filtering [%]"}
+    rows = [f"| {names[k]} | {v:.1f} | {PAPER_STATISTICS[k]:.1f} |" for k, v in stats.figures().items()]
+    return "\n".join(["| figure | simulated | paper |", "|---|---:|---:|", *rows])
 
 
 # --- the sample scene (scenes/kitti-0001) -------------------------------------
