@@ -61,7 +61,7 @@ Number = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class LineIn(_Strict):
@@ -296,21 +296,28 @@ def create_app(db_target: str | Path) -> Starlette:
         return FileResponse(fr["path"], headers={"Cache-Control": "private, max-age=3600"})
 
     async def w_submit(request: Request) -> Response:
-        w = await worker_of(request)
+        token = request.path_params["token"]
         data = await _json_body(request)
         try:
             sub = SubmissionIn.model_validate(data)
         except ValidationError as exc:
             raise ClientError(422, _validation_message(exc)) from None
-        if not await run_in_threadpool(db.is_assigned, w["token"], sub.frame, sub.target):
-            raise ClientError(403, "this frame and vehicle are not in your task")
-        job = await run_in_threadpool(db.job, w["job_id"])
-        assert job is not None
-        body = check_submission(sub, job["width"], job["height"])
-        try:
-            new = await run_in_threadpool(db.add_submission, sub.id, w["token"], sub.frame, sub.target, body)
-        except Conflict as exc:
-            raise ClientError(409, str(exc)) from None
+
+        def store() -> bool:
+            w = db.worker(token) if re.fullmatch(r"[A-Za-z0-9_-]{8,64}", token) else None
+            if w is None:
+                raise ClientError(404, "no such task link")
+            if not db.is_assigned(token, sub.frame, sub.target):
+                raise ClientError(403, "this frame and vehicle are not in your task")
+            job = db.job(w["job_id"])
+            assert job is not None
+            body = check_submission(sub, job["width"], job["height"])
+            try:
+                return db.add_submission(sub.id, token, sub.frame, sub.target, body)
+            except Conflict as exc:
+                raise ClientError(409, str(exc)) from None
+
+        new = await run_in_threadpool(store)
         return ok({"id": sub.id, "stored": new}, status=201 if new else 200)
 
     async def not_found(request: Request, exc: HTTPException) -> Response:
