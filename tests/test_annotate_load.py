@@ -1,0 +1,73 @@
+"""Load over loopback: 200 concurrent simulated workers; then SIGKILL of the server mid-load and a restart."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+import time
+
+from popup.annotate.loadgen import LoadResult, make_load_job, run_load
+from popup.annotate.server import ServerProcess
+
+WORKERS, FRAMES = 200, 3
+
+
+def stored_ids(db) -> list[str]:
+    con = sqlite3.connect(db)
+    try:
+        return [r[0] for r in con.execute("SELECT id FROM submissions")]
+    finally:
+        con.close()
+
+
+def test_200_concurrent_workers(tmp_path):
+    db = tmp_path / "load.db"
+    _, tokens = make_load_job(db, WORKERS, FRAMES, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log") as server:
+        result = asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0))
+    s = result.summary()
+    print(f"\nload: {WORKERS} workers x {FRAMES} frames: {s['acknowledged']} submissions in {s['seconds']} s, "
+          f"{s['throughput_per_s']}/s, p50 {s['p50_ms']} ms, p99 {s['p99_ms']} ms, errors {s['errors']}")
+    assert result.rejected == 0 and result.errors == 0
+    assert len(result.acknowledged) == WORKERS * FRAMES
+    ids = stored_ids(db)
+    assert len(ids) == len(set(ids)) == WORKERS * FRAMES and set(ids) == result.acknowledged
+    assert s["seconds"] < 60
+
+
+def test_sigkill_mid_load_then_restart(tmp_path):
+    db = tmp_path / "kill.db"
+    _, tokens = make_load_job(db, WORKERS, FRAMES, tmp_path / "frames")
+    server = ServerProcess(db, log=tmp_path / "server.log").start()
+    result = LoadResult()
+    load = threading.Thread(target=lambda: asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0,
+                                                                result=result)))
+    load.start()
+    try:
+        deadline = time.monotonic() + 30
+        while len(result.acknowledged) < 150 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        server.kill()
+        acked_before_kill = set(result.acknowledged)
+        assert 150 <= len(acked_before_kill) < WORKERS * FRAMES
+        ids = stored_ids(db)  # the server is dead: this is exactly what survived
+        assert len(ids) == len(set(ids))
+        missing = acked_before_kill - set(ids)
+        assert not missing, f"{len(missing)} acknowledged submissions lost"
+        print(f"\nSIGKILL after {len(acked_before_kill)} acknowledged; {len(ids)} stored "
+              f"({len(ids) - len(acked_before_kill)} committed but unacknowledged)")
+        time.sleep(0.3)
+        server.start()  # same database, same port: the workers' retries (same ids) get through
+        load.join(90)
+        assert not load.is_alive()
+    finally:
+        server.stop()
+    ids = stored_ids(db)
+    assert len(ids) == len(set(ids)) == WORKERS * FRAMES  # every assignment once, none twice
+    assert set(ids) == result.acknowledged  # everything acknowledged is stored, nothing else
+    con = sqlite3.connect(db)
+    dup = con.execute("SELECT COUNT(*) FROM (SELECT worker_token, frame_id, target_id, COUNT(*) c FROM submissions "
+                      "GROUP BY 1, 2, 3 HAVING c > 1)").fetchone()[0]
+    con.close()
+    assert dup == 0
