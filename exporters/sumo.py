@@ -1,0 +1,414 @@
+"""SUMO export: network, one vType per actor, routes, trajectories, ``.sumocfg``, and two replays.
+
+What is converted, once, here:
+
+- **Position**: SUMO places a vehicle by its *front-bumper centre*;
+  ``x_sumo = x + L/2 cos(yaw)``, ``y_sumo = y + L/2 sin(yaw)`` from the
+  scene's bottom centre.  The network is written without netconvert's offset
+  normalisation, so SUMO's x, y are Popup's world x, y [m].  SUMO is planar:
+  heights are not exported and read back as SUMO's ``z`` (0 on the flat
+  generated road).
+- **Angle**: degrees clockwise from north (+y): ``angle = (90 - degrees(yaw)) mod 360``.
+- **Time**: SUMO time 0 is the scene's first time ``t0``; step length ``1/rate``.
+  The pose commanded while ``getTime() == t`` is the one SUMO's FCD labels ``t``.
+- **Vehicles**: each actor a vType with its real length, width and height
+  (``vt_<id>``); a vehicle exists exactly while its actor is present.
+
+Files written into the export folder:
+
+``net.net.xml`` (from ``road.nod.xml`` / ``road.edg.xml`` through netconvert,
+or the scene's own SUMO network, or its OpenDRIVE file converted),
+``vtypes.add.xml``, ``routes.rou.xml`` (one route per edge, for vehicles added
+at run time), ``trajectories.fcd.xml`` (the scene as SUMO floating-car data),
+``scene.sumocfg`` (a plain ``sumo -c scene.sumocfg`` replays the trajectories
+through SUMO's ``fcd-replay`` device) and ``popup_sumo.json`` (ids, times).
+
+:func:`replay` runs SUMO headless (libsumo) either commanding every pose with
+``moveToXY`` (``keepRoute=2``: exact, also off the road) or through the
+``fcd-replay`` device (which follows lanes: an actor off every lane is
+projected onto the nearest one), and writes SUMO's FCD and collision output.
+SUMO only sees collisions between vehicles on lanes, so the replay also
+reports oriented-box overlaps of the poses SUMO wrote.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from popup.errors import InputError
+from popup.files import write_json, write_text
+from popup.scene import Actor, ActorPoses, Scene, scene_collisions
+
+NAME = "sumo"
+MARKER = "popup_sumo.json"
+MODES = ("traci", "fcd-replay")
+LANE_SLACK = 0.5
+"""How far beyond a lane a vehicle's side may reach and still count as on it [m]."""
+LANE_EXTENSION = 10.0
+"""Length of lane added before and after an actor's own path [m]."""
+LANE_WIDTH = 3.5
+"""Width of the lane along an actor's own path, at least its width + 1 m [m]."""
+
+
+def _sumo_home() -> Path:
+    import sumo
+
+    return Path(sumo.SUMO_HOME)
+
+
+def _binary(name: str) -> str:
+    return str(_sumo_home() / "bin" / name)
+
+
+def sumo_angle(yaw: np.ndarray) -> np.ndarray:
+    """SUMO's angle [deg, clockwise from north] of world yaws [rad, counter-clockwise from +x]."""
+    return np.mod(90.0 - np.degrees(yaw), 360.0)
+
+
+def yaw_from_sumo(angle: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`sumo_angle` (wrapped to (-pi, pi])."""
+    a = np.radians(90.0 - np.asarray(angle, dtype=float))
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def vehicle_ids(actors: tuple[Actor, ...]) -> dict[str, str]:
+    """SUMO vehicle id per actor id (characters SUMO rejects become '_', kept unique)."""
+    out: dict[str, str] = {}
+    for a in actors:
+        base = re.sub(r"[^A-Za-z0-9_.\-]", "_", a.id) or "actor"
+        vid, n = base, 1
+        while vid in out.values():
+            n += 1
+            vid = f"{base}_{n}"
+        out[a.id] = vid
+    return out
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4f}"
+
+
+def _write_network(scene: Scene, out: Path) -> None:
+    """``net.net.xml``: the scene's road, plus a lane along every actor path that leaves its lanes."""
+    road = scene.road
+    base = out / "base.net.xml"
+    if road.source is not None:
+        src = Path(road.source)
+        if not src.exists():
+            raise InputError(src, "road.source", "road file not found")
+        if src.suffix == ".xml":
+            shutil.copyfile(src, base)
+        else:
+            _netconvert(["--opendrive-files", str(src), "-o", str(base)], "road.source")
+    else:
+        line = road.centerline
+        nodes = ET.Element("nodes")
+        for nid, p in (("start", line[0]), ("end", line[-1])):
+            ET.SubElement(nodes, "node", id=nid, x=_fmt(p[0]), y=_fmt(p[1]))
+        edges = ET.Element("edges")
+        # Lanes spread to the right of each edge's line: 'road' covers the right side, 'road_back' the left.
+        for eid, count, pts, ends in (("road", road.lanes_right, line, ("start", "end")),
+                                      ("road_back", road.lanes_left, line[::-1], ("end", "start"))):
+            if count:
+                ET.SubElement(edges, "edge", id=eid, attrib={"from": ends[0], "to": ends[1]}, numLanes=str(count),
+                              width=_fmt(road.lane_width), shape=_shape(pts), speed="50")
+        _write_xml(nodes, out / "road.nod.xml")
+        _write_xml(edges, out / "road.edg.xml")
+        _netconvert(["--node-files", str(out / "road.nod.xml"), "--edge-files", str(out / "road.edg.xml"),
+                     "-o", str(base)], "road")
+    extra_nodes, extra_edges = _actor_lanes(scene, base)
+    if len(extra_edges):
+        _write_xml(extra_nodes, out / "actors.nod.xml")
+        _write_xml(extra_edges, out / "actors.edg.xml")
+        _netconvert(["--sumo-net-file", str(base), "--node-files", str(out / "actors.nod.xml"),
+                     "--edge-files", str(out / "actors.edg.xml"), "-o", str(out / "net.net.xml")], "road")
+        base.unlink()
+    else:
+        base.rename(out / "net.net.xml")
+
+
+def _shape(pts: np.ndarray) -> str:
+    return " ".join(f"{_fmt(x)},{_fmt(y)}" for x, y in pts)
+
+
+def _netconvert(args: list[str], what: str) -> None:
+    proc = subprocess.run([_binary("netconvert"), *args, "--no-turnarounds", "true",
+                           "--offset.disable-normalization", "true", "--no-warnings", "true"],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or [""]
+        raise InputError(None, what, f"netconvert failed: {tail[0]}")
+
+
+def _front(a: Actor) -> np.ndarray:
+    """Front-bumper centres ``(n, 2)`` [m] (NaN where the actor is absent)."""
+    yaw = a.pose[:, 3]
+    return a.pose[:, :2] + 0.5 * a.dimensions.length * np.column_stack([np.cos(yaw), np.sin(yaw)])
+
+
+def _actor_lanes(scene: Scene, net: Path) -> tuple[ET.Element, ET.Element]:
+    """Nodes and edges of a one-lane road along each actor path that strays off every lane of ``net``.
+
+    SUMO places such a vehicle exactly with ``moveToXY(keepRoute=2)``, but
+    a vehicle far from every lane crashes SUMO 1.28's FCD output, and none of
+    its collisions could be seen on a lane.
+    """
+    import warnings
+
+    import sumolib
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "rtree not available": the brute-force lane search is fast enough here
+        network = sumolib.net.readNet(str(net))
+    nodes, edges = ET.Element("nodes"), ET.Element("edges")
+    for a in scene.actors:
+        pts = _front(a)[a.present]
+        reach = 0.5 * a.dimensions.width + LANE_SLACK
+        off = [not network.getNeighboringLanes(float(x), float(y), reach) for x, y in pts]
+        if not any(off):
+            continue
+        heading = a.pose[a.present, 3]
+        ext = np.vstack([pts[0] - LANE_EXTENSION * np.array([np.cos(heading[0]), np.sin(heading[0])]),
+                         pts, pts[-1] + LANE_EXTENSION * np.array([np.cos(heading[-1]), np.sin(heading[-1])])])
+        keep = [0]
+        for i in range(1, len(ext) - 1):
+            if np.linalg.norm(ext[i] - ext[keep[-1]]) >= 1.0:
+                keep.append(i)
+        keep.append(len(ext) - 1)
+        path = ext[keep]
+        eid = f"path_{re.sub(r'[^A-Za-z0-9_.-]', '_', a.id)}"
+        ET.SubElement(nodes, "node", id=f"{eid}_from", x=_fmt(path[0, 0]), y=_fmt(path[0, 1]))
+        ET.SubElement(nodes, "node", id=f"{eid}_to", x=_fmt(path[-1, 0]), y=_fmt(path[-1, 1]))
+        ET.SubElement(edges, "edge", id=eid, attrib={"from": f"{eid}_from", "to": f"{eid}_to"}, numLanes="1",
+                      width=_fmt(max(LANE_WIDTH, a.dimensions.width + 1.0)), shape=_shape(path), speed="50",
+                      spreadType="center")
+    return nodes, edges
+
+
+def _write_xml(root: ET.Element, path: Path) -> None:
+    ET.indent(root)
+    write_text(path, '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n")
+
+
+def _edges(net: Path) -> list[str]:
+    """Ids of the network's normal (non-internal) edges that a passenger car may use."""
+    import sumolib
+
+    return [e.getID() for e in sumolib.net.readNet(str(net)).getEdges() if e.allows("passenger")]
+
+
+def export(scene: Scene, out: Path, **opts: Any) -> Path:
+    """Write the SUMO files for ``scene`` into the empty folder ``out``; returns ``scene.sumocfg``."""
+    out = Path(out)
+    _write_network(scene, out)
+    ids = vehicle_ids(scene.actors)
+    end = float(scene.times[-1] - scene.times[0])
+
+    add = ET.Element("additional")
+    for a in scene.actors:
+        L, W, H = a.dimensions
+        vtype = ET.SubElement(add, "vType", id=f"vt_{ids[a.id]}", length=_fmt(L), width=_fmt(W), height=_fmt(H),
+                              vClass="passenger", guiShape="passenger", minGap="0")
+        if a.kind == "ego":
+            vtype.set("color", "yellow")
+    _write_xml(add, out / "vtypes.add.xml")
+
+    routes = ET.Element("routes")
+    edges = _edges(out / "net.net.xml")
+    if not edges:
+        raise InputError(scene.road.source, "road", "the SUMO network has no edge for passenger cars")
+    for e in edges:
+        ET.SubElement(routes, "route", id=f"r_{e}", edges=e)
+    _write_xml(routes, out / "routes.rou.xml")
+
+    fcd = ET.Element("fcd-export")
+    front = {a.id: _front(a) for a in scene.actors}
+    for k, t in enumerate(scene.times):
+        step = ET.SubElement(fcd, "timestep", time=f"{t - scene.times[0]:.2f}")
+        for a in scene.actors:
+            if a.present[k]:
+                ET.SubElement(step, "vehicle", id=ids[a.id], x=_fmt(front[a.id][k, 0]), y=_fmt(front[a.id][k, 1]),
+                              angle=_fmt(float(sumo_angle(a.pose[k, 3]))), type=f"vt_{ids[a.id]}",
+                              speed=_fmt(abs(float(a.speed[k]))))
+    _write_xml(fcd, out / "trajectories.fcd.xml")
+
+    cfg = ET.Element("configuration")
+    inp = ET.SubElement(cfg, "input")
+    ET.SubElement(inp, "net-file", value="net.net.xml")
+    ET.SubElement(inp, "route-files", value="routes.rou.xml")
+    ET.SubElement(inp, "additional-files", value="vtypes.add.xml")
+    tim = ET.SubElement(cfg, "time")
+    ET.SubElement(tim, "begin", value="0")
+    ET.SubElement(tim, "end", value=f"{end + 1.0 / scene.rate:.2f}")
+    ET.SubElement(tim, "step-length", value=f"{1.0 / scene.rate:g}")
+    dev = ET.SubElement(cfg, "device")
+    ET.SubElement(dev, "device.fcd-replay.files", value="trajectories.fcd.xml")
+    res = ET.SubElement(cfg, "output")
+    ET.SubElement(res, "fcd-output", value="fcd-replay.out.xml")
+    ET.SubElement(res, "collision-output", value="collisions.out.xml")
+    ET.SubElement(res, "precision", value="4")
+    proc = ET.SubElement(cfg, "processing")
+    ET.SubElement(proc, "collision.action", value="warn")
+    ET.SubElement(proc, "collision.check-junctions", value="true")
+    rep = ET.SubElement(cfg, "report")
+    ET.SubElement(rep, "no-step-log", value="true")
+    ET.SubElement(rep, "no-warnings", value="true")
+    _write_xml(cfg, out / "scene.sumocfg")
+
+    write_json(out / MARKER, {
+        "exporter": NAME, "t0": float(scene.times[0]), "rate": float(scene.rate), "steps": len(scene.times),
+        "vehicles": {vid: aid for aid, vid in ids.items()},
+        "dimensions": {ids[a.id]: list(a.dimensions) for a in scene.actors},
+        "route": f"r_{edges[0]}",
+        "actors": {ids[a.id]: {"first": int(np.argmax(a.present)),
+                               "last": int(len(a.present) - 1 - np.argmax(a.present[::-1]))} for a in scene.actors},
+    })
+    return out / "scene.sumocfg"
+
+
+def _marker(out: Path) -> dict[str, Any]:
+    path = Path(out) / MARKER
+    if not path.exists():
+        raise InputError(out, MARKER, "not a SUMO export folder (no popup_sumo.json)")
+    return json.loads(path.read_text())
+
+
+def _traci_replay(out: Path, meta: dict[str, Any], folder: Path) -> None:
+    import libsumo as T
+
+    frames = _scene_fcd(out / "trajectories.fcd.xml")
+    dt = 1.0 / meta["rate"]
+    T.start([_binary("sumo"), "-n", str(out / "net.net.xml"), "-r", str(out / "routes.rou.xml"),
+             "-a", str(out / "vtypes.add.xml"), "--step-length", f"{dt:g}", "--begin", "0",
+             "--fcd-output", str(folder / "fcd.xml"), "--collision-output", str(folder / "collisions.xml"),
+             "--collision.action", "warn", "--collision.check-junctions", "true", "--precision", "4",
+             "--no-step-log", "true", "--no-warnings", "true"])
+    try:
+        live: set[str] = set()
+        for k in range(meta["steps"]):
+            rows = frames.get(k, {})
+            for vid in sorted(live - rows.keys()):
+                T.vehicle.remove(vid)
+                live.discard(vid)
+            for vid, (x, y, angle) in rows.items():
+                if vid not in live:
+                    T.vehicle.add(vid, meta["route"], typeID=f"vt_{vid}", depart="now")
+                    live.add(vid)
+                T.vehicle.moveToXY(vid, "", -1, x, y, angle, keepRoute=2)
+            T.simulationStep()
+    finally:
+        T.close()
+
+
+def _scene_fcd(path: Path) -> dict[int, dict[str, tuple[float, float, float]]]:
+    """The exported trajectories by step: vehicle id -> (x, y, angle)."""
+    out: dict[int, dict[str, tuple[float, float, float]]] = {}
+    for k, ts in enumerate(ET.parse(path).getroot().iter("timestep")):
+        out[k] = {v.get("id"): (float(v.get("x")), float(v.get("y")), float(v.get("angle")))
+                  for v in ts.iter("vehicle")}
+    return out
+
+
+def replay(out: Path, mode: str | None = None, **opts: Any) -> list[str]:
+    """Run SUMO headless on an export; writes ``replay-<mode>/fcd.xml`` and ``collisions.xml``.
+
+    ``mode`` is ``"traci"`` (libsumo ``moveToXY``, the default) or
+    ``"fcd-replay"`` (SUMO's own device, as ``scene.sumocfg`` configures).
+    """
+    out = Path(out)
+    meta = _marker(out)
+    mode = mode or "traci"
+    if mode not in MODES:
+        raise InputError(None, "--mode", f"expected one of {', '.join(MODES)}, found '{mode}'")
+    folder = out / f"replay-{mode}"
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir()
+    if mode == "traci":
+        _traci_replay(out, meta, folder)
+    else:
+        proc = subprocess.run([_binary("sumo"), "-c", str(out / "scene.sumocfg"), "--fcd-output",
+                               str(folder / "fcd.xml"), "--collision-output", str(folder / "collisions.xml")],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise InputError(out / "scene.sumocfg", "", f"sumo failed: {proc.stderr.strip().splitlines()[-1:]}")
+    poses = read_fcd(folder / "fcd.xml", meta)
+    sumo_events = read_collisions(folder / "collisions.xml", meta)
+    lines = [f"sumo {mode}: {meta['steps']} steps of {1.0 / meta['rate']:g} s, {len(poses)} vehicles; "
+             f"fcd {folder / 'fcd.xml'}"]
+    missing = sorted(set(meta["vehicles"].values()) - poses.keys())
+    if missing:
+        lines.append(f"vehicles missing from SUMO's output: {', '.join(missing)}")
+    for t, a, b in sumo_events:
+        lines.append(f"SUMO collision at t={t:.2f} s: {a} / {b}")
+    for c in box_collisions(poses, meta):
+        lines.append(f"box overlap in SUMO's poses at t={c.time:.2f} s: {c.actors[0]} / {c.actors[1]} "
+                     f"at ({c.position[0]:.2f}, {c.position[1]:.2f}) m")
+    if not sumo_events:
+        lines.append("SUMO reported no collision")
+    return lines
+
+
+def read_fcd(path: Path, meta: dict[str, Any]) -> dict[str, ActorPoses]:
+    """SUMO FCD back to world poses per actor id (front bumper to bottom centre, angle to yaw)."""
+    rows: dict[str, list[tuple[float, float, float, float, float]]] = {}
+    for ts in ET.parse(path).getroot().iter("timestep"):
+        t = float(ts.get("time"))
+        for v in ts.iter("vehicle"):
+            rows.setdefault(v.get("id"), []).append(
+                (t, float(v.get("x")), float(v.get("y")), float(v.get("z", 0.0)), float(v.get("angle"))))
+    out = {}
+    for vid, r in rows.items():
+        a = np.array(r)
+        yaw = np.unwrap(yaw_from_sumo(a[:, 4]))
+        half = 0.5 * meta["dimensions"][vid][0]
+        pose = np.column_stack([a[:, 1] - half * np.cos(yaw), a[:, 2] - half * np.sin(yaw), a[:, 3], yaw])
+        out[meta["vehicles"].get(vid, vid)] = ActorPoses(meta["t0"] + a[:, 0], pose)
+    return out
+
+
+def read_collisions(path: Path, meta: dict[str, Any]) -> list[tuple[float, str, str]]:
+    """SUMO's collision events: (scene time [s], collider actor id, victim actor id)."""
+    if not path.exists():
+        return []
+    names = meta["vehicles"]
+    return [(meta["t0"] + float(c.get("time")), names.get(c.get("collider"), c.get("collider")),
+             names.get(c.get("victim"), c.get("victim"))) for c in ET.parse(path).getroot().iter("collision")]
+
+
+def box_collisions(poses: dict[str, ActorPoses], meta: dict[str, Any]) -> tuple:
+    """First oriented-box overlap per pair in poses read back from SUMO (scene times)."""
+    from popup.geometry import Dimensions
+
+    times = meta["t0"] + np.arange(meta["steps"]) / meta["rate"]
+    by_actor = {aid: vid for vid, aid in meta["vehicles"].items()}
+    actors = []
+    for aid, p in poses.items():
+        k = np.rint((p.times - meta["t0"]) * meta["rate"]).astype(int)
+        ok = (k >= 0) & (k < len(times))
+        present = np.zeros(len(times), bool)
+        present[k[ok]] = True
+        pose = np.full((len(times), 4), np.nan)
+        pose[k[ok]] = p.pose[ok]
+        nan = np.full(len(times), np.nan)
+        actors.append(Actor(aid, "car", Dimensions(*meta["dimensions"][by_actor[aid]]), present, pose, nan, nan,
+                            np.full((len(times), 3), np.nan)))
+    return scene_collisions(actors, times)
+
+
+def read_back(out: Path) -> dict[str, ActorPoses]:
+    """World poses from SUMO's own FCD of a ``moveToXY`` replay (run now if not run yet)."""
+    out = Path(out)
+    meta = _marker(out)
+    fcd = out / "replay-traci" / "fcd.xml"
+    if not fcd.exists():
+        replay(out, "traci")
+    return read_fcd(fcd, meta)
