@@ -58,6 +58,8 @@ MOVING_SPEED = 1.0
 """Above this speed [m/s] the direction of travel decides which end of a box is the front."""
 TRAVEL_WINDOW = 1.0
 """Time span [s] over which the direction of travel is measured (longer than annotation jitter)."""
+GROUND_SIGMA = 0.1
+"""1-sigma of a tracked box's bottom corner about the ground plane, for the attitude fit [m]."""
 LEVEL_PRIOR = math.radians(10.0)
 """1-sigma of the pull of an estimated camera pitch and roll towards level [rad]."""
 
@@ -210,7 +212,7 @@ def estimate_attitude(tracks: Tracks, height: float) -> tuple[float, float]:
 
     def residuals(a: NDArray) -> NDArray:
         up = world_from_camera_rotation(a[0], a[1])[2]  # world +z in camera coordinates
-        return np.concatenate([(p @ up + height) / math.sqrt(len(p)), a / LEVEL_PRIOR / math.sqrt(len(p))])
+        return np.concatenate([(p @ up + height) / GROUND_SIGMA, a / LEVEL_PRIOR])
 
     fit = least_squares(residuals, np.zeros(2))
     return float(fit.x[0]), float(fit.x[1])
