@@ -4,7 +4,8 @@ A worker reads the instructions, crops, draws lines for two entries, adjusts one
 reason, submits and moves on; the export holds exactly those lines (source-image pixels, within 1 px)
 and that skip.  The end-to-end test draws on the projected KITTI ground-truth edges of two frames and
 reconstructs the export with the baseline method.  Screenshots of every step go to the test's tmp folder
-(and to docs/annotate/ when POPUP_DOCS_SCREENSHOTS=1).
+(and to docs/annotate/ when POPUP_DOCS_SCREENSHOTS=1).  Pages are opened with bypass_csp so that
+Playwright may evaluate its waits, and so that escaping is shown without help from the CSP.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ def test_worker_flow(chrome, tmp_path):
     shots.mkdir()
     server, tokens, db = start_job(tmp_path, 1, DATA / "image_02" / "0001")
     try:
-        page = chrome.new_page(viewport={"width": 1360, "height": 900})
+        page = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
         w = Worker(page, shots)
         page.goto(f"{server.url}/task/{tokens['w01']}")
         page.wait_for_selector("#instructions:not(.hidden)")
@@ -178,7 +179,7 @@ def test_worker_flow(chrome, tmp_path):
         assert skips == [{"entry": "height", "skipped": True, "reason": reason, "seconds": skips[0]["seconds"]}]
 
         # The requester sees progress and the reason as text, never as markup.
-        req = chrome.new_page(viewport={"width": 1360, "height": 900})
+        req = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
         req.goto(f"{server.url}/requester#token={server.token}")
         req.wait_for_selector("table.skips")
         assert req.locator("table.skips td").nth(4).inner_text() == reason
@@ -204,7 +205,7 @@ def test_end_to_end_kitti_reconstruction(chrome, tmp_path):
 
     server, tokens, db = start_job(tmp_path, 1, DATA / "image_02" / "0001")
     try:
-        page = chrome.new_page(viewport={"width": 1360, "height": 900})
+        page = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
         w = Worker(page, tmp_path)
         page.goto(f"{server.url}/task/{tokens['w01']}")
         page.click("#start")
