@@ -27,7 +27,7 @@ Files written into ``out``:
     World frame = Popup's world frame (z up, metres, yaw CCW from +x), so
     ``pos`` is the actor pose's (x, y, z) and ``quat`` = (cos yaw/2, 0, 0,
     sin yaw/2).  An actor absent at step k is parked 100 m below the ground,
-    apart from the others, where nothing sees or touches it.
+    50 m apart from the others, where nothing sees or touches it.
 
 :func:`replay` steps the model through the trajectories and reports each
 pair's first contact; :func:`render_frames` renders source-video frames
@@ -41,6 +41,7 @@ from __future__ import annotations
 import ctypes.util
 import os
 import sys
+import xml.sax.saxutils
 from itertools import combinations
 from pathlib import Path
 
@@ -96,11 +97,16 @@ def mocap_trajectories(scene: Scene) -> tuple[NDArray, NDArray, NDArray]:
     cam_quat = Rotation.from_matrix(scene.camera.rotation).as_quat(scalar_first=True)
     pos, quat, present = [scene.camera.position], [cam_quat], [np.ones(n, bool)]
     for i, actor in enumerate(scene.actors):
-        parked = np.array([10.0 * i, 0.0, -100.0])
+        parked = np.array([50.0 * i, 0.0, -100.0])
         pos.append(np.where(actor.present[:, None], actor.pose[:, :3], parked))
         quat.append(_yaw_quat(np.where(actor.present, actor.pose[:, 3], 0.0)))
         present.append(actor.present)
     return np.array(pos), np.array(quat), np.array(present)
+
+
+def _name(text: str) -> str:
+    """An actor id as an XML attribute value (ids come from user files)."""
+    return xml.sax.saxutils.escape(text, {'"': "&quot;"})
 
 
 def _fmt(values) -> str:
@@ -142,16 +148,16 @@ def _mjcf(scene: Scene, shape: str) -> str:
         length, width, height = actor.dimensions
         rgb = _EGO_COLOUR if actor.kind == "ego" else _COLOURS[i % len(_COLOURS)]
         box_group = 3 if shape == "car" else 0
-        geoms = [f'<geom name="{actor.id}/box" type="box" size="{_fmt([length / 2, width / 2, height / 2])}" '
+        geoms = [f'<geom name="{_name(actor.id)}/box" type="box" size="{_fmt([length / 2, width / 2, height / 2])}" '
                  f'pos="0 0 {height / 2:.9g}" group="{box_group}" rgba="{_fmt(rgb)} 1"/>']
         if shape == "car":
-            meshes.append(f'<mesh name="{actor.id}/car" file="{MESH}" scale="{_fmt(actor.dimensions)}" '
+            meshes.append(f'<mesh name="{_name(actor.id)}/car" file="{MESH}" scale="{_fmt(actor.dimensions)}" '
                           f'inertia="shell"/>')
-            geoms.append(f'<geom name="{actor.id}/car" type="mesh" mesh="{actor.id}/car" contype="0" '
+            geoms.append(f'<geom name="{_name(actor.id)}/car" type="mesh" mesh="{_name(actor.id)}/car" contype="0" '
                          f'conaffinity="0" group="1" rgba="{_fmt(rgb)} 1"/>')
-        bodies.append(f'<body name="{actor.id}" mocap="true" pos="{_fmt(pos[i + 1, 0])}" '
+        bodies.append(f'<body name="{_name(actor.id)}" mocap="true" pos="{_fmt(pos[i + 1, 0])}" '
                       f'quat="{_fmt(quat[i + 1, 0])}">\n      ' + "\n      ".join(geoms) + "\n    </body>")
-    pairs = [f'<pair geom1="{a.id}/box" geom2="{b.id}/box"/>' for a, b in combinations(scene.actors, 2)]
+    pairs = [f'<pair geom1="{_name(a.id)}/box" geom2="{_name(b.id)}/box"/>' for a, b in combinations(scene.actors, 2)]
     nl = "\n    "
     return f"""<mujoco model="popup scene">
   <compiler angle="radian" meshdir="."/>
@@ -303,9 +309,9 @@ def _interpolated(traj: dict, frames: NDArray) -> tuple[NDArray, NDArray]:
     if np.isnan(steps).any():
         raise ValueError(f"frames {np.asarray(frames)[np.isnan(steps)]} are outside the scene's "
                          f"{traj['frames'][0]:g}..{traj['frames'][-1]:g}")
-    k0 = np.minimum(np.floor(steps).astype(int), len(traj["frames"]) - 2) if len(traj["frames"]) > 1 else \
-        np.zeros(len(steps), int)
-    k1 = np.minimum(k0 + 1, len(traj["frames"]) - 1)
+    n = len(traj["frames"])
+    k0 = np.clip(np.floor(steps).astype(int), 0, max(n - 2, 0))
+    k1 = np.minimum(k0 + 1, n - 1)
     w = (steps - k0)[None, :, None]
     pos = (1 - w) * traj["mocap_pos"][:, k0] + w * traj["mocap_pos"][:, k1]
     q0, q1 = traj["mocap_quat"][:, k0], traj["mocap_quat"][:, k1]

@@ -1,4 +1,8 @@
-"""Small hand-made scenes for the MuJoCo, USD and highway-env exporter tests.
+"""Scenes for the MuJoCo, USD and highway-env exporter tests.
+
+``kitti_scene`` is a real scene: the scene builder run on the shipped
+``scenes/kitti-0001`` ground truth with the sequence's ego poses (moving
+camera, ego actor).
 
 ``crossing_scene`` is two cars meeting at a junction 30 m in front of an
 elevated traffic camera: car ``a`` drives along +x, car ``b`` appears at step 5
@@ -9,12 +13,16 @@ independently of any exporter.
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import numpy as np
 import shapely.geometry
 
 from popup.geometry import Camera, Dimensions
 from popup.scene import Actor, CameraTrack, Collision, Road, Scene
 
+SAMPLE = Path(__file__).resolve().parents[1] / "scenes" / "kitti-0001"
 KITTI_CAMERA = Camera(f=721.5377, cx=609.5593, cy=172.854, width=1242, height=375)
 
 
@@ -83,3 +91,14 @@ def crossing_scene(moving_camera: bool = False, rate: float = 10.0, n: int = 41)
     actors = (a, b)
     return Scene(rate, times, times * rate, camera, actors, road, first_contacts(times, actors),
                  {"method": "test", "video": "crossing"})
+
+
+@functools.cache
+def kitti_scene() -> Scene:
+    """The scene builder's world-frame scene of KITTI tracking 0001 (ground-truth tracks, oxts ego poses)."""
+    from popup.scene import build_scene
+    from popup.scene_builder import read_ego_poses
+    from popup.tracks import load_tracks
+
+    tracks = load_tracks(SAMPLE / "truth.json", family="popup.truth")
+    return build_scene(tracks, ego_poses=read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt"))

@@ -5,16 +5,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exporter_scenes import crossing_scene
+from exporter_scenes import crossing_scene, kitti_scene
 
 highway_exporter = pytest.importorskip("exporters.highway")
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    scene = crossing_scene()
+@pytest.fixture(scope="module", params=["crossing", "kitti-0001"])
+def exported(request, tmp_path_factory):
+    scene = kitti_scene() if request.param == "kitti-0001" else crossing_scene()
     out = tmp_path_factory.mktemp("highway")
     return scene, highway_exporter.export(scene, out)
+
+
+@pytest.fixture(scope="module")
+def crossing(tmp_path_factory):
+    scene = crossing_scene()
+    return scene, highway_exporter.export(scene, tmp_path_factory.mktemp("highway"))
 
 
 def make(replay_file, **config):
@@ -45,9 +51,9 @@ def test_replayed_positions_match_within_1_cm(exported):
         assert np.degrees(np.abs(dyaw)).max() < 0.1
 
 
-def test_agent_in_car_1s_place_crashes_at_the_scene_collision(exported):
+def test_agent_in_car_1s_place_crashes_at_the_scene_collision(crossing):
     """Coasting straight at car-1's speed, the agent follows car-1's path and is hit by car-2 when car-1 was."""
-    scene, replay_file = exported
+    scene, replay_file = crossing
     env = make(replay_file, agent_actor="car-1")
     env.reset(seed=0)
     assert [v.track["id"] for v in env.replayed] == ["car-2"]
@@ -61,8 +67,8 @@ def test_agent_in_car_1s_place_crashes_at_the_scene_collision(exported):
     assert abs(scene.times[k] - scene.collisions[0].time) <= 1 / scene.rate + 1e-9
 
 
-def test_rgb_render_is_not_blank(exported):
-    _, replay_file = exported
+def test_rgb_render_is_not_blank(crossing):
+    _, replay_file = crossing
     import gymnasium
 
     highway_exporter.register_env()

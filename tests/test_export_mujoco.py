@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exporter_scenes import crossing_scene
+from exporter_scenes import crossing_scene, kitti_scene
 from popup.geometry import project_points
 
 mujoco_exporter = pytest.importorskip("exporters.mujoco")
 
 
-@pytest.fixture(scope="module", params=[False, True], ids=["static-camera", "moving-camera"])
+@pytest.fixture(scope="module", params=["static-camera", "moving-camera", "kitti-0001"])
 def exported(request, tmp_path_factory):
-    scene = crossing_scene(moving_camera=request.param)
+    scene = kitti_scene() if request.param == "kitti-0001" else crossing_scene(request.param == "moving-camera")
     out = tmp_path_factory.mktemp("mujoco")
     mujoco_exporter.export(scene, out)
     return scene, out
@@ -78,7 +78,8 @@ def test_rendered_point_within_1_px_of_pinhole(exported):
 
     scene, out = exported
     k = 20
-    point = np.array([24.0, 5.0, 0.5])
+    # 25 m ahead, 2.5 m above the camera and 3 m right: in view, above every vehicle.
+    point = scene.camera.position[k] + scene.camera.rotation[k] @ [3.0, -2.5, 25.0]
     spec = mujoco.MjSpec.from_file(str(out / "scene.xml"))
     spec.worldbody.add_geom(name="probe", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.15, 0, 0], pos=point,
                             contype=0, conaffinity=0)
@@ -139,13 +140,13 @@ def test_car_mesh_fills_the_actor_box(exported):
 def test_replay_first_contact_within_one_step(exported):
     scene, out = exported
     contacts = mujoco_exporter.first_contacts(out)
-    want = scene.collisions[0]
-    assert len(contacts) == 1 and contacts[0].actors == want.actors
-    assert abs(contacts[0].time - want.time) <= 1 / scene.rate + 1e-9
-    assert np.linalg.norm(contacts[0].position - want.position) < 1.0
-    lines = mujoco_exporter.replay(out)
-    assert lines == [f"first contact car-1 / car-2 at t = {contacts[0].time:.2f} s, "
-                     f"xy = ({contacts[0].position[0]:.2f}, {contacts[0].position[1]:.2f}) m"]
+    assert [c.actors for c in contacts] == [c.actors for c in scene.collisions]
+    for got, want in zip(contacts, scene.collisions):
+        assert abs(got.time - want.time) <= 1 / scene.rate + 1e-9
+        assert np.linalg.norm(got.position - want.position) < 1.0
+    want_lines = [f"first contact {a} / {b} at t = {c.time:.2f} s, xy = ({c.position[0]:.2f}, {c.position[1]:.2f}) m"
+                  for c in contacts for a, b in [c.actors]] or ["no contacts between actors"]
+    assert mujoco_exporter.replay(out) == want_lines
 
 
 def test_replay_renders_every_frame(tmp_path):

@@ -5,20 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exporter_scenes import crossing_scene
+from exporter_scenes import crossing_scene, kitti_scene
 from popup.geometry import project_points
 
 usd_exporter = pytest.importorskip("exporters.usd")
 
 
-@pytest.fixture(scope="module", params=[("usda", False), ("usdc", True), ("usdz", True)],
-                ids=["usda-static-camera", "usdc-moving-camera", "usdz-moving-camera"])
+@pytest.fixture(scope="module", params=[("usda", "static-camera"), ("usdc", "moving-camera"),
+                                        ("usdz", "moving-camera"), ("usda", "kitti-0001")],
+                ids=lambda p: "-".join(p))
 def exported(request, tmp_path_factory):
-    usd_format, moving = request.param
-    scene = crossing_scene(moving_camera=moving)
+    usd_format, which = request.param
+    scene = kitti_scene() if which == "kitti-0001" else crossing_scene(which == "moving-camera")
     out = tmp_path_factory.mktemp("usd")
     main = usd_exporter.export(scene, out, usd_format=usd_format)
     return scene, main
+
+
+def actor_prims(stage) -> dict:
+    return {p.GetCustomDataByKey("trackId"): p for p in stage.GetPrimAtPath("/World/Actors").GetChildren()}
 
 
 def test_stage_metadata(exported):
@@ -31,15 +36,30 @@ def test_stage_metadata(exported):
     assert stage.GetTimeCodesPerSecond() == scene.rate
     assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0.0, len(scene.times) - 1.0)
     assert stage.GetDefaultPrim().GetPath() == "/World"
-    car = stage.GetPrimAtPath("/World/Actors/car_2")
+    prims = actor_prims(stage)
+    assert set(prims) == {a.id for a in scene.actors}
+    for actor in scene.actors:
+        prim = prims[actor.id]
+        length, width, height = actor.dimensions
+        assert prim.GetCustomDataByKey("dimensions") == {"length": length, "width": width, "height": height}
+        assert prim.GetCustomDataByKey("kind") == actor.kind
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim.GetPath().AppendPath("Body/Mesh")))
+        assert len(mesh.GetPointsAttr().Get()) > 8  # the referenced car asset resolved
+        visibility = UsdGeom.Imageable(prim).GetVisibilityAttr()
+        shown = [visibility.Get(k) == UsdGeom.Tokens.inherited for k in range(len(scene.times))]
+        assert shown == list(actor.present)
+
+
+def test_uncertainty_custom_data(tmp_path):
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(usd_exporter.export(crossing_scene(), tmp_path)))
+    car = stage.GetPrimAtPath("/World/Actors/car_2")  # "car-2" made a valid prim name
     assert car.GetCustomDataByKey("trackId") == "car-2"
-    assert car.GetCustomDataByKey("dimensions") == {"length": 4.0, "width": 1.7, "height": 1.45}
-    assert car.GetCustomDataByKey("meanStd")["x"] == pytest.approx(0.2)
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Actors/car_2/Body/Mesh"))
-    assert len(mesh.GetPointsAttr().Get()) > 8  # the referenced car asset resolved
-    # The track starts at step 5: hidden before, shown from then on.
-    visibility = UsdGeom.Imageable(car).GetVisibilityAttr()
-    assert visibility.Get(4) == UsdGeom.Tokens.invisible and visibility.Get(5) == UsdGeom.Tokens.inherited
+    assert car.GetCustomDataByKey("meanStd") == pytest.approx({"x": 0.2, "y": 0.1, "yaw": 0.05})
+    std = car.GetAttribute("popup:std")
+    assert std.GetTimeSamples() == list(range(5, 41))
+    assert tuple(std.Get(12)) == pytest.approx((0.2, 0.1, 0.05))
 
 
 def test_car_mesh_fills_the_actor_box(exported):
@@ -48,9 +68,10 @@ def test_car_mesh_fills_the_actor_box(exported):
 
     scene, main = exported
     stage = Usd.Stage.Open(str(main))
+    prims = actor_prims(stage)
     k = 20
-    for actor, name in zip(scene.actors, ("car_1", "car_2")):
-        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Actors/{name}/Body/Mesh"))
+    for actor in scene.actors:
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prims[actor.id].GetPath().AppendPath("Body/Mesh")))
         points = np.array(mesh.GetPointsAttr().Get(), dtype=float)
         to_world = np.array(mesh.ComputeLocalToWorldTransform(Usd.TimeCode(k)))
         world = points @ to_world[:3, :3] + to_world[3, :3]
@@ -58,8 +79,8 @@ def test_car_mesh_fills_the_actor_box(exported):
         c, s = np.cos(yaw), np.sin(yaw)
         local = (world - [x, y, z]) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
         length, width, height = actor.dimensions
-        np.testing.assert_allclose(local.min(axis=0), [-length / 2, -width / 2, 0.0], atol=1e-5)
-        np.testing.assert_allclose(local.max(axis=0), [length / 2, width / 2, height], atol=1e-5)
+        np.testing.assert_allclose(local.min(axis=0), [-length / 2, -width / 2, 0.0], atol=1e-4)  # quatf orient
+        np.testing.assert_allclose(local.max(axis=0), [length / 2, width / 2, height], atol=1e-4)
 
 
 def test_validators_report_no_errors(exported):
@@ -105,8 +126,9 @@ def test_camera_projects_within_half_a_pixel(exported):
     cam = scene.camera
     width, height = cam.camera.width, cam.camera.height
     rng = np.random.default_rng(0)
-    points = np.column_stack([rng.uniform(12, 60, 50), rng.uniform(-8, 8, 50), rng.uniform(0, 3, 50)])
-    for k in (0, 25, 40):
+    in_camera = np.column_stack([rng.uniform(-15, 15, 50), rng.uniform(-4, 4, 50), rng.uniform(5, 60, 50)])
+    for k in (0, len(scene.times) // 2, len(scene.times) - 1):
+        points = cam.position[k] + in_camera @ cam.rotation[k].T
         frustum = usd_cam.GetCamera(Usd.TimeCode(k)).frustum
         view_projection = frustum.ComputeViewMatrix() * frustum.ComputeProjectionMatrix()
         ndc = np.array([view_projection.Transform(Gf.Vec3d(*p)) for p in points])
