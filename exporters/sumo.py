@@ -25,8 +25,10 @@ through SUMO's ``fcd-replay`` device) and ``popup_sumo.json`` (ids, times).
 
 :func:`replay` runs SUMO headless (libsumo) either commanding every pose with
 ``moveToXY`` (``keepRoute=2``: exact, also off the road) or through the
-``fcd-replay`` device (which follows lanes: an actor off every lane is
-projected onto the nearest one), and writes SUMO's FCD and collision output.
+``fcd-replay`` device (which follows lanes in their direction, and was seen
+to insert the second of two vehicles departing on one lane a step late, so
+that vehicle replays its path one step behind), and writes SUMO's FCD and
+collision output.
 SUMO only sees collisions between vehicles on lanes, so the replay also
 reports oriented-box overlaps of the poses SUMO wrote.
 """
