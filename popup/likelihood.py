@@ -1,0 +1,134 @@
+"""How well a hypothesised box explains the drawn lines: the filters' hot path.
+
+For each line of entry ``e`` the box has four parallel projected edges
+(:data:`popup.geometry.EDGES`).  The line is matched to the edge, and the
+orientation of that edge, that minimises the sum of squared endpoint
+distances ``r2`` [px^2]; ``dlen`` [px] is the difference between the line's
+length and that edge's.  Both likelihoods are built from these two numbers:
+
+* :func:`paper_err`, the paper's ERR: ``N(d; 0, 22) + N(dlen; 0, 22)`` summed
+  over lines, with ``d = sqrt(r2 / 2)`` the RMS endpoint distance (the paper
+  says "how close its endpoints are"; we take the RMS of the two).
+* :func:`robust_loglik`, ours: each line's two endpoints are Gaussian about the
+  matched edge's (sigma [px]) with probability ``1 - eps`` and uniform over the
+  image otherwise, so one gross line cannot dominate.
+
+:func:`line_residuals` is the numpy reference (chunked so temporaries stay in
+cache); :mod:`popup.fast` holds the optional numba kernel tested against it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import EDGES, Dimensions, project_cuboid
+
+CHUNK = 4096
+BEHIND_CAMERA_PX = 1e5
+"""Stand-in pixel coordinate for corners at or behind the camera plane."""
+
+
+class FrameLines(NamedTuple):
+    """The lines kept for one target in one frame.
+
+    ``points (M, 2, 2)`` [px], ``entries (M,)`` index ENTRIES, ``sets (M,)``
+    numbers the annotation set (worker) each line came from.
+    """
+
+    frame: int
+    time: float
+    points: NDArray[np.float64]
+    entries: NDArray[np.int64]
+    sets: NDArray[np.int64]
+
+    def subset(self, mask: NDArray[np.bool_]) -> FrameLines:
+        return self._replace(points=self.points[mask], entries=self.entries[mask], sets=self.sets[mask])
+
+    @property
+    def present(self) -> NDArray[np.bool_]:
+        """Which entries (length, width, height) have at least one line."""
+        return np.array([np.any(self.entries == e) for e in range(3)])
+
+
+def line_residuals(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
+    dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(r2, dlen)``, each ``(N, M)``, for N hypotheses and M lines (numpy reference)."""
+    n, m = len(x), len(entries)
+    r2 = np.empty((n, m))
+    dlen = np.empty((n, m))
+    f = np.broadcast_to(np.asarray(f, dtype=float), (n,))
+    line_len = np.hypot(*(points[:, 1] - points[:, 0]).T)
+    by_entry = [(e, np.flatnonzero(entries == e)) for e in range(3)]
+    for lo in range(0, n, CHUNK):
+        hi = min(lo + CHUNK, n)
+        px = project_cuboid(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims, f[lo:hi], cx, cy)
+        px = np.nan_to_num(px, nan=BEHIND_CAMERA_PX)
+        for e, cols in by_entry:
+            if not len(cols):
+                continue
+            edges = px[:, EDGES[e]]  # (C, 4, 2, 2)
+            a = edges[:, :, None, 0, :]
+            b = edges[:, :, None, 1, :]
+            p = points[None, None, cols, 0, :]
+            q = points[None, None, cols, 1, :]
+            same = ((a - p) ** 2).sum(-1) + ((b - q) ** 2).sum(-1)  # (C, 4, Me)
+            swap = ((a - q) ** 2).sum(-1) + ((b - p) ** 2).sum(-1)
+            both = np.minimum(same, swap)
+            best = np.argmin(both, axis=1)  # (C, Me)
+            r2[lo:hi, cols] = np.take_along_axis(both, best[:, None, :], axis=1)[:, 0, :]
+            d = edges[:, :, 1, :] - edges[:, :, 0, :]
+            edge_len = np.sqrt((d**2).sum(-1))  # (C, 4)
+            dlen[lo:hi, cols] = np.abs(np.take_along_axis(edge_len, best, axis=1) - line_len[cols])
+    return r2, dlen
+
+
+Residuals = Callable[..., "tuple[NDArray[np.float64], NDArray[np.float64]]"]
+
+
+def residual_kernel(engine: str = "auto") -> Residuals:
+    """The :func:`line_residuals` implementation for ``engine``: numpy, numba or auto."""
+    if engine == "numpy":
+        return line_residuals
+    try:
+        from .fast import line_residuals_numba
+    except ImportError:
+        if engine == "numba":
+            from .errors import InputError
+
+            raise InputError(None, "--engine", "numba is not installed (pip install 'popup[fast]')") from None
+        return line_residuals
+    return line_residuals_numba
+
+
+def paper_err(r2: NDArray, dlen: NDArray, sigma: float = 22.0) -> NDArray[np.float64]:
+    """The paper's per-hypothesis score: sum over lines of two N(0, sigma) densities, shape ``(N,)``."""
+    norm = 1.0 / (sigma * np.sqrt(2.0 * np.pi))
+    d2 = 0.5 * r2
+    return norm * (np.exp(-0.5 * d2 / sigma**2) + np.exp(-0.5 * dlen**2 / sigma**2)).sum(axis=1)
+
+
+def robust_loglik(r2: NDArray, sigma: float, eps: float, image_area: float) -> NDArray[np.float64]:
+    """Sum over lines of ``log((1-eps) N2(endpoints; sigma) + eps / area^2)``, shape ``(N,)``."""
+    inlier = np.log1p(-eps) - 0.5 * r2 / sigma**2 - 2.0 * np.log(2.0 * np.pi * sigma**2)
+    outlier = np.log(eps) - 2.0 * np.log(image_area)
+    return np.logaddexp(inlier, outlier).sum(axis=1)
+
+
+def systematic_resample(log_w: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:
+    """Systematic resampling indices from log-weights (CDF in float64, end guarded)."""
+    w = np.exp(log_w - np.max(log_w))
+    cdf = np.cumsum(w)
+    cdf /= cdf[-1]
+    n = len(w)
+    u = (rng.random() + np.arange(n)) / n
+    return np.minimum(np.searchsorted(cdf, u, side="right"), n - 1)
+
+
+def effective_sample_size(log_w: NDArray) -> float:
+    w = np.exp(log_w - np.max(log_w))
+    return float(w.sum() ** 2 / (w**2).sum())

@@ -1,0 +1,331 @@
+"""Popup's own particle filter (method ``pf``), built to beat the paper's.
+
+What it changes, each switchable in :class:`PFConfig` so the evaluation can
+measure its worth:
+
+``shared_focal``
+    The focal length is one camera's constant.  A first pass filters each
+    target with f a per-particle *static* parameter (log-uniform prior, kept
+    diverse by Liu-West shrinkage); the final clouds are posteriors of f,
+    which are multiplied across all targets of the video (they share the
+    camera), and the final pass runs with f fixed at the combined posterior
+    mean.  Off: ``f`` is a per-particle random walk, as in the paper.
+``motion``
+    ``"cv"``: constant velocity in the camera's x-z plane driven by white
+    acceleration noise, scaled by the real time gap between sampled frames;
+    ``"random-walk"``: the paper's uncorrelated position noise.  The same
+    linear-Gaussian transition ``(F, Q)`` (:func:`transition`) moves the
+    particles and drives the smoother.
+``smoother``
+    Estimates are Rauch-Tung-Striebel smoothed means over the whole clip,
+    computed from the filtered particle clouds' Gaussian summaries (yaw as an
+    axial, mod-pi, quantity).  Off: the argmax particle of each filtered cloud.
+``robust``
+    Each line's endpoints are Gaussian about the matched edge with an outlier
+    component uniform over the image (:func:`popup.likelihood.robust_loglik`).
+    Off: the paper's ERR.
+``yaw_from_motion``
+    A symmetric box's yaw is ambiguous by pi; where the smoothed track moves
+    faster than ``min_speed`` roughly along its length, the heading is taken
+    pointing along the motion (relative to the camera: right for a static
+    camera; the scene builder re-resolves with ego motion when it is known).
+
+Other fixed choices: the first informative frame is reached by likelihood
+tempering (``temper`` stages with resample and kernel roughening), the
+initial cloud mixes the paper's bounds-uniform prior with a proposal from the
+height lines (``z = f H / h``); resampling is systematic when the effective
+sample size drops below half.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .baseline import BOUNDS
+from .geometry import Dimensions
+from .likelihood import (FrameLines, Residuals, effective_sample_size, paper_err, robust_loglik,
+                         systematic_resample)
+
+
+class PFConfig(NamedTuple):
+    particles: int = 20_000
+    shared_focal: bool = True
+    motion: str = "cv"  # "cv" or "random-walk"
+    smoother: bool = True
+    robust: bool = True
+    yaw_from_motion: bool = True
+    sigma_px: float = 8.0
+    """Endpoint noise of a good line [px] (robust likelihood)."""
+    outlier_prob: float = 0.15
+    accel_sigma: float = 2.0
+    """White acceleration noise [m/s^2] (cv)."""
+    walk_sigma: float = 3.0
+    """Position random-walk noise [m/sqrt(s)] (random-walk)."""
+    y_sigma: float = 0.1
+    """Vertical random walk of the bottom centre [m/sqrt(s)]."""
+    yaw_sigma: float = 0.15
+    """Yaw random walk [rad/sqrt(s)]."""
+    f_sigma: float = 10.0
+    """Focal random walk when not shared [px/sqrt(s)]."""
+    speed_prior: float = 10.0
+    """Initial velocity spread [m/s]."""
+    search_particles: int = 10_000
+    """Particles of the focal-length pass."""
+    temper: int = 3
+    uniform_fraction: float = 0.2
+    min_speed: float = 1.5
+    """[m/s] below this yaw is not resolved from motion."""
+
+
+class ForwardPass(NamedTuple):
+    """Per-frame filtered summaries of one target."""
+
+    mean: NDArray[np.float64]  # (K, 5): x, y, z, vx, vz
+    cov: NDArray[np.float64]  # (K, 5, 5)
+    yaw: NDArray[np.float64]  # (K,) axial mean in [0, pi)
+    yaw_var: NDArray[np.float64]  # (K,)
+    argmax: NDArray[np.float64]  # (K, 7): x, y, z, vx, vz, yaw, f of the best particle
+    f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
+    log_evidence: float
+    f_samples: NDArray[np.float64]  # (N,) f of the final cloud [px]
+    f_weights: NDArray[np.float64]  # (N,) their normalised weights
+
+
+class TargetEstimate(NamedTuple):
+    states: NDArray[np.float64]  # (K, 5) x, y, z, yaw, f
+    std: NDArray[np.float64]  # (K, 5)
+    ok: NDArray[np.bool_]
+
+
+def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Linear-Gaussian transition of ``[x, y, z, vx, vz]`` over ``dt`` [s]: ``(F, Q)``."""
+    F = np.eye(5)
+    Q = np.zeros((5, 5))
+    Q[1, 1] = config.y_sigma**2 * dt
+    if config.motion == "cv":
+        F[0, 3] = F[2, 4] = dt
+        q = config.accel_sigma**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        Q[np.ix_([0, 3], [0, 3])] = q
+        Q[np.ix_([2, 4], [2, 4])] = q
+    else:
+        Q[0, 0] = Q[2, 2] = config.walk_sigma**2 * dt
+        Q[3, 3] = Q[4, 4] = 1e-12  # velocities unused
+    return F, Q
+
+
+def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
+                  area: float, config: PFConfig, residuals: Residuals) -> NDArray:
+    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries)
+    if config.robust:
+        return robust_loglik(r2, config.sigma_px, config.outlier_prob, area)
+    return np.log(paper_err(r2, dlen) + 1e-300)
+
+
+def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy: float, n: int,
+                   config: PFConfig, rng: np.random.Generator) -> NDArray:
+    """Rows x, y, z, vx, vz, yaw; a mix of the bounds-uniform prior and a height-line proposal."""
+    lo, hi = np.array(BOUNDS).T
+    p = np.empty((6, n))
+    p[[0, 1, 2]] = lo[:3, None] + (hi - lo)[:3, None] * rng.random((3, n))
+    p[[3, 4]] = config.speed_prior * rng.standard_normal((2, n))
+    p[5] = np.pi * rng.random(n)
+    heights = obs.points[obs.entries == 2]
+    if len(heights):
+        k = int(n * (1 - config.uniform_fraction))
+        pick = heights[rng.integers(len(heights), size=k)]
+        h_px = np.maximum(np.hypot(*(pick[:, 1] - pick[:, 0]).T), 1.0)
+        bottom = np.where((pick[:, 1, 1] > pick[:, 0, 1])[:, None], pick[:, 1], pick[:, 0])
+        fk = f[:k]
+        z = np.clip(fk * dims.height / h_px * np.exp(0.1 * rng.standard_normal(k)), *BOUNDS[2])
+        p[2, :k] = z
+        p[0, :k] = np.clip((bottom[:, 0] - cx) * z / fk + dims.width * rng.standard_normal(k), *BOUNDS[0])
+        p[1, :k] = np.clip((bottom[:, 1] - cy) * z / fk + 0.2 * rng.standard_normal(k), *BOUNDS[1])
+    return p
+
+
+def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
+            image_size: tuple[int, int], n: int, config: PFConfig, rng: np.random.Generator,
+            residuals: Residuals) -> ForwardPass:
+    """Filter one target through its frames.
+
+    ``f`` is a known focal length [px], ``"walk"`` (per-particle random walk,
+    as in the paper) or ``"static"`` (per-particle constant, kept diverse by
+    Liu-West shrinkage when resampling; its final cloud is the posterior of f).
+    """
+    K = len(obs)
+    area = float(image_size[0] * image_size[1])
+    lo, hi = np.array(BOUNDS).T
+    in_state = isinstance(f, str)
+    fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
+    first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
+    p = _initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng)
+    log_w = np.zeros(n)
+    log_z = 0.0
+    mean = np.zeros((K, 5))
+    cov = np.zeros((K, 5, 5))
+    yaw = np.zeros(K)
+    yaw_var = np.zeros(K)
+    best = np.zeros((K, 7))
+    f_stats = np.zeros((K, 2))
+    # Frames before the first with lines carry no information: a flat summary lets
+    # the smoother extrapolate back into them.
+    cov[:first] = 1e6 * np.eye(5)
+    yaw_var[:first] = 1e3
+
+    def resample() -> None:
+        nonlocal p, fs, log_w
+        w = np.exp(log_w - log_w.max())
+        w /= w.sum()
+        idx = systematic_resample(log_w, rng)
+        h = (4.0 / (n * 8)) ** (1.0 / 10)  # Silverman's factor for 6 dimensions
+        std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
+        p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
+        p[5] = np.mod(p[5], np.pi)
+        if in_state:
+            # Liu-West: shrink towards the mean so the kernel keeps f's variance.
+            a = 0.98
+            mu = fs @ w
+            sd = np.sqrt(max(((fs - mu) ** 2) @ w, 1e-12))
+            fs = np.clip(a * fs[idx] + (1 - a) * mu + np.sqrt(1 - a * a) * sd * rng.standard_normal(n), lo[4], hi[4])
+        log_w = np.zeros(n)
+
+    for k in range(first, K):
+        if k > first:
+            dt = max(obs[k].time - obs[k - 1].time, 1e-3)
+            F, Q = transition(dt, config)
+            L = np.linalg.cholesky(Q + 1e-12 * np.eye(5))
+            p[:5] = F @ p[:5] + L @ rng.standard_normal((5, n))
+            p[5] = np.mod(p[5] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
+            if f == "walk":
+                fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), lo[4], hi[4])
+        if len(obs[k].entries):
+            # The first informative frame is reached in tempered stages.
+            stages = config.temper if k == first else 1
+            for s in range(stages):
+                if s:
+                    resample()
+                inc = _frame_loglik(p, fs, obs[k], dims, cx, cy, area, config, residuals) / stages
+                log_z += float(np.logaddexp.reduce(log_w - np.logaddexp.reduce(log_w) + inc))
+                log_w = log_w + inc
+        w = np.exp(log_w - log_w.max())
+        w /= w.sum()
+        mean[k] = p[:5] @ w
+        d = p[:5] - mean[k][:, None]
+        cov[k] = (d * w) @ d.T
+        c2 = np.sum(w * np.exp(2j * p[5]))
+        yaw[k] = np.mod(0.5 * np.angle(c2), np.pi)
+        yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
+        i = int(np.argmax(w))
+        best[k] = [*p[:6, i], fs[i]]
+        f_stats[k] = [fs @ w, np.sqrt(max(((fs - fs @ w) ** 2) @ w, 0.0))]
+        if effective_sample_size(log_w) < n / 2 and k < K - 1:
+            resample()
+    best[:first] = best[first]
+    f_stats[:first] = f_stats[first]
+    w = np.exp(log_w - log_w.max())
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, log_z, fs, w / w.sum())
+
+
+def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """RTS-smoothed ``[x, y, z, vx, vz]`` means and covariances, and smoothed axial yaw and its variance."""
+    K = len(times)
+    m = fp.mean.copy()
+    P = fp.cov.copy()
+    yaw = np.unwrap(fp.yaw * 2.0) / 2.0
+    yv = fp.yaw_var.copy()
+    for k in range(K - 2, -1, -1):
+        dt = max(times[k + 1] - times[k], 1e-3)
+        F, Q = transition(dt, config)
+        P_pred = F @ P[k] @ F.T + Q
+        G = P[k] @ F.T @ np.linalg.pinv(P_pred)
+        m[k] = m[k] + G @ (m[k + 1] - F @ m[k])
+        P[k] = P[k] + G @ (P[k + 1] - P_pred) @ G.T
+        yv_pred = yv[k] + config.yaw_sigma**2 * dt
+        g = yv[k] / yv_pred
+        yaw[k] = yaw[k] + g * (yaw[k + 1] - yaw[k])
+        yv[k] = yv[k] + g**2 * (yv[k + 1] - yv_pred)
+    return m, P, yaw, yv
+
+
+def resolve_yaw(yaw: NDArray, velocity: NDArray, min_speed: float) -> NDArray:
+    """Pick ``yaw`` or ``yaw + pi`` so the heading points along the x-z velocity where moving."""
+    heading = np.stack([np.cos(yaw), -np.sin(yaw)], axis=1)
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    along = np.abs(np.sum(heading * velocity, axis=1)) > np.cos(np.radians(45.0)) * speed
+    moving = (speed > min_speed) & along
+    flip = np.sum(heading * velocity, axis=1) < 0
+    if not moving.any():
+        return yaw
+    # Frames that do not move take the choice of the nearest moving frame.
+    idx = np.flatnonzero(moving)
+    nearest = idx[np.argmin(np.abs(np.arange(len(yaw))[:, None] - idx[None, :]), axis=1)]
+    return yaw + np.pi * flip[nearest]
+
+
+def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
+                    image_size: tuple[int, int], config: PFConfig, rng: np.random.Generator,
+                    residuals: Residuals, f_std: float = np.nan) -> TargetEstimate:
+    """States for one target's frames with a known (or per-particle, if None) focal length."""
+    K = len(obs)
+    if not any(len(o.entries) for o in obs):
+        return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool))
+    times = np.array([o.time for o in obs])
+    fp = forward(obs, dims, "walk" if f is None else f, cx, cy, image_size, config.particles, config, rng,
+                 residuals)
+    states = np.zeros((K, 5))
+    std = np.zeros((K, 5))
+    if config.smoother:
+        m, P, yaw, yv = rts_smooth(fp, times, config)
+        states[:, :3] = m[:, :3]
+        std[:, :3] = np.sqrt(np.maximum(np.diagonal(P, axis1=1, axis2=2)[:, :3], 0.0))
+        velocity = m[:, [3, 4]]
+        states[:, 3] = yaw
+        std[:, 3] = np.sqrt(yv)
+    else:
+        states[:, :3] = fp.argmax[:, :3]
+        std[:, :3] = np.sqrt(np.maximum(np.diagonal(fp.cov, axis1=1, axis2=2)[:, :3], 0.0))
+        velocity = fp.argmax[:, [3, 4]]
+        states[:, 3] = fp.argmax[:, 5]
+        std[:, 3] = np.sqrt(fp.yaw_var)
+    if config.yaw_from_motion and config.motion == "cv":
+        states[:, 3] = resolve_yaw(states[:, 3], velocity, config.min_speed)
+    states[:, 3] = np.mod(states[:, 3] + np.pi, 2 * np.pi) - np.pi
+    if f is None:
+        states[:, 4] = fp.f[:, 0] if config.smoother else fp.argmax[:, 6]
+        std[:, 4] = fp.f[:, 1]
+    else:
+        states[:, 4] = f
+        std[:, 4] = f_std
+    return TargetEstimate(states, std, np.ones(K, dtype=bool))
+
+
+def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
+                 image_size: tuple[int, int], config: PFConfig, seed: int,
+                 residuals: Residuals) -> tuple[float, float, NDArray, NDArray]:
+    """Shared focal length [px]: ``(f, std, grid, log_posterior)``.
+
+    Each target is filtered with f a per-particle static parameter; the final
+    clouds are each a posterior of f, smoothed on a log-f grid, and multiplied
+    (their logs summed) across targets, since all share the camera.
+    """
+    lo, hi = BOUNDS[4]
+    grid = np.geomspace(lo, hi, 400)
+    log_post = np.zeros(len(grid))
+    for i, (obs, dims) in enumerate(observations):
+        rng = np.random.default_rng([seed, i, 1])
+        fp = forward(obs, dims, "static", cx, cy, image_size, config.search_particles, config, rng, residuals)
+        x = np.log(fp.f_samples)
+        mu = x @ fp.f_weights
+        sd = np.sqrt(max(((x - mu) ** 2) @ fp.f_weights, 1e-8))
+        ess = 1.0 / np.sum(fp.f_weights**2)
+        bw = max(1.06 * sd * ess ** (-0.2), 0.005)
+        dens = np.exp(-0.5 * ((np.log(grid)[:, None] - x[None, :]) / bw) ** 2) @ fp.f_weights
+        log_post += np.log(dens + 1e-300)
+    post = np.exp(log_post - log_post.max())
+    post /= post.sum()
+    f_best = float(np.exp(np.log(grid) @ post))
+    f_std = float(np.sqrt(((grid - f_best) ** 2) @ post))
+    return f_best, f_std, grid, log_post
