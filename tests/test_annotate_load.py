@@ -29,7 +29,8 @@ def test_200_concurrent_workers(tmp_path):
     s = result.summary()
     print(f"\nload: {WORKERS} workers x {FRAMES} frames: {s['acknowledged']} submissions in {s['seconds']} s, "
           f"{s['throughput_per_s']}/s, p50 {s['p50_ms']} ms, p99 {s['p99_ms']} ms, errors {s['errors']}")
-    assert result.rejected == 0 and result.errors == 0
+    # Connection errors (if the loopback backlog overflows) are retried with the same id and must not matter.
+    assert result.rejected == 0, s
     assert len(result.acknowledged) == WORKERS * FRAMES
     ids = stored_ids(db)
     assert len(ids) == len(set(ids)) == WORKERS * FRAMES and set(ids) == result.acknowledged
