@@ -327,8 +327,8 @@ def render_frames(out: Path, frame_indices) -> dict[int, NDArray[np.uint8]]:
     frame between two scene steps is rendered at poses interpolated between
     them.  Row 0 is the top of the image and pixel (i, j) covers
     [j, j+1] x [i, i+1] in Popup's pixel coordinates, so the image overlays the
-    source frame directly.  Shadows and reflections are off (about 40 ms per
-    1242x375 frame on two CPU cores).
+    source frame directly.  Shadows and reflections are off: about 40 ms per
+    1242x375 frame on two CPU cores, plus about 0.5 s to create the GL context.
     """
     mujoco = import_mujoco()
     model, data, traj, order = _load(out)

@@ -13,7 +13,8 @@ Conventions converted:
   scene time t has time code ``t * rate`` (step k of a scene starting at t0 is
   ``t0 * rate + k``); start/end time codes cover the scene.
 - ``/World`` (default prim, kind assembly) holds ``Ground``, ``Road`` (a
-  mesh over the lanes), ``Sun`` (a distant light), ``Actors`` and ``Camera``.
+  mesh over the lanes), ``Sun`` (a distant light), ``Actors`` and ``Camera``;
+  its ``customData.popup`` records the scene format and provenance.
 - Each actor is an Xform ``/World/Actors/<name>`` (name: the track id made a
   valid identifier; the real id is ``customData.trackId``) whose origin is
   Popup's reference point, the bottom centre of the box: a time-sampled
@@ -88,7 +89,8 @@ def _write_stage(scene: Scene, out: Path, ext: str) -> Path:
     world = UsdGeom.Xform.Define(stage, "/World").GetPrim()
     stage.SetDefaultPrim(world)
     Usd.ModelAPI(world).SetKind(Kind.Tokens.assembly)
-    world.SetCustomDataByKey("popup", {"format": "popup.scene/1", "source": {k: str(v) for k, v in scene.source.items()}})
+    provenance = {k: str(v) for k, v in scene.source.items()}
+    world.SetCustomDataByKey("popup", {"format": "popup.scene/1", "source": provenance})
 
     _ground_and_road(stage, scene)
     UsdLux.DistantLight.Define(stage, "/World/Sun").AddRotateXYZOp().Set(Gf.Vec3f(30.0, 0.0, 20.0))

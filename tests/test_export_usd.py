@@ -1,4 +1,4 @@
-"""USD exporter: the stage reopens, samples and camera read back, validators pass, the camera projects like the source."""
+"""USD exporter: the stage reopens, samples and the camera read back, validators pass, the camera is the source's."""
 
 from __future__ import annotations
 
