@@ -1,0 +1,405 @@
+"""The paper's KITTI study, reproduced and extended: ``popup evaluate``.
+
+For every selected clip (:func:`popup.crowd.select_target`) the crowd is
+simulated (:mod:`popup.crowd`, seeded per clip), every condition reconstructs
+the target from the annotations alone, and each estimate is compared with
+KITTI's ground truth at every sampled frame:
+
+* position error: Euclidean distance of the bottom centres [m] (DistanceDiff);
+* orientation error modulo pi, in [0, pi/2] [rad], with the paper's
+  AngularDiff ``|(theta_g - theta_e) mod pi/2|`` beside it;
+* focal-length error ``|f_est - f_true|`` [px] (one value per clip);
+* coverage: frames with an ``ok`` estimate / frames asked.
+
+Statistics are given with and without the paper's 1.5 x IQR outlier drop,
+with Wilcoxon rank-sum p-values (:func:`scipy.stats.ranksums`) and the
+relative error reduction against the baseline, for the tuning clips
+0000-0010, the held-out clips 0011-0020 and all clips.  The
+missing-annotation study repeats the headline conditions with 10, 30 and
+50% of entries self-filtered.  :func:`evaluate` is the entry point.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import ranksums
+from tqdm import tqdm
+
+from .crowd import CrowdModel, crowd_statistics, load_clip, simulate_clip, statistics_table
+from .errors import InputError
+from .files import output_folder, write_json, write_text
+from .geometry import orientation_error, paper_angular_diff
+from .pf import PFConfig
+from .reconstruct import reconstruct
+
+TUNING = tuple(f"{s:04d}" for s in range(0, 11))
+HELD_OUT = tuple(f"{s:04d}" for s in range(11, 21))
+SPLITS = {"tuning (0000-0010)": TUNING, "held-out (0011-0020)": HELD_OUT, "all": TUNING + HELD_OUT}
+
+ABLATIONS = {
+    "pf:no-shared-focal": {"shared_focal": False},
+    "pf:no-cv-motion": {"motion": "random-walk"},
+    "pf:no-smoother": {"smoother": False},
+    "pf:no-robust": {"robust": False},
+    "pf:no-yaw-from-motion": {"yaw_from_motion": False},
+}
+"""Each ablation switches off one of ``pf``'s improvements (:class:`popup.pf.PFConfig`)."""
+CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "paper-pf:w5", "paper-pf:w10", "pf", *ABLATIONS)
+QUICK_CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "pf")
+MISSING_LEVELS = (0.1, 0.3, 0.5)
+MISSING_CONDITIONS = ("baseline", "paper-pf:w3", "pf")
+FULL_PARTICLES, QUICK_PARTICLES = 50_000, 2_000
+QUICK_CLIPS = 2
+COMPARISONS = (("paper-pf:w1", "baseline"), ("paper-pf:w3", "paper-pf:w1"), ("paper-pf:w3", "baseline"),
+               ("pf", "baseline"), ("pf", "paper-pf:w3"))
+"""The paper's Evaluations 1-3, then ours."""
+
+
+class Run(NamedTuple):
+    """One condition on one clip: per-frame errors (NaN where no estimate)."""
+
+    sequence: str
+    condition: str
+    self_filter: float | None
+    frames: NDArray[np.int64]
+    distance: NDArray[np.float64]  # true distance to the camera [m]
+    position: NDArray[np.float64]  # [m]
+    orientation: NDArray[np.float64]  # modulo pi [rad]
+    angular_diff: NDArray[np.float64]  # the paper's formula [rad]
+    f_error: float  # [px]
+    seconds: float
+
+    @property
+    def coverage(self) -> float:
+        return float(np.mean(np.isfinite(self.position)))
+
+
+def parse_conditions(names: list[str] | None, quick: bool) -> tuple[str, ...]:
+    """Validate ``--conditions``; default all (``--quick``: the paper's headline ones and ``pf``)."""
+    if names is None:
+        return QUICK_CONDITIONS if quick else CONDITIONS
+    names = [n.strip() for n in names if n.strip()]
+    unknown = [n for n in names if n not in CONDITIONS]
+    if unknown or not names:
+        raise InputError(None, "--conditions", f"unknown condition '{unknown[0] if unknown else ''}' "
+                                               f"(expected a comma list of {', '.join(CONDITIONS)})")
+    return tuple(dict.fromkeys(names))
+
+
+def _method(condition: str) -> tuple[str, int, PFConfig | None]:
+    if condition.startswith("paper-pf:w"):
+        return "paper-pf", int(condition.removeprefix("paper-pf:w")), None
+    if condition in ABLATIONS:
+        return "pf", 3, PFConfig()._replace(**ABLATIONS[condition])
+    return condition, 3, None
+
+
+def _clip_seed(seed: int, sequence: str) -> int:
+    return int(np.random.SeedSequence([seed, int(sequence)]).generate_state(1)[0])
+
+
+def run_condition(kitti_root: str, sequence: str, condition: str, self_filter: float | None, particles: int,
+                  seed: int) -> Run:
+    """Simulate the clip's crowd and score one condition against the truth."""
+    clip = load_clip(kitti_root, sequence)
+    sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), _clip_seed(seed, sequence))
+    method, window, options = _method(condition)
+    start = time.perf_counter()
+    rec = reconstruct(sim.annotations, method, window=window, particles=particles, seed=seed, progress=False,
+                      options=options)
+    seconds = time.perf_counter() - start
+    truth, est = clip.truth.tracks[0], rec.tracks.tracks[0]
+    ok = est.ok
+    est_states = np.where(ok[:, None], est.states, np.nan)
+    return Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
+               np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
+               np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
+               np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
+               float(abs(rec.tracks.camera.f - clip.truth.camera.f)), seconds)
+
+
+def _run_job(job: tuple) -> Run:
+    return run_condition(*job)
+
+
+def iqr_keep(values: NDArray) -> NDArray[np.bool_]:
+    """The paper's outlier drop: keep finite values within 1.5 x IQR of the quartiles."""
+    finite = np.isfinite(values)
+    if finite.sum() < 4:
+        return finite
+    q1, q3 = np.percentile(values[finite], [25, 75])
+    lo, hi = q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1)
+    return finite & (values >= lo) & (values <= hi)
+
+
+def pooled(runs: list[Run], condition: str, sequences: tuple[str, ...], self_filter: float | None,
+           field: str) -> NDArray[np.float64]:
+    """All per-frame values of ``field`` for a condition over the given clips (NaN kept)."""
+    parts = [getattr(r, field) for r in runs
+             if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter]
+    return np.concatenate(parts) if parts else np.array([])
+
+
+def summarise(values: NDArray, drop: bool) -> dict[str, float]:
+    v = values[iqr_keep(values)] if drop else values[np.isfinite(values)]
+    if len(v) == 0:
+        return {"n": 0, "mean": float("nan"), "median": float("nan")}
+    return {"n": int(len(v)), "mean": float(np.mean(v)), "median": float(np.median(v))}
+
+
+def compare(a: NDArray, b: NDArray, drop: bool) -> dict[str, float]:
+    """Wilcoxon rank-sum p of ``a`` vs ``b`` and ``a``'s relative reduction of mean and median [%]."""
+    a = a[iqr_keep(a)] if drop else a[np.isfinite(a)]
+    b = b[iqr_keep(b)] if drop else b[np.isfinite(b)]
+    if len(a) < 2 or len(b) < 2:
+        return {"p": float("nan"), "mean_reduction_pct": float("nan"), "median_reduction_pct": float("nan")}
+    return {"p": float(ranksums(a, b).pvalue),
+            "mean_reduction_pct": float(100 * (1 - np.mean(a) / np.mean(b))),
+            "median_reduction_pct": float(100 * (1 - np.median(a) / np.median(b)))}
+
+
+def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[str, tuple[str, ...]],
+                   self_filter: float | None = None) -> dict[str, Any]:
+    """Per split: each condition's statistics and the comparisons, with and without the IQR drop."""
+    out: dict[str, Any] = {}
+    for split, seqs in splits.items():
+        per: dict[str, Any] = {}
+        for c in conditions:
+            pos = pooled(runs, c, seqs, self_filter, "position")
+            if len(pos) == 0:
+                continue
+            f_err = [r.f_error for r in runs if r.condition == c and r.sequence in seqs and r.self_filter == self_filter]
+            per[c] = {"coverage": float(np.mean(np.isfinite(pos))), "frames": int(len(pos)),
+                      "f_error_median_px": float(np.nanmedian(f_err)) if np.isfinite(f_err).any() else float("nan")}
+            for drop in (False, True):
+                key = "iqr_dropped" if drop else "all_points"
+                per[c][key] = {m: summarise(pooled(runs, c, seqs, self_filter, m), drop)
+                               for m in ("position", "orientation", "angular_diff")}
+        comps = {}
+        for a, b in [(c, "baseline") for c in conditions if c != "baseline"] + list(COMPARISONS):
+            if a in per and b in per and f"{a} vs {b}" not in comps:
+                comps[f"{a} vs {b}"] = {
+                    ("iqr_dropped" if drop else "all_points"): {
+                        m: compare(pooled(runs, a, seqs, self_filter, m), pooled(runs, b, seqs, self_filter, m), drop)
+                        for m in ("position", "orientation")}
+                    for drop in (False, True)}
+        out[split] = {"conditions": per, "comparisons": comps}
+    return out
+
+
+def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | None = None,
+             conditions: list[str] | None = None, quick: bool = False, particles: int | None = None,
+             seed: int = 0, force: bool = False, workers: int | None = None) -> Path:
+    """Run the study and write ``results.json``, ``REPORT.md`` and the figures into ``out``.
+
+    ``sequences`` are KITTI tracking sequence numbers (default 0000-0020);
+    ``--quick`` uses :data:`QUICK_PARTICLES` and at most :data:`QUICK_CLIPS`
+    clips (one tuning, one held-out where possible).  Returns the report path.
+    """
+    root = Path(kitti_root)
+    if not root.is_dir():
+        raise InputError(root, "--kitti", "no such KITTI tracking folder")
+    wanted = tuple(f"{int(s):04d}" for s in (sequences or range(21)))
+    conds = parse_conditions(conditions, quick)
+    particles = particles or (QUICK_PARTICLES if quick else FULL_PARTICLES)
+    if particles < 100:
+        raise InputError(None, "--particles", f"expected at least 100 particles, found {particles}")
+    clips = [load_clip(root, s) for s in wanted]
+    chosen = [c for c in clips if c.truth is not None]
+    if quick:
+        firsts = [next((c for c in chosen if c.sequence in split), None) for split in (TUNING, HELD_OUT)]
+        picked = [c for c in firsts if c is not None] or chosen
+        chosen = (picked + [c for c in chosen if c not in picked])[:QUICK_CLIPS]
+    if not chosen:
+        raise InputError(None, "--sequences", "no selected clip has a usable target")
+    levels: list[float | None] = [None, *((0.5,) if quick else MISSING_LEVELS)]
+    missing_conds = tuple(c for c in MISSING_CONDITIONS if c in conds)
+    cost = {"paper-pf:w10": 10, "paper-pf:w5": 5, "paper-pf:w3": 3, "baseline": 0.3}
+    jobs = [(str(root), c.sequence, cond, lvl, particles, seed) for c in chosen for lvl in levels
+            for cond in (conds if lvl is None else missing_conds)]
+    jobs.sort(key=lambda j: -cost.get(j[2], 2))
+    workers = workers or min(2, os.cpu_count() or 1)
+    started = time.perf_counter()
+    runs: list[Run] = []
+    with tqdm(total=len(jobs), desc="popup evaluate", unit="run") as bar:
+        if workers > 1:
+            with ProcessPoolExecutor(workers) as pool:
+                for run in pool.map(_run_job, jobs):
+                    runs.append(run)
+                    bar.update()
+        else:
+            for job in jobs:
+                runs.append(_run_job(job))
+                bar.update()
+    wall = time.perf_counter() - started
+
+    sims = [(simulate_clip(c, CrowdModel.paper(), _clip_seed(seed, c.sequence)), c.truth) for c in chosen]
+    stats = crowd_statistics(sims)
+    splits = {k: tuple(s for s in v if s in {c.sequence for c in chosen}) for k, v in SPLITS.items()}
+    splits = {k: v for k, v in splits.items() if v}
+    summary = summary_tables(runs, conds, splits)
+    missing = {str(lvl): summary_tables(runs, missing_conds, {"all": splits["all"]}, lvl)["all"] for lvl in levels}
+    params = {"particles": particles, "seed": seed, "quick": quick, "conditions": list(conds),
+              "sequences": list(wanted), "workers": workers, "wall_seconds": round(wall, 1)}
+    results = {
+        "format": "popup.evaluation/1", "params": params,
+        "clips": [{"sequence": c.sequence, "target": c.choice.track_id, "frames": list(c.choice.frames),
+                   "reason": c.choice.reason, "used": c in chosen,
+                   "excluded_tracks": [{"track": t, "reason": r} for t, r in c.choice.excluded]} for c in clips],
+        "crowd": {"figures": stats.figures(), "counts": {k: getattr(stats, k) for k in
+                  ("sets", "sets_dropped", "entries", "entries_self_filtered", "lines", "lines_dropped")}},
+        "summary": summary, "missing_annotation": missing,
+        "runs": [{"sequence": r.sequence, "condition": r.condition, "self_filter": r.self_filter,
+                  "frames": r.frames.tolist(), "distance_m": _list(r.distance), "position_error_m": _list(r.position),
+                  "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
+                  "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2)}
+                 for r in runs],
+    }
+    from .study_figures import draw_figures
+
+    with output_folder(out, force) as tmp:
+        write_json(tmp / "results.json", _clean(results))
+        figures = draw_figures(tmp, runs, conds, stats, missing_conds, levels)
+        write_text(tmp / "REPORT.md", report_markdown(results, runs, statistics_table(stats), figures))
+    return Path(out) / "REPORT.md"
+
+
+def _num(v: float) -> float | None:
+    return round(float(v), 6) if np.isfinite(v) else None
+
+
+def _list(a: NDArray) -> list[float | None]:
+    return [_num(v) for v in a]
+
+
+def _clean(doc: Any) -> Any:
+    """Replace NaN/inf by null so the document is valid JSON."""
+    if isinstance(doc, dict):
+        return {k: _clean(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [_clean(v) for v in doc]
+    if isinstance(doc, float):
+        return _num(doc)
+    if isinstance(doc, np.integer):
+        return int(doc)
+    return doc
+
+
+# --- REPORT.md -----------------------------------------------------------------
+
+REGENERATE = "popup evaluate --kitti ../shared/data/kitti_tracking --out eval-report --force && cp eval-report/REPORT.md docs/EVALUATION.md"
+
+
+def _f(v: float | None, digits: int = 2) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _p(v: float | None) -> str:
+    return "–" if v is None or not np.isfinite(v) else ("< .001" if v < 0.001 else f"{v:.3f}")
+
+
+def _excluded_summary(excluded: list[dict]) -> str:
+    kinds: dict[str, int] = {}
+    for e in excluded:
+        key = e["reason"].split(" (")[0].split(",")[0]
+        kinds[key] = kinds.get(key, 0) + 1
+    return "; ".join(f"{n} {k}" for k, n in sorted(kinds.items())) or "–"
+
+
+def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, figures: dict[str, str]) -> str:
+    """The study's REPORT.md (also committed as docs/EVALUATION.md for the full study)."""
+    prm = results["params"]
+    used = [c for c in results["clips"] if c["used"]]
+    lines = ["# Popup's KITTI study: the paper reproduced, and `pf`", "",
+             "Regenerate (full study; writes `eval-report/` and this file):", "", "```",
+             REGENERATE, "```", "",
+             f"{len(used)} clips, {prm['particles']:,} particles, seed {prm['seed']}, "
+             f"{'quick mode, ' if prm['quick'] else ''}{prm['workers']} processes, "
+             f"wall time {prm['wall_seconds']:.0f} s for the reconstructions.  Every per-frame error is in "
+             "`results.json`.  Metrics as DESIGN.md fixes them: position error = Euclidean distance of the "
+             "bottom centres [m]; orientation error modulo pi in [0, 90] deg; the paper's AngularDiff "
+             "`|(theta_g - theta_e) mod pi/2|` beside it; focal-length error |f_est - f_true| per clip [px]; "
+             "coverage = frames with an estimate / frames asked.  Statistics pool all sampled frames of the clips; "
+             "p-values are Wilcoxon rank-sum (scipy.stats.ranksums); reductions are relative to the second "
+             "condition of the pair.  'IQR-dropped' applies the paper's 1.5 x IQR outlier drop per condition "
+             "first (as the paper did for all its comparisons); 'all points' does not.", "",
+             "## Target selection", "",
+             "Rule (`popup.crowd.select_target`): a Car/Van track labelled in all 10 frames s, s+5, ..., s+45 "
+             "(2 fps) for some start s (earliest used) that moves more than 3 m in the world over those 4.5 s "
+             "(ego motion removed with the oxts poses); of those, the one with the tallest median 2D box.", "",
+             "| clip | target | frames | why chosen | other Car/Van tracks not chosen |", "|---|---|---|---|---|"]
+    for c in results["clips"]:
+        frames = f"{c['frames'][0]}-{c['frames'][-1]}" if c["frames"] else "–"
+        target = f"KITTI id {c['target']}" if c["target"] is not None else "**clip excluded**"
+        note = c["reason"] + ("" if c["used"] or c["target"] is None else " (not run: --quick/--sequences)")
+        lines.append(f"| {c['sequence']} | {target} | {frames} | {note} | {_excluded_summary(c['excluded_tracks'])} |")
+    lines += ["", "## Simulated crowd against the paper's figures", "",
+              "Pooled over the clips run here; the model was calibrated on clips 0000-0010 only "
+              "(`popup.crowd.CrowdModel.paper`).", "", crowd_table, ""]
+
+    for split, block in results["summary"].items():
+        lines += [f"## Results: {split}", "",
+                  "| condition | coverage | position median / mean [m] (all points) | position median / mean [m] "
+                  "(IQR-dropped) | orientation median / mean [deg] (IQR-dropped) | AngularDiff mean [deg] | "
+                  "f error median [px] |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for c, st in block["conditions"].items():
+            a, d = st["all_points"], st["iqr_dropped"]
+            lines.append(
+                f"| {c} | {100 * st['coverage']:.0f}% | {_f(a['position']['median'])} / {_f(a['position']['mean'])} | "
+                f"{_f(d['position']['median'])} / {_f(d['position']['mean'])} | "
+                f"{_f(np.degrees(d['orientation']['median']) if d['orientation']['n'] else None, 1)} / "
+                f"{_f(np.degrees(d['orientation']['mean']) if d['orientation']['n'] else None, 1)} | "
+                f"{_f(np.degrees(d['angular_diff']['mean']) if d['angular_diff']['n'] else None, 1)} | "
+                f"{_f(st['f_error_median_px'], 0)} |")
+        lines += ["", "| comparison | position: mean / median reduction, p (IQR-dropped) | same, all points | "
+                  "orientation: mean / median reduction, p (IQR-dropped) |", "|---|---:|---:|---:|"]
+        for name, cmp in block["comparisons"].items():
+            d, a = cmp["iqr_dropped"], cmp["all_points"]
+            lines.append(
+                f"| {name} | {_f(d['position']['mean_reduction_pct'], 0)}% / "
+                f"{_f(d['position']['median_reduction_pct'], 0)}%, p {_p(d['position']['p'])} | "
+                f"{_f(a['position']['mean_reduction_pct'], 0)}% / {_f(a['position']['median_reduction_pct'], 0)}%, "
+                f"p {_p(a['position']['p'])} | {_f(d['orientation']['mean_reduction_pct'], 0)}% / "
+                f"{_f(d['orientation']['median_reduction_pct'], 0)}%, p {_p(d['orientation']['p'])} |")
+        lines.append("")
+
+    lines += ["## Missing-annotation study (all clips)", "",
+              "The same clips and crowd (same drawn lines), with a forced fraction of entries self-filtered "
+              "(hardest entries most likely; 'crowd' = the simulated crowd's own rate).", "",
+              "| self-filtered | condition | coverage | position median [m] | orientation median [deg] |",
+              "|---|---|---:|---:|---:|"]
+    for lvl, block in results["missing_annotation"].items():
+        label = "crowd" if lvl == "None" else f"{100 * float(lvl):.0f}%"
+        for c in MISSING_CONDITIONS:
+            st = block["conditions"].get(c)
+            if st:
+                a = st["all_points"]
+                lines.append(f"| {label} | {c} | {100 * st['coverage']:.0f}% | {_f(a['position']['median'])} | "
+                             f"{_f(np.degrees(a['orientation']['median']) if a['orientation']['n'] else None, 1)} |")
+    conds = list(results["params"]["conditions"])
+    lines += ["", "## Per clip (crowd's own self-filtering)", "",
+              "Median position error [m] (coverage when below 100%).", "",
+              "| clip | " + " | ".join(conds) + " |", "|---|" + "---:|" * len(conds)]
+    for c in used:
+        cells = []
+        for cond in conds:
+            r = next((r for r in runs if r.sequence == c["sequence"] and r.condition == cond and r.self_filter is None),
+                     None)
+            if r is None:
+                cells.append("–")
+                continue
+            cov = "" if r.coverage == 1.0 else f" ({100 * r.coverage:.0f}%)"
+            cells.append(_f(float(np.nanmedian(r.position)) if np.isfinite(r.position).any() else None) + cov)
+        lines.append(f"| {c['sequence']} | " + " | ".join(cells) + " |")
+    lines += ["", "## Figures", ""]
+    for caption, name in figures.items():
+        lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
+    return "\n".join(lines) + "\n"
