@@ -1,0 +1,49 @@
+"""OpenSCENARIO 1.2 and OpenDRIVE export, validated against the XSDs scenariogeneration ships."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from scene_cases import HEIGHT, PITCH, tracks_from_world
+
+from popup.scene_builder import build_scene
+
+scenariogeneration = pytest.importorskip("scenariogeneration")
+xmlschema = pytest.importorskip("xmlschema")
+from exporters import openscenario  # noqa: E402
+
+SCHEMAS = os.path.join(os.path.dirname(os.path.dirname(scenariogeneration.__file__)), "schemas")
+KEY_TIMES = np.arange(0.0, 4.01, 0.5)
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    scene = build_scene(tracks_from_world(KEY_TIMES), camera_height=HEIGHT, pitch=PITCH, roll=0.0)
+    out = tmp_path_factory.mktemp("osc")
+    return scene, out, openscenario.export(scene, out)
+
+
+def test_valid_against_the_xsds(export):
+    _, out, main = export
+    osc = xmlschema.XMLSchema(os.path.join(SCHEMAS, "OpenSCENARIO_1_2.xsd"))
+    assert list(osc.iter_errors(str(main))) == []
+    odr_xsd = [f for f in os.listdir(SCHEMAS) if f.startswith("opendrive_17_core")][0]
+    assert list(xmlschema.XMLSchema(os.path.join(SCHEMAS, odr_xsd)).iter_errors(str(out / "road.xodr"))) == []
+
+
+def test_rear_axle_reference_and_round_trip(export):
+    scene, out, main = export
+    back = openscenario.read_back(out)
+    for a in scene.actors:
+        p = back[a.id]
+        np.testing.assert_allclose(p.times, scene.times[a.present], atol=1e-9)
+        assert np.abs(p.pose[:, :3] - a.pose[a.present, :3]).max() < 0.01
+        assert np.degrees(np.abs(p.pose[:, 3] - a.pose[a.present, 3])).max() < 0.1
+    # car-b drives east: its WorldPosition (rear axle) is x_center behind the box centre.
+    from xml.etree import ElementTree as ET
+
+    b = scene.actor("car-b")
+    vertex = ET.parse(main).getroot().find(".//ManeuverGroup[@name='car-b_group']//Vertex/Position/WorldPosition")
+    assert float(vertex.get("x")) == pytest.approx(b.pose[0, 0] - openscenario.x_center(b.dimensions.length), abs=1e-6)
