@@ -210,7 +210,8 @@ def _load(out: Path):
     return model, mujoco.MjData(model), traj, np.array(order)
 
 
-def _set_step(model, data, traj: dict, order: NDArray, k: int) -> None:
+def _set_step(data, traj: dict, order: NDArray, k: int) -> None:
+    """Put step k of the trajectories into the mocap bodies."""
     data.mocap_pos[order] = traj["mocap_pos"][:, k]
     data.mocap_quat[order] = traj["mocap_quat"][:, k]
 
@@ -224,7 +225,7 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     n = len(traj["times"])
     pose = np.empty((len(names), n, 4))
     for k in range(n):
-        _set_step(model, data, traj, order, k)
+        _set_step(data, traj, order, k)
         mujoco.mj_forward(model, data)
         pose[:, k, :3] = data.xpos[ids]
         xmat = data.xmat[ids].reshape(-1, 3, 3)
@@ -246,7 +247,7 @@ def camera_read_back(out: Path) -> CameraTrack:
     n = len(traj["times"])
     position, rotation = np.empty((n, 3)), np.empty((n, 3, 3))
     for k in range(n):
-        _set_step(model, data, traj, order, k)
+        _set_step(data, traj, order, k)
         mujoco.mj_forward(model, data)
         position[k] = data.cam_xpos[cam]
         rotation[k] = data.cam_xmat[cam].reshape(3, 3) @ _CV_TO_MJ
@@ -265,7 +266,7 @@ def first_contacts(out: Path) -> tuple[Collision, ...]:
     actor_of_geom = {model.geom(f"{name}/box").id: str(name) for name in traj["bodies"][1:]}
     found: dict[tuple[str, str], Collision] = {}
     for k, t in enumerate(traj["times"]):
-        _set_step(model, data, traj, order, k)
+        _set_step(data, traj, order, k)
         mujoco.mj_step(model, data)
         points: dict[tuple[str, str], list] = {}
         for c in data.contact[: data.ncon]:
