@@ -56,6 +56,17 @@ EDGES = np.array(
 )
 FRONT_FACE = np.array([0, 1, 5, 4], dtype=np.intp)
 
+# The two faces each edge of EDGES bounds.  Faces: 0 front (+length), 1 back,
+# 2 the +z side, 3 the -z side (object frame), 4 bottom, 5 top.
+EDGE_FACES = np.array(
+    [
+        [[2, 4], [3, 4], [2, 5], [3, 5]],
+        [[0, 4], [1, 4], [0, 5], [1, 5]],
+        [[0, 2], [0, 3], [1, 3], [1, 2]],
+    ],
+    dtype=np.intp,
+)
+
 
 class Camera(NamedTuple):
     """Pinhole camera: focal length ``f`` [px], principal point [px], size [px]."""
@@ -135,6 +146,24 @@ def project_cuboid(
     return project_points(corners, np.asarray(f, dtype=float)[..., None], cx, cy)
 
 
+def visible_faces(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, dims: Dimensions
+) -> NDArray[np.bool_]:
+    """Which of the 6 box faces (see :data:`EDGE_FACES`) face the camera, shape ``(..., 6)``.
+
+    A face is visible when the camera centre lies on the outer side of its
+    plane; for a convex box an edge is visible when one of its faces is.
+    """
+    length, width, height = dims
+    c, s = np.cos(yaw), np.sin(yaw)
+    yc = y - 0.5 * height  # box centre
+    along = x * c - z * s  # centre . heading (cos, 0, -sin)
+    side = x * s + z * c  # centre . object z axis (sin, 0, cos)
+    half = 0.5 * np.array([length, length, width, width, height, height])
+    dot = np.stack([along, -along, side, -side, yc, -yc], axis=-1)
+    return dot + half < 0
+
+
 def entry_edges(corners_px: NDArray, entry: int) -> NDArray[np.float64]:
     """The four parallel projected edges of one entry, shape ``(..., 4, 2, 2)``.
 
@@ -211,7 +240,7 @@ def world_from_camera_rotation(pitch: float = 0.0, roll: float = 0.0) -> NDArray
     cp, sp = np.cos(pitch), np.sin(pitch)
     cr, sr = np.cos(roll), np.sin(roll)
     # Pitch about camera x (down is positive), roll about camera z.
-    r_pitch = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+    r_pitch = np.array([[1.0, 0.0, 0.0], [0.0, cp, sp], [0.0, -sp, cp]])
     r_roll = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
     return base @ r_pitch @ r_roll
 

@@ -24,7 +24,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import EDGES, Dimensions, project_cuboid
+from .geometry import EDGE_FACES, EDGES, Dimensions, project_cuboid, visible_faces
 
 CHUNK = 4096
 BEHIND_CAMERA_PX = 1e5
@@ -55,9 +55,14 @@ class FrameLines(NamedTuple):
 
 def line_residuals(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
-    dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray,
+    dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``(r2, dlen)``, each ``(N, M)``, for N hypotheses and M lines (numpy reference)."""
+    """``(r2, dlen)``, each ``(N, M)``, for N hypotheses and M lines (numpy reference).
+
+    ``hidden_px2`` [px^2] is added to the squared distance of edges the
+    camera cannot see (people draw the edges they see), which breaks the
+    depth-reversal (Necker) ambiguity of a distant box.
+    """
     n, m = len(x), len(entries)
     r2 = np.empty((n, m))
     dlen = np.empty((n, m))
@@ -68,6 +73,9 @@ def line_residuals(
         hi = min(lo + CHUNK, n)
         px = project_cuboid(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims, f[lo:hi], cx, cy)
         px = np.nan_to_num(px, nan=BEHIND_CAMERA_PX)
+        if hidden_px2:
+            faces = visible_faces(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims)
+            hidden = hidden_px2 * ~(faces[:, EDGE_FACES].any(-1))  # (C, 3, 4)
         for e, cols in by_entry:
             if not len(cols):
                 continue
@@ -79,6 +87,8 @@ def line_residuals(
             same = ((a - p) ** 2).sum(-1) + ((b - q) ** 2).sum(-1)  # (C, 4, Me)
             swap = ((a - q) ** 2).sum(-1) + ((b - p) ** 2).sum(-1)
             both = np.minimum(same, swap)
+            if hidden_px2:
+                both += hidden[:, e, :, None]
             best = np.argmin(both, axis=1)  # (C, Me)
             r2[lo:hi, cols] = np.take_along_axis(both, best[:, None, :], axis=1)[:, 0, :]
             d = edges[:, :, 1, :] - edges[:, :, 0, :]

@@ -15,7 +15,7 @@ from popup.tracks import OK, Track, Tracks
 
 CAMERA = Camera(f=720.0, cx=620.0, cy=180.0, width=1242, height=375)
 HEIGHT = 6.0  # [m]
-PITCH = -0.25  # [rad] as world_from_camera_rotation takes it; this one looks down at the junction
+PITCH = 0.25  # [rad], positive looking down (popup.geometry.world_from_camera_rotation): down at the junction
 A_DIMS = Dimensions(4.2, 1.8, 1.5)
 B_DIMS = Dimensions(4.6, 1.9, 1.6)
 
