@@ -93,7 +93,8 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
     init = xosc.Init()
     act = xosc.Act("replay", xosc.ValueTrigger("start", 0, xosc.ConditionEdge.none,
                                                 xosc.SimulationTimeCondition(0, xosc.Rule.greaterThan)))
-    names = {}
+    names: dict[str, str] = {}
+    still: dict[str, float] = {}
     for a in scene.actors:
         L, W, H = a.dimensions
         name = a.id
@@ -110,6 +111,9 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
         positions = [xosc.WorldPosition(float(x), float(y), float(z), float(h))
                      for (x, y), z, h in zip(ref, a.pose[k, 2], yaw)]
         init.add_init_action(name, xosc.TeleportAction(positions[0]))
+        if len(k) == 1:  # seen once: it stands at its one pose (a polyline needs two vertices)
+            still[name] = float(scene.times[k[0]] - t0)
+            continue
         trajectory = xosc.Trajectory(f"{name}_trajectory", False)
         trajectory.add_shape(xosc.Polyline([float(t - t0) for t in scene.times[k]], positions))
         follow = xosc.FollowTrajectoryAction(trajectory, xosc.FollowingMode.position, xosc.ReferenceContext.absolute,
@@ -133,7 +137,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
     scenario = xosc.Scenario("Popup reconstruction", "popup", xosc.ParameterDeclarations(), entities, board,
                              xosc.RoadNetwork(roadfile="road.xodr"), xosc.Catalog(), osc_minor_version=2)
     scenario.write_xml(str(out / "scene.xosc"))
-    write_json(out / MARKER, {"exporter": NAME, "t0": t0, "rate": float(scene.rate), "actors": names})
+    write_json(out / MARKER, {"exporter": NAME, "t0": t0, "rate": float(scene.rate), "actors": names, "still": still})
     return out / "scene.xosc"
 
 
@@ -147,14 +151,17 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     root = ET.parse(out / "scene.xosc").getroot()
     centres = {obj.get("name"): float(obj.find(".//BoundingBox/Center").get("x"))
                for obj in root.iter("ScenarioObject")}
-    result = {}
+    vertices = {}
     for group in root.iter("ManeuverGroup"):
         name = group.find(".//Actors/EntityRef").get("entityRef")
-        rows = []
-        for v in group.iter("Vertex"):
-            w = v.find("Position/WorldPosition")
-            rows.append([float(v.get("time"))] + [float(w.get(k, 0.0)) for k in ("x", "y", "z", "h")])
-        a = np.array(rows)
+        vertices[name] = [(float(v.get("time")), v.find("Position/WorldPosition")) for v in group.iter("Vertex")]
+    for private in root.iter("Private"):
+        name = private.get("entityRef")
+        if name in meta.get("still", {}):
+            vertices[name] = [(meta["still"][name], private.find(".//TeleportAction/Position/WorldPosition"))]
+    result = {}
+    for name, rows in vertices.items():
+        a = np.array([[t] + [float(w.get(k, 0.0)) for k in ("x", "y", "z", "h")] for t, w in rows])
         yaw = np.unwrap(a[:, 4])
         xc = centres[name]
         pose = np.column_stack([a[:, 1] + xc * np.cos(yaw), a[:, 2] + xc * np.sin(yaw), a[:, 3], yaw])

@@ -36,6 +36,7 @@ reports oriented-box overlaps of the poses SUMO wrote.
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -165,16 +166,14 @@ def _actor_lanes(scene: Scene, net: Path) -> tuple[ET.Element, ET.Element]:
     """
     import warnings
 
-    import sumolib
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "rtree not available": the brute-force lane search is fast enough here
-        network = sumolib.net.readNet(str(net))
+    network = _read_net(net)
     nodes, edges = ET.Element("nodes"), ET.Element("edges")
     for a in scene.actors:
         pts = _front(a)[a.present]
         reach = 0.5 * a.dimensions.width + LANE_SLACK
-        off = [not network.getNeighboringLanes(float(x), float(y), reach) for x, y in pts]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # sumolib: "rtree not available", the brute-force search is fine here
+            off = [not network.getNeighboringLanes(float(x), float(y), reach) for x, y in pts]
         if not any(off):
             continue
         heading = a.pose[a.present, 3]
@@ -200,11 +199,20 @@ def _write_xml(root: ET.Element, path: Path) -> None:
     write_text(path, '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n")
 
 
-def _edges(net: Path) -> list[str]:
-    """Ids of the network's normal (non-internal) edges that a passenger car may use."""
+def _read_net(net: Path) -> Any:
+    """The network through sumolib (its warning that rtree is missing is silenced: lane search is small here)."""
+    import warnings
+
     import sumolib
 
-    return [e.getID() for e in sumolib.net.readNet(str(net)).getEdges() if e.allows("passenger")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sumolib.net.readNet(str(net))
+
+
+def _edges(net: Path) -> list[str]:
+    """Ids of the network's normal (non-internal) edges that a passenger car may use."""
+    return [e.getID() for e in _read_net(net).getEdges() if e.allows("passenger")]
 
 
 def export(scene: Scene, out: Path, **opts: Any) -> Path:
@@ -346,6 +354,13 @@ def replay(out: Path, mode: str | None = None, **opts: Any) -> list[str]:
     sumo_events = read_collisions(folder / "collisions.xml", meta)
     lines = [f"sumo {mode}: {meta['steps']} steps of {1.0 / meta['rate']:g} s, {len(poses)} vehicles; "
              f"fcd {folder / 'fcd.xml'}"]
+    wanted = _scene_fcd(out / "trajectories.fcd.xml")
+    got = {(k, vid): xy for k, rows in _scene_fcd(folder / "fcd.xml").items() for vid, xy in rows.items()}
+    gaps = [math.dist(xy[:2], got[k, vid][:2]) for k, rows in wanted.items() for vid, xy in rows.items()
+            if (k, vid) in got]
+    if gaps:
+        lines.append(f"largest distance from the scene's front-bumper positions: {max(gaps):.3f} m "
+                     f"({len(gaps)} vehicle steps, {sum(len(r) for r in wanted.values()) - len(gaps)} not in SUMO's output)")
     missing = sorted(set(meta["vehicles"].values()) - poses.keys())
     if missing:
         lines.append(f"vehicles missing from SUMO's output: {', '.join(missing)}")

@@ -116,9 +116,12 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 def _add_scene(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("scene", help="camera-frame tracks -> world-frame scene (popup.scene/1)")
     p.add_argument("tracks", type=Path)
-    cam = p.add_mutually_exclusive_group(required=True)
-    cam.add_argument("--camera-height", type=float, help="static camera: height above the ground [m]")
-    cam.add_argument("--ego-poses", type=Path, help="moving camera: KITTI oxts file or poses CSV")
+    p.add_argument("--camera-height", type=float,
+                   help="camera height above the ground [m]: required for a static camera; moving: default 1.65")
+    p.add_argument("--ego-poses", type=Path,
+                   help="moving camera: KITTI oxts file (.txt) or a CSV frame,x,y,z,roll,pitch,yaw of camera poses")
+    p.add_argument("--calib", type=Path, default=None,
+                   help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
     p.add_argument("--pitch", type=float, default=None, help="static camera pitch [deg, down positive]; default: estimated")
     p.add_argument("--roll", type=float, default=None, help="static camera roll [deg]; default: estimated")
     p.add_argument("--rate", type=float, default=10.0, help="scene rate [Hz]")
@@ -131,7 +134,8 @@ def _run_scene(args: argparse.Namespace) -> int:
     from .scene import build_scene_cli
 
     path = build_scene_cli(args.tracks, out=args.out, camera_height=args.camera_height, ego_poses=args.ego_poses,
-                           pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road)
+                           pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road,
+                           calib=args.calib)
     print(f"wrote {path}")
     return 0
 

@@ -47,3 +47,18 @@ def test_rear_axle_reference_and_round_trip(export):
     b = scene.actor("car-b")
     vertex = ET.parse(main).getroot().find(".//ManeuverGroup[@name='car-b_group']//Vertex/Position/WorldPosition")
     assert float(vertex.get("x")) == pytest.approx(b.pose[0, 0] - openscenario.x_center(b.dimensions.length), abs=1e-6)
+
+
+def test_an_actor_seen_once_stands_still(export, tmp_path):
+    scene, _, _ = export
+    a = scene.actor("car-a")
+    once = np.zeros_like(a.present)
+    once[5] = True
+    nan = np.full_like(a.pose, np.nan)
+    single = a._replace(present=once, pose=np.where(once[:, None], a.pose, nan))
+    main = openscenario.export(scene._replace(actors=(single, scene.actor("car-b"))), tmp_path)
+    osc = xmlschema.XMLSchema(os.path.join(SCHEMAS, "OpenSCENARIO_1_2.xsd"))
+    assert list(osc.iter_errors(str(main))) == []
+    p = openscenario.read_back(tmp_path)["car-a"]
+    assert p.times == pytest.approx([scene.times[5]])
+    assert np.abs(p.pose[0, :3] - a.pose[5, :3]).max() < 0.01
