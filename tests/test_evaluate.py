@@ -1,0 +1,99 @@
+"""The KITTI study harness: target selection, a tiny --quick evaluation, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popup.cli import main
+from popup.crowd import load_clip, simulate_kitti_sequence
+from popup.errors import InputError
+from popup.evaluate import compare, evaluate, iqr_keep, parse_conditions
+from popup.tracks import load_tracks
+
+KITTI = Path(__file__).parent / "data" / "kitti"
+
+
+def test_target_selection_is_the_documented_rule():
+    clip = load_clip(KITTI, "0000")
+    assert clip.choice.track_id == 0 and clip.choice.frames == tuple(range(0, 50, 5))
+    assert "Van" in clip.choice.reason
+    # The parked cars are excluded as not moving; short tracks as not labelled in 10 frames.
+    reasons = dict(clip.choice.excluded)
+    assert any(r.startswith("not moving") for r in reasons.values())
+    assert any(r.startswith("not labelled") for r in reasons.values())
+    truth = clip.truth.tracks[0]
+    assert truth.ok.all() and len(truth.frames) == 10
+
+
+def test_simulate_kitti_sequence_writes_annotations_and_truth(tmp_path):
+    out = tmp_path / "0012" / "annotations.json"
+    written = simulate_kitti_sequence(KITTI, "0012", out, seed=2, self_filter=0.3)
+    assert written == [out, out.parent / "truth.json"]
+    doc = json.loads(out.read_text())
+    assert doc["camera"]["f"] is None and len(doc["submissions"]) == 50
+    entries = [ln for s in doc["submissions"] for ln in s["lines"]]
+    skipped = {(s["worker"], s["frame"], ln["entry"]) for s in doc["submissions"] for ln in s["lines"]
+               if ln.get("skipped")}
+    assert len(skipped) == pytest.approx(0.3 * 150, abs=1)
+    assert len(entries) > 100
+    truth = load_tracks(out.parent / "truth.json", family="popup.truth")
+    assert truth.camera.f == pytest.approx(721.5377)
+
+
+def test_iqr_drop_and_rank_sum():
+    v = np.array([1.0, 1.1, 0.9, 1.2, 1.0, 50.0, np.nan])
+    assert iqr_keep(v).tolist() == [True, True, True, True, True, False, False]
+    r = compare(np.full(30, 1.0) + np.linspace(0, 0.1, 30), np.full(30, 2.0) + np.linspace(0, 0.1, 30), drop=True)
+    assert r["p"] < 1e-6 and r["mean_reduction_pct"] == pytest.approx(100 * (1 - 1.05 / 2.05), abs=0.1)
+
+
+@pytest.mark.slow
+def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
+    out = tmp_path / "report"
+    path = evaluate(KITTI, out, sequences=["0000", "0012"], conditions=["paper-pf:w1", "pf"], quick=True,
+                    particles=500, seed=0)
+    assert path == out / "REPORT.md"
+    results = json.loads((out / "results.json").read_text())
+    runs = results["runs"]
+    assert {r["condition"] for r in runs} == {"paper-pf:w1", "pf"}
+    assert {r["self_filter"] for r in runs} == {None, 0.5}
+    for r in runs:
+        assert len(r["position_error_m"]) == 10
+        finite = [e for e in r["position_error_m"] if e is not None]
+        assert r["coverage"] == pytest.approx(len(finite) / 10)
+        assert all(0 <= e < 150 for e in finite)
+        assert all(0 <= e <= np.pi / 2 + 1e-9 for e in r["orientation_error_rad"] if e is not None)
+    pf_cov = [r["coverage"] for r in runs if r["condition"] == "pf"]
+    assert min(pf_cov) == 1.0
+    report = path.read_text()
+    assert "popup evaluate --kitti" in report.splitlines()[5]
+    assert "| 0000 | KITTI id 0 |" in report and "held-out (0011-0020)" in report
+    for png in ("errors_by_condition.png", "height_line_error.png", "error_vs_distance.png",
+                "missing_annotations.png"):
+        assert (out / png).stat().st_size > 5000
+
+
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    base = ["evaluate", "--kitti", str(KITTI), "--out", str(tmp_path / "r")]
+    assert main(["evaluate", "--kitti", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    assert "no such KITTI tracking folder" in capsys.readouterr().err
+    assert main(base + ["--sequences", "0005"]) == 2
+    assert "label_02/0005.txt" in capsys.readouterr().err
+    assert main(base + ["--sequences", "00x5"]) == 2
+    assert "--sequences" in capsys.readouterr().err
+    assert main(base + ["--conditions", "baseline,magic"]) == 2
+    assert "unknown condition 'magic'" in capsys.readouterr().err
+    assert main(["simulate-crowd", "--kitti", str(KITTI), "--sequence", "0099", "--out", str(tmp_path / "a.json")]) == 2
+    assert "0099" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(InputError, match="--self-filter"):
+        simulate_kitti_sequence(KITTI, "0000", tmp_path / "a.json", self_filter=1.5)
+
+
+def test_parse_conditions_defaults():
+    assert "pf:no-robust" in parse_conditions(None, quick=False)
+    assert parse_conditions(["pf", "pf", "baseline"], quick=False) == ("pf", "baseline")
