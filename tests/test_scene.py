@@ -203,9 +203,10 @@ def test_cli_scene_and_its_errors(tmp_path):
     tracks = tmp_path / "tracks.json"
     save_tracks(tracks_from_world(KEY_TIMES), tracks)
     out = tmp_path / "scene.json"
-    run = _cli("scene", str(tracks), "--camera-height", "6", "--pitch", "-14.3239", "--roll", "0", "--out", str(out))
+    run = _cli("scene", str(tracks), "--camera-height", "6", "--pitch", "14.3239", "--roll", "0", "--out", str(out))
     assert run.returncode == 0, run.stderr
-    assert load_scene(out).collisions
+    built = load_scene(out)
+    assert built.collisions and built.source["pitch"] == pytest.approx(PITCH, abs=1e-6)  # --pitch is in degrees
     for args, match in [(["--camera-height", "0"], "camera-height"),
                         (["--camera-height", "-2"], "camera-height"),
                         (["--ego-poses", str(tmp_path / "none.csv")], "file not found")]:
