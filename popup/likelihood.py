@@ -10,8 +10,8 @@ length and that edge's.  Both likelihoods are built from these two numbers:
   over lines, with ``d = sqrt(r2 / 2)`` the RMS endpoint distance (the paper
   says "how close its endpoints are"; we take the RMS of the two).
 * :func:`robust_loglik`, ours: each line's two endpoints are Gaussian about the
-  matched edge's (sigma [px]) with probability ``1 - eps`` and uniform over the
-  image otherwise, so one gross line cannot dominate.
+  matched edge's (sigma [px]) with probability ``1 - eps`` and from a broad
+  Gaussian otherwise, so one gross line cannot dominate.
 
 :func:`line_residuals` is the numpy reference (chunked so temporaries stay in
 cache); :mod:`popup.fast` holds the optional numba kernel tested against it.
@@ -122,10 +122,15 @@ def paper_err(r2: NDArray, dlen: NDArray, sigma: float = 22.0) -> NDArray[np.flo
     return norm * (np.exp(-0.5 * d2 / sigma**2) + np.exp(-0.5 * dlen**2 / sigma**2)).sum(axis=1)
 
 
-def robust_loglik(r2: NDArray, sigma: float, eps: float, image_area: float) -> NDArray[np.float64]:
-    """Sum over lines of ``log((1-eps) N2(endpoints; sigma) + eps / area^2)``, shape ``(N,)``."""
+def robust_loglik(r2: NDArray, sigma: float, eps: float, sigma_out: float) -> NDArray[np.float64]:
+    """Sum over lines of ``log((1-eps) N2(sigma) + eps N2(sigma_out))`` of the endpoints, shape ``(N,)``.
+
+    The broad component (``sigma_out`` [px]) takes gross lines without letting
+    them dominate, yet still pulls a hypothesis that is far off back towards
+    the lines, which a flat outlier floor would not.
+    """
     inlier = np.log1p(-eps) - 0.5 * r2 / sigma**2 - 2.0 * np.log(2.0 * np.pi * sigma**2)
-    outlier = np.log(eps) - 2.0 * np.log(image_area)
+    outlier = np.log(eps) - 0.5 * r2 / sigma_out**2 - 2.0 * np.log(2.0 * np.pi * sigma_out**2)
     return np.logaddexp(inlier, outlier).sum(axis=1)
 
 

@@ -4,12 +4,10 @@ What it changes, each switchable in :class:`PFConfig` so the evaluation can
 measure its worth:
 
 ``shared_focal``
-    The focal length is one camera's constant.  A first pass filters each
-    target with f a per-particle *static* parameter (log-uniform prior, kept
-    diverse by Liu-West shrinkage); the final clouds are posteriors of f,
-    which are multiplied across all targets of the video (they share the
-    camera), and the final pass runs with f fixed at the combined posterior
-    mean.  Off: ``f`` is a per-particle random walk, as in the paper.
+    The focal length is one camera's constant.  It is estimated once for the
+    whole video, as the posterior mean of p(f | all lines of all targets)
+    (:func:`focal_search`), and the final pass runs with f fixed there.
+    Off: ``f`` is a per-particle random walk, as in the paper.
 ``motion``
     ``"cv"``: constant velocity in the camera's x-z plane driven by white
     acceleration noise, scaled by the real time gap between sampled frames;
@@ -21,9 +19,13 @@ measure its worth:
     computed from the filtered particle clouds' Gaussian summaries (yaw as an
     axial, mod-pi, quantity).  Off: the argmax particle of each filtered cloud.
 ``robust``
-    Each line's endpoints are Gaussian about the matched edge with an outlier
-    component uniform over the image (:func:`popup.likelihood.robust_loglik`).
+    Each line's endpoints are Gaussian about the matched edge with a broad
+    outlier component (:func:`popup.likelihood.robust_loglik`).
     Off: the paper's ERR.
+``visibility``
+    People draw the edges they can see: a line matched to a hidden edge
+    costs ``log(hidden_edge)``.  This breaks the depth-reversal (Necker)
+    ambiguity, yaw against ``pi - yaw``, that a distant box otherwise has.
 ``yaw_from_motion``
     A symmetric box's yaw is ambiguous by pi; where the smoothed track moves
     faster than ``min_speed`` roughly along its length, the heading is taken
@@ -57,9 +59,14 @@ class PFConfig(NamedTuple):
     smoother: bool = True
     robust: bool = True
     yaw_from_motion: bool = True
+    visibility: bool = True
     sigma_px: float = 8.0
     """Endpoint noise of a good line [px] (robust likelihood)."""
     outlier_prob: float = 0.15
+    outlier_px: float = 60.0
+    """Spread of a gross line's endpoints [px] (robust likelihood)."""
+    hidden_edge: float = 0.1
+    """Chance that a line is drawn on an edge the camera cannot see (visibility)."""
     accel_sigma: float = 2.0
     """White acceleration noise [m/s^2] (cv)."""
     walk_sigma: float = 3.0
@@ -74,6 +81,8 @@ class PFConfig(NamedTuple):
     """Initial velocity spread [m/s]."""
     search_particles: int = 10_000
     """Particles of the focal-length pass."""
+    focal_draws: int = 1_000
+    """Posterior draws per frame that score each focal length."""
     temper: int = 3
     uniform_fraction: float = 0.2
     min_speed: float = 1.5
@@ -90,8 +99,7 @@ class ForwardPass(NamedTuple):
     argmax: NDArray[np.float64]  # (K, 7): x, y, z, vx, vz, yaw, f of the best particle
     f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
     log_evidence: float
-    f_samples: NDArray[np.float64]  # (N,) f of the final cloud [px]
-    f_weights: NDArray[np.float64]  # (N,) their normalised weights
+    clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
 
 
 class TargetEstimate(NamedTuple):
@@ -117,10 +125,11 @@ def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArra
 
 
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
-                  area: float, config: PFConfig, residuals: Residuals) -> NDArray:
-    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries)
+                  config: PFConfig, residuals: Residuals) -> NDArray:
+    hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
+    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden)
     if config.robust:
-        return robust_loglik(r2, config.sigma_px, config.outlier_prob, area)
+        return robust_loglik(r2, config.sigma_px, config.outlier_prob, config.outlier_px)
     return np.log(paper_err(r2, dlen) + 1e-300)
 
 
@@ -147,19 +156,19 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
 
 
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
-            image_size: tuple[int, int], n: int, config: PFConfig, rng: np.random.Generator,
-            residuals: Residuals) -> ForwardPass:
+            n: int, config: PFConfig, rng: np.random.Generator,
+            residuals: Residuals, keep: int = 0) -> ForwardPass:
     """Filter one target through its frames.
 
-    ``f`` is a known focal length [px], ``"walk"`` (per-particle random walk,
-    as in the paper) or ``"static"`` (per-particle constant, kept diverse by
-    Liu-West shrinkage when resampling; its final cloud is the posterior of f).
+    ``f`` is a known focal length [px] or ``"walk"`` (a per-particle random
+    walk, as in the paper).  ``keep`` > 0 also returns that many posterior
+    draws per frame with lines (for :func:`focal_search`).
     """
     K = len(obs)
-    area = float(image_size[0] * image_size[1])
     lo, hi = np.array(BOUNDS).T
-    in_state = isinstance(f, str)
+    in_state = f == "walk"
     fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
+    clouds = []
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
     p = _initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng)
     log_w = np.zeros(n)
@@ -184,12 +193,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
         std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
         p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
         p[5] = np.mod(p[5], np.pi)
-        if in_state:
-            # Liu-West: shrink towards the mean so the kernel keeps f's variance.
-            a = 0.98
-            mu = fs @ w
-            sd = np.sqrt(max(((fs - mu) ** 2) @ w, 1e-12))
-            fs = np.clip(a * fs[idx] + (1 - a) * mu + np.sqrt(1 - a * a) * sd * rng.standard_normal(n), lo[4], hi[4])
+        fs = fs[idx]
         log_w = np.zeros(n)
 
     for k in range(first, K):
@@ -199,7 +203,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             L = np.linalg.cholesky(Q + 1e-12 * np.eye(5))
             p[:5] = F @ p[:5] + L @ rng.standard_normal((5, n))
             p[5] = np.mod(p[5] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
-            if f == "walk":
+            if in_state:
                 fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), lo[4], hi[4])
         if len(obs[k].entries):
             # The first informative frame is reached in tempered stages.
@@ -207,9 +211,14 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             for s in range(stages):
                 if s:
                     resample()
-                inc = _frame_loglik(p, fs, obs[k], dims, cx, cy, area, config, residuals) / stages
+                inc = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, residuals) / stages
                 log_z += float(np.logaddexp.reduce(log_w - np.logaddexp.reduce(log_w) + inc))
                 log_w = log_w + inc
+            if k == first:
+                # One frame says nothing about velocity: resample the pose and draw the
+                # velocity afresh from its prior, so the cloud keeps every speed.
+                resample()
+                p[[3, 4]] = config.speed_prior * rng.standard_normal((2, n))
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
         mean[k] = p[:5] @ w
@@ -220,13 +229,15 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
         yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
         i = int(np.argmax(w))
         best[k] = [*p[:6, i], fs[i]]
+        if keep and len(obs[k].entries):
+            draw = systematic_resample(log_w, rng)[:: max(n // keep, 1)]
+            clouds.append(p[:, draw].copy())
         f_stats[k] = [fs @ w, np.sqrt(max(((fs - fs @ w) ** 2) @ w, 0.0))]
         if effective_sample_size(log_w) < n / 2 and k < K - 1:
             resample()
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
-    w = np.exp(log_w - log_w.max())
-    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, log_z, fs, w / w.sum())
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, log_z, tuple(clouds))
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -266,14 +277,14 @@ def resolve_yaw(yaw: NDArray, velocity: NDArray, min_speed: float) -> NDArray:
 
 
 def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
-                    image_size: tuple[int, int], config: PFConfig, rng: np.random.Generator,
+                    config: PFConfig, rng: np.random.Generator,
                     residuals: Residuals, f_std: float = np.nan) -> TargetEstimate:
     """States for one target's frames with a known (or per-particle, if None) focal length."""
     K = len(obs)
     if not any(len(o.entries) for o in obs):
         return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool))
     times = np.array([o.time for o in obs])
-    fp = forward(obs, dims, "walk" if f is None else f, cx, cy, image_size, config.particles, config, rng,
+    fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, config, rng,
                  residuals)
     states = np.zeros((K, 5))
     std = np.zeros((K, 5))
@@ -299,33 +310,47 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
     else:
         states[:, 4] = f
         std[:, 4] = f_std
+        if np.isfinite(f_std):
+            # Positions scale with f for a box of known size: carry f's uncertainty over.
+            std[:, :3] = np.hypot(std[:, :3], states[:, :3] * f_std / f)
     return TargetEstimate(states, std, np.ones(K, dtype=bool))
 
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
-                 image_size: tuple[int, int], config: PFConfig, seed: int,
+                 config: PFConfig, seed: int,
                  residuals: Residuals) -> tuple[float, float, NDArray, NDArray]:
-    """Shared focal length [px]: ``(f, std, grid, log_posterior)``.
+    """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
-    Each target is filtered with f a per-particle static parameter; the final
-    clouds are each a posterior of f, smoothed on a log-f grid, and multiplied
-    (their logs summed) across targets, since all share the camera.
+    For a box of known size, ``(x, y, z, f) -> a (x, y, z, f)`` changes the
+    projection only through perspective, so one filter run at a reference
+    focal length ``f0`` serves every f: its posterior draws, scaled by
+    ``f / f0``, are an importance sample whose mean likelihood ratio estimates
+    each frame's Bayes factor ``p(lines | f) / p(lines | f0)``.  The factors of
+    all frames and all targets (they share the camera) are multiplied with a
+    log-uniform prior over the paper's bounds; the likelihood is often nearly
+    flat in f, and then the posterior mean stays near the prior's centre.
     """
     lo, hi = BOUNDS[4]
-    grid = np.geomspace(lo, hi, 400)
-    log_post = np.zeros(len(grid))
+    f0 = float(np.sqrt(lo * hi))
+    grid = np.geomspace(lo, hi, 21)
+    log_bf = np.zeros(len(grid))
     for i, (obs, dims) in enumerate(observations):
         rng = np.random.default_rng([seed, i, 1])
-        fp = forward(obs, dims, "static", cx, cy, image_size, config.search_particles, config, rng, residuals)
-        x = np.log(fp.f_samples)
-        mu = x @ fp.f_weights
-        sd = np.sqrt(max(((x - mu) ** 2) @ fp.f_weights, 1e-8))
-        ess = 1.0 / np.sum(fp.f_weights**2)
-        bw = max(1.06 * sd * ess ** (-0.2), 0.005)
-        dens = np.exp(-0.5 * ((np.log(grid)[:, None] - x[None, :]) / bw) ** 2) @ fp.f_weights
-        log_post += np.log(dens + 1e-300)
+        fp = forward(obs, dims, f0, cx, cy, config.search_particles, config, rng, residuals,
+                     keep=config.focal_draws)
+        informative = [o for o in obs if len(o.entries)]
+        for o, cloud in zip(informative, fp.clouds):
+            m = cloud.shape[1]
+            ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, residuals)
+            for g, fg in enumerate(grid):
+                scaled = cloud.copy()
+                scaled[:5] *= fg / f0
+                ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, residuals)
+                log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
+    fine = np.geomspace(lo, hi, 400)
+    log_post = np.interp(np.log(fine), np.log(grid), log_bf)  # log-uniform prior: flat in log f
     post = np.exp(log_post - log_post.max())
     post /= post.sum()
-    f_best = float(np.exp(np.log(grid) @ post))
-    f_std = float(np.sqrt(((grid - f_best) ** 2) @ post))
-    return f_best, f_std, grid, log_post
+    f_best = float(np.exp(np.log(fine) @ post))
+    f_std = float(np.sqrt(((fine - f_best) ** 2) @ post))
+    return f_best, f_std, fine, log_post

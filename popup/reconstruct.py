@@ -128,13 +128,13 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             usable = [(obs, t.dimensions) for t, obs in observations if any(len(o.entries) for o in obs)]
             if usable:
                 with _progress(len(usable), progress, "pf focal length") as bar:
-                    f_use, f_std, _, _ = focal_search(usable, cx, cy, (W, H), cfg, seed, residuals)
+                    f_use, f_std, _, _ = focal_search(usable, cx, cy, cfg, seed, residuals)
                     bar.update(len(usable))
                 f_est = f_use
         bar = _progress(len(observations) * n_frames, progress, "pf")
         for i, (target, obs) in enumerate(observations):
             rng = np.random.default_rng([seed, i])
-            est = estimate_target(obs, target.dimensions, f_use, cx, cy, (W, H), cfg, rng, residuals, f_std)
+            est = estimate_target(obs, target.dimensions, f_use, cx, cy, cfg, rng, residuals, f_std)
             estimates.append((est.states, est.std, est.ok))
             bar.update(n_frames)
         bar.close()
