@@ -1,0 +1,95 @@
+"""Optional numba kernel for :func:`popup.likelihood.line_residuals` (the ``fast`` extra).
+
+Same signature and results as the numpy reference (tested to rtol 1e-12):
+float64, no fast-math, ties in the edge choice go to the first edge as
+``np.argmin`` does.  Particles are split into blocks that run in parallel
+(``prange``); each particle's 8 projected corners live in a small per-block
+buffer, so nothing of size ``(N, 8, 2)`` is ever stored.  The first call
+compiles the kernel (a few seconds) and caches it on disk (``cache=True``);
+later processes load it from the cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import EDGE_FACES, EDGES, Dimensions
+from .likelihood import BEHIND_CAMERA_PX
+
+BLOCK = 256
+"""Particles per parallel work item."""
+
+
+@numba.njit(parallel=True, cache=True, fastmath=False)
+def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, line_len, hidden_px2, r2, dlen):
+    n, m = len(x), len(entries)
+    sx = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])  # KITTI devkit corner order
+    sz = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+    top = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+    half = 0.5 * np.array([length, length, width, width, height, height])
+    for blk in numba.prange((n + BLOCK - 1) // BLOCK):
+        u = np.empty(8)
+        v = np.empty(8)
+        pen = np.zeros((3, 4))  # hidden-edge penalty [px^2]
+        for i in range(blk * BLOCK, min(n, (blk + 1) * BLOCK)):
+            c = math.cos(yaw[i])
+            s = math.sin(yaw[i])
+            for k in range(8):
+                xc = 0.5 * length * sx[k]
+                zc = 0.5 * width * sz[k]
+                zk = -s * xc + c * zc + z[i]
+                if zk > 0.0:
+                    inv = f[i] / zk
+                    u[k] = (c * xc + s * zc + x[i]) * inv + cx
+                    v[k] = (-height * top[k] + y[i]) * inv + cy
+                else:
+                    u[k] = BEHIND_CAMERA_PX
+                    v[k] = BEHIND_CAMERA_PX
+            if hidden_px2:
+                along = x[i] * c - z[i] * s
+                side = x[i] * s + z[i] * c
+                yc = y[i] - 0.5 * height
+                dot = (along, -along, side, -side, yc, -yc)
+                for e in range(3):
+                    for g in range(4):
+                        f0, f1 = EDGE_FACES[e, g, 0], EDGE_FACES[e, g, 1]
+                        seen = dot[f0] + half[f0] < 0.0 or dot[f1] + half[f1] < 0.0
+                        pen[e, g] = 0.0 if seen else hidden_px2
+            for j in range(m):
+                e = entries[j]
+                px, py, qx, qy = points[j, 0, 0], points[j, 0, 1], points[j, 1, 0], points[j, 1, 1]
+                best = np.inf
+                arg = 0
+                for g in range(4):
+                    a, b = EDGES[e, g, 0], EDGES[e, g, 1]
+                    same = ((u[a] - px) ** 2 + (v[a] - py) ** 2) + ((u[b] - qx) ** 2 + (v[b] - qy) ** 2)
+                    swap = ((u[a] - qx) ** 2 + (v[a] - qy) ** 2) + ((u[b] - px) ** 2 + (v[b] - py) ** 2)
+                    val = min(same, swap) + pen[e, g]  # + 0.0 is exact: same as the reference
+                    if val < best:
+                        best = val
+                        arg = g
+                a, b = EDGES[e, arg, 0], EDGES[e, arg, 1]
+                du, dv = u[b] - u[a], v[b] - v[a]
+                r2[i, j] = best
+                dlen[i, j] = abs(math.sqrt(du * du + dv * dv) - line_len[j])
+
+
+def line_residuals_numba(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
+    dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba."""
+    x, y, z, yaw = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z, yaw))
+    n, m = len(x), len(entries)
+    f = np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=np.float64), (n,)))
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(m, 2, 2)
+    line_len = np.hypot(*(points[:, 1] - points[:, 0]).T)
+    r2 = np.empty((n, m))
+    dlen = np.empty((n, m))
+    _kernel(x, y, z, yaw, f, float(dims.length), float(dims.width), float(dims.height), float(cx), float(cy),
+            points, np.ascontiguousarray(entries, dtype=np.int64), line_len, float(hidden_px2), r2, dlen)
+    return r2, dlen
