@@ -197,7 +197,10 @@ def _add_overlay(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--annotations", type=Path, default=None, help="default: found beside the tracks")
     p.add_argument("--truth", type=Path, default=None, help="default: truth.json beside the annotations")
     p.add_argument("--interpolate", action="store_true", help="also draw the frames between annotated ones")
+    p.add_argument("--scene", type=Path, default=None, help="scene for the bird's-eye plot (default: scene.json "
+                   "beside the tracks, if any)")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.set_defaults(run=_run_overlay)
 
 
@@ -205,7 +208,7 @@ def _run_overlay(args: argparse.Namespace) -> int:
     from .overlay import overlay_cli
 
     for line in overlay_cli(args.tracks, args.out, annotations=args.annotations, truth=args.truth,
-                            interpolate=args.interpolate):
+                            interpolate=args.interpolate, scene=args.scene, force=args.force):
         print(line)
     return 0
 
@@ -215,13 +218,17 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
     p.add_argument("export", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--threshold", type=float, default=2.0, help="largest allowed discrepancy [px]")
+    p.add_argument("--annotations", type=Path, default=None, help="source frames for the MuJoCo blend "
+                   "(default: found through the scene's tracks)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.set_defaults(run=_run_verify)
 
 
 def _run_verify(args: argparse.Namespace) -> int:
     from .verify import verify_cli
 
-    ok, lines = verify_cli(args.export, args.out, threshold_px=args.threshold)
+    ok, lines = verify_cli(args.export, args.out, threshold_px=args.threshold, annotations=args.annotations,
+                           force=args.force)
     for line in lines:
         print(line)
     return 0 if ok else 1
