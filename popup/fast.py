@@ -12,13 +12,19 @@ later processes load it from the cache.
 from __future__ import annotations
 
 import math
+import os
 
-import numba
-import numpy as np
-from numpy.typing import NDArray
+# Numba's OpenMP workers otherwise spin between calls and take a core from the
+# numpy work around the kernel: measured 3.3 s against 1.1 s for a 10-frame pf
+# clip on 2 cores.  Only takes effect if OpenMP is not loaded yet.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from .geometry import EDGE_FACES, EDGES, Dimensions
-from .likelihood import BEHIND_CAMERA_PX
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+from .geometry import EDGE_FACES, EDGES, Dimensions  # noqa: E402
+from .likelihood import BEHIND_CAMERA_PX  # noqa: E402
 
 BLOCK = 256
 """Particles per parallel work item."""
