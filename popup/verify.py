@@ -202,8 +202,7 @@ def project_boxes(pose: NDArray, dims, rotation: NDArray, centre: NDArray, camer
 def _in_view(px: NDArray, camera: Camera) -> NDArray[np.bool_]:
     """Boxes ``(m, 8, 2)`` wholly in front of the camera whose projection meets the image."""
     finite = np.all(np.isfinite(px), axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        lo, hi = np.nanmin(px, axis=1), np.nanmax(px, axis=1)
+    lo, hi = px.min(axis=1), px.max(axis=1)  # NaN where not finite: then no comparison holds
     meets = (hi[:, 0] >= 0) & (lo[:, 0] <= camera.width) & (hi[:, 1] >= 0) & (lo[:, 1] <= camera.height)
     return finite & meets
 
@@ -413,6 +412,8 @@ def verify_cli(export_dir: Path, out: Path, threshold_px: float = 2.0, annotatio
     from .birdseye import plot_birdseye
 
     start = time.perf_counter()
+    if Path(out).exists() and not force:
+        raise InputError(out, "", "output folder exists (use --force to replace it)")
     verification, scene, folders = verify_export(Path(export_dir), threshold_px)
     ann = source_annotations(scene, Path(export_dir) / "scene.json", annotations)
     with output_folder(Path(out), force=force) as tmp:

@@ -1,0 +1,182 @@
+"""The render-back check: real exports, real read-backs (SUMO runs, USD stages, MuJoCo, highway-env).
+
+Broken conventions are made either by running an exporter with one of its
+conversions swapped for a wrong one (monkeypatched for the export only; the
+read-back is the exporter's real one) or by editing the files an exporter
+wrote.  Scenes: the scene builder's KITTI 0001 scene (ground truth, oxts ego
+poses) and the crossing scene of ``exporter_scenes`` (a weaving car, so yaw
+matters).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from exporter_scenes import SAMPLE, crossing_scene, kitti_scene
+from popup.cli import main
+from popup.errors import InputError
+from popup.export import MARKER, export_scene, exporter_names
+from popup.files import write_json
+from popup.scene import save_scene
+from popup.scene_builder import build_scene
+from popup.tracks import load_tracks, save_tracks
+from popup.verify import verify_cli, verify_export
+
+ALL = exporter_names()
+
+
+def _export(tmp: Path, scene, names: list[str]) -> Path:
+    save_scene(scene, tmp / "scene.json")
+    export_scene(tmp / "scene.json", tmp / "export", names)
+    return tmp / "export"
+
+
+def _checks(verification) -> dict:
+    return {c.name: c for c in verification.checks}
+
+
+@pytest.fixture(scope="module")
+def kitti_export(tmp_path_factory) -> Path:
+    return _export(tmp_path_factory.mktemp("kitti"), kitti_scene(), ALL)
+
+
+def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
+    assert set(ALL) >= {"sumo", "mujoco", "usd", "openscenario", "highway", "kitti"}
+    v, scene, _ = verify_export(kitti_export, progress=False)
+    assert v.ok
+    assert v.frames == tuple(range(31))
+    checks = _checks(v)
+    assert set(checks) == set(ALL)
+    for name, c in checks.items():
+        assert c.error is None and not c.missing, name
+        assert len(c.rows) == 3 * 31, name  # the three parked cars in all 31 frames; the ego is never in view
+        assert c.worst.max_px < 1.0, (name, c.worst)
+    assert checks["sumo"].height_gap_m is not None  # SUMO is planar; the KITTI boxes are not all at z = 0
+
+    ok, lines = verify_cli(kitti_export, tmp_path / "verify", annotations=SAMPLE / "annotations.json")
+    assert ok and lines[-3] == "verify: all exports agree with the scene"
+    renders = sorted((tmp_path / "verify" / "mujoco").glob("*.png"))
+    assert len(renders) == 31
+    blend = cv2.imread(str(renders[30]))
+    source = cv2.imread(str(SAMPLE / "frames" / "000030.png"))
+    assert blend.shape == source.shape == (375, 1242, 3)
+    # Below the text and away from the boxes the picture is half render, half video.
+    from exporters.mujoco import render_frames
+
+    render = render_frames(kitti_export / "mujoco", [30])[30][:, :, ::-1].astype(float)
+    patch = np.s_[300:370, 900:1200]
+    np.testing.assert_allclose(blend[patch], 0.5 * render[patch] + 0.5 * source[patch], atol=1.5)
+    rows = (tmp_path / "verify" / "discrepancy.csv").read_text().splitlines()
+    assert len(rows) == 1 + len(ALL) * 93
+    assert (tmp_path / "verify" / "birdseye.png").stat().st_size > 10_000
+
+
+def test_scene_is_checked_against_its_tracks(tmp_path):
+    """A level static camera: the scene's boxes reproject onto the tracks' to well under a pixel."""
+    truth = load_tracks(SAMPLE / "truth.json", family="popup.truth")
+    save_tracks(truth._replace(format="popup.tracks/1"), tmp_path / "tracks.json")
+    tracks = load_tracks(tmp_path / "tracks.json")
+    scene = build_scene(tracks, camera_height=1.65, pitch=0.0, roll=0.0, tracks_path=tmp_path / "tracks.json")
+    v, _, _ = verify_export(_export(tmp_path, scene, ["kitti"]), progress=False)
+    assert v.ok
+    assert len(v.scene_check.rows) == 3 * 31
+    assert v.scene_check.worst.max_px < 0.01
+
+
+def test_sumo_with_the_yaw_sign_flipped_is_caught(tmp_path, monkeypatch):
+    import exporters.sumo as sumo
+
+    monkeypatch.setattr(sumo, "sumo_angle", lambda yaw: np.mod(90.0 + np.degrees(yaw), 360.0))
+    export = _export(tmp_path, crossing_scene(), ["sumo", "usd"])
+    monkeypatch.undo()
+    v, _, _ = verify_export(export, progress=False)
+    assert not v.ok
+    checks = _checks(v)
+    assert not checks["usd"].failures(v.threshold_px)
+    car1 = [r.max_px for r in checks["sumo"].rows if r.actor == "car-1"]
+    car2 = [r.max_px for r in checks["sumo"].rows if r.actor == "car-2"]
+    assert max(car1) < 0.1  # heading along +x: yaw 0 is its own mirror image
+    assert min(car2) > 20.0  # heading along +y: turned end for end
+    failures = checks["sumo"].failures(v.threshold_px)
+    assert failures and all(f.startswith("FAIL sumo: car-2 frame ") for f in failures)
+    assert main(["verify", str(export), "--out", str(tmp_path / "v")]) == 1
+
+
+def test_sumo_with_the_front_bumper_forgotten_is_caught(tmp_path, monkeypatch):
+    import exporters.sumo as sumo
+
+    monkeypatch.setattr(sumo, "_front", lambda actor: actor.pose[:, :2].copy())
+    export = _export(tmp_path, crossing_scene(), ["sumo"])
+    monkeypatch.undo()
+    v, _, _ = verify_export(export, progress=False)
+    sumo_check = _checks(v)["sumo"]
+    assert not v.ok
+    assert {r.actor for r in sumo_check.rows if r.max_px > 10.0} == {"car-1", "car-2"}
+    assert any(line.startswith("FAIL sumo: car-1 frame") for line in v.summary())
+
+
+def test_usd_camera_aperture_offset_with_the_wrong_sign_is_caught(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    scene = crossing_scene()
+    export = _export(tmp_path, scene, ["usd", "mujoco"])
+    stage = Usd.Stage.Open(str(export / "usd" / "scene.usda"))
+    offset = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera")).GetHorizontalApertureOffsetAttr()
+    offset.Set(-offset.Get())
+    stage.GetRootLayer().Save()
+    v, _, _ = verify_export(export, progress=False)
+    checks = _checks(v)
+    assert not checks["mujoco"].failures(v.threshold_px)
+    # Every corner moves sideways by twice the principal point's offset from the centre.
+    shift = 2 * (scene.camera.camera.width / 2 - scene.camera.camera.cx)
+    np.testing.assert_allclose([r.max_px for r in checks["usd"].rows], shift, atol=0.05)
+    np.testing.assert_allclose([r.mean_px for r in checks["usd"].rows], shift, atol=0.05)
+    assert checks["usd"].failures(v.threshold_px)[0].startswith("FAIL usd: car-1 frame 0 ")
+
+
+def test_mujoco_trajectories_with_the_yaw_sign_flipped_are_caught(tmp_path):
+    export = _export(tmp_path, crossing_scene(), ["mujoco"])
+    path = export / "mujoco" / "trajectories.npz"
+    with np.load(path) as npz:
+        traj = {k: npz[k] for k in npz.files}
+    assert list(traj["bodies"][1:]) == ["car-1", "car-2"]  # body 0 is the camera rig
+    traj["mocap_quat"][1:, :, 3] *= -1.0  # (w, 0, 0, sin(yaw/2)) -> the mirror yaw
+    np.savez(path, **traj)
+    v, _, _ = verify_export(export, progress=False)
+    failing = {line.split(":")[1].split()[0] for line in _checks(v)["mujoco"].failures(v.threshold_px)}
+    assert failing == {"car-2"}
+
+
+def test_an_unreadable_export_fails_its_check_and_the_others_still_run(tmp_path):
+    export = _export(tmp_path, crossing_scene(), ["openscenario", "highway"])
+    (export / "openscenario" / "scene.xosc").write_text("<OpenSCENARIO>")
+    v, _, _ = verify_export(export, progress=False)
+    checks = _checks(v)
+    assert checks["openscenario"].error is not None
+    assert checks["openscenario"].failures(v.threshold_px)[0].startswith("FAIL openscenario: read-back failed")
+    assert not checks["highway"].failures(v.threshold_px)
+    assert not v.ok
+
+
+def test_bad_input_is_one_clear_error(tmp_path, kitti_export):
+    with pytest.raises(InputError, match="export folder not found"):
+        verify_export(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    save_scene(crossing_scene(), tmp_path / "empty" / "scene.json")
+    with pytest.raises(InputError, match="no exporter folders"):
+        verify_export(tmp_path / "empty")
+    (tmp_path / "empty" / "x").mkdir()
+    write_json(tmp_path / "empty" / "x" / MARKER, {"exporter": "carla"})
+    with pytest.raises(InputError, match=r"popup_export.json: exporter: .*'carla'"):
+        verify_export(tmp_path / "empty")
+    with pytest.raises(InputError, match="--threshold"):
+        verify_export(kitti_export, threshold_px=0.0)
+    (tmp_path / "taken").mkdir()
+    assert main(["verify", str(kitti_export), "--out", str(tmp_path / "taken")]) == 2
+    assert list((tmp_path / "taken").iterdir()) == []
+    assert main(["verify", str(tmp_path / "nowhere"), "--out", str(tmp_path / "v")]) == 2
+    assert not (tmp_path / "v").exists()
