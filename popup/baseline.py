@@ -4,9 +4,10 @@ For each frame the lines of each entry are averaged (endpoints matched to the
 first line's direction first), and the box state ``(x, y, z, yaw, f)`` is
 found that minimises the summed squared distance [px^2] between the averaged
 lines' endpoints and the corners of their best-matching projected edges,
-within the paper's bounds (:data:`BOUNDS`).  L-BFGS-B (scipy) is restarted
-from a grid of yaws and focal lengths, starting depth from the height line
-(``z = f H / h``), plus seeded random starts; the best fit wins.  A frame in
+within the paper's bounds (:data:`BOUNDS`).  Candidate starts are a grid of
+yaws and focal lengths with depth from the height line (``z = f H / h``) plus
+seeded random states; L-BFGS-B (scipy) is restarted from the ``restarts``
+candidates of lowest cost, and the best fit wins.  A frame in
 which any whole entry is missing is ``underdetermined``: three averaged lines
 are the least that fix the five unknowns.
 """
@@ -27,11 +28,13 @@ BOUNDS = ((-30.0, 30.0), (-4.0, 4.0), (1.0, 140.0), (0.0, np.pi), (500.0, 1000.0
 
 
 class BaselineConfig(NamedTuple):
-    yaw_starts: int = 4
+    yaw_starts: int = 12
     """Yaws tried as starts, evenly spaced in [0, pi)."""
     f_starts: tuple[float, ...] = (550.0, 700.0, 900.0)
     """Focal lengths tried as starts [px] when f is unknown."""
-    random_starts: int = 4
+    random_starts: int = 64
+    restarts: int = 5
+    """Candidate starts (best by cost) from which L-BFGS-B runs."""
 
 
 class BaselineFit(NamedTuple):
@@ -96,14 +99,15 @@ def fit_frame(obs: FrameLines, dims: Dimensions, f: float | None, cx: float, cy:
         y0 = np.clip((v_bottom - cy) * z0 / f0, *BOUNDS[1])
         for yaw0 in (np.arange(config.yaw_starts) + 0.5) * np.pi / config.yaw_starts:
             starts.append([x0, y0, z0, yaw0, f0])
-    starts = [(np.asarray(s0) - lo) / np.where(span > 0, span, 1.0) for s0 in starts]
-    starts += list(rng.random((config.random_starts, 5)))
+    starts = (np.array(starts) - lo) / np.where(span > 0, span, 1.0)
+    starts = np.clip(np.vstack([starts, rng.random((config.random_starts, 5))]), 1e-6, 1.0 - 1e-6)
+    starts = starts[np.argsort(costs(starts))[: config.restarts]]
     unit = [(0.0, 1.0)] * 5
 
     best = None
     for u0 in starts:
-        res = minimize(cost_and_gradient, np.clip(u0, 1e-6, 1.0 - 1e-6), jac=True, method="L-BFGS-B", bounds=unit,
-                       options={"ftol": 1e-11, "gtol": 1e-8, "maxiter": 300})
+        res = minimize(cost_and_gradient, u0, jac=True, method="L-BFGS-B", bounds=unit,
+                       options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 400})
         if best is None or res.fun < best.fun:
             best = res
     return BaselineFit(lo + span * best.x, float(best.fun), True)

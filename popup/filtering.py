@@ -32,8 +32,8 @@ MIN_SETS = 3
 MIN_LINES = 4
 IQR_FACTOR = 1.5
 OVERLAP_MIN = 0.5
-IQR_FLOOR = {"length": 0.05, "angle": np.radians(2.0)}
-"""Smallest IQR used: 5% of the median length, 2 degrees of angle."""
+IQR_FLOOR = {"length": 0.08, "angle": np.radians(5.0)}
+"""Smallest IQR used: 8% of the median length, 5 degrees of angle (a 1-px wobble on a 20-px line)."""
 
 
 class DroppedSet(NamedTuple):

@@ -1,0 +1,42 @@
+# Set-up and the two jobs the README opens with.  `make demo` and `make test`
+# each install everything they need first: Debian packages (as root, or with
+# sudo) and the Python packages into .venv.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
+
+.PHONY: demo test system-packages install evaluate bench clean
+
+demo: install
+	MUJOCO_GL=egl $(VENV)/bin/popup demo --out out/demo
+
+test: install
+	MUJOCO_GL=egl $(PY) -m pytest -q
+
+# Debian packages: headless MuJoCo rendering (EGL, OSMesa) and Chromium for the web-app tests.
+system-packages:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $$missing; \
+	fi
+
+install: system-packages $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+# The full KITTI study (needs the KITTI tracking training labels, calib and oxts).
+KITTI ?= ../shared/data/kitti_tracking
+evaluate: install
+	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out eval-report --force
+
+bench: install
+	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf out eval-report .pytest_cache

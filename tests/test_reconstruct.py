@@ -1,0 +1,137 @@
+"""The three estimators recover real KITTI boxes from zero-noise lines; missing entries; seeds; output files.
+
+Tolerances: with exact lines and a known focal length every method's optimum is
+the true box, so the baseline (a local optimiser) must land within 3 cm and
+0.2 deg.  The particle filters are limited by their particle clouds and their
+likelihood widths (pf: sigma 8 px on a car ~100 px long, i.e. a few per cent of
+depth), hence decimetre tolerances.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import perfect_annotations, position_errors
+from popup.annotations import load_annotations, save_annotations
+from popup.cli import main
+from popup.geometry import orientation_error
+from popup.paper_pf import PaperPFConfig, window_frames
+from popup.pf import PFConfig
+from popup.reconstruct import reconstruct
+
+FAST_PF = PFConfig(particles=4000, search_particles=3000)
+
+
+def _drop_entry(ann, frame_pos, entry):
+    frame = ann.video.frames[frame_pos].index
+    return ann._replace(submissions=tuple(
+        s._replace(lines=tuple(ln for ln in s.lines if ln.entry != entry)) if s.frame == frame else s
+        for s in ann.submissions))
+
+
+def test_baseline_recovers_kitti_boxes_to_centimetres(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)  # one set per frame: every line on its edge
+    tracks = reconstruct(ann, "baseline", progress=False).tracks
+    est, truth = tracks.tracks[0], clip_0000.truth.tracks[0]
+    assert all(s == "ok" for s in est.status)
+    assert np.max(position_errors(est, truth)) < 0.03
+    assert np.degrees(np.max(orientation_error(truth.states[:, 3], est.states[:, 3]))) < 0.2
+
+
+def test_baseline_estimates_the_focal_length_from_exact_lines(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=2)
+    tracks = reconstruct(ann, "baseline", progress=False).tracks
+    err = position_errors(tracks.tracks[0], clip_0000.truth.tracks[0])
+    assert tracks.camera.f == pytest.approx(721.54, rel=0.02)
+    assert np.median(err) < 0.1
+
+
+def test_pf_with_a_known_focal_length(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=10, f_known=True)
+    est = reconstruct(ann, "pf", progress=False, options=FAST_PF).tracks.tracks[0]
+    truth = clip_0000.truth.tracks[0]
+    err = position_errors(est, truth)
+    assert np.median(err) < 0.3 and np.max(err) < 0.8
+    assert np.degrees(np.median(orientation_error(truth.states[:, 3], est.states[:, 3]))) < 3.0
+    assert np.all(est.std[:, :3] > 0)
+
+
+def test_pf_with_an_unknown_focal_length_stays_within_ten_percent_of_depth(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=10)
+    tracks = reconstruct(ann, "pf", progress=False, options=FAST_PF).tracks
+    truth = clip_0000.truth.tracks[0]
+    err = position_errors(tracks.tracks[0], truth)
+    assert np.all(err < 0.1 * truth.states[:, 2])
+    assert tracks.camera.f == pytest.approx(721.54, rel=0.1)
+
+
+def test_missing_entries_leave_the_baseline_underdetermined_but_not_the_filters(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)
+    ann = _drop_entry(_drop_entry(ann, 3, 2), 6, 1)  # no height in frame 3, no width in frame 6
+    truth = clip_0000.truth.tracks[0]
+    base = reconstruct(ann, "baseline", progress=False).tracks.tracks[0]
+    assert base.status[3] == base.status[6] == "underdetermined" and np.isnan(base.states[3]).all()
+    assert sum(s == "ok" for s in base.status) == len(base.status) - 2
+    w1 = reconstruct(ann, "paper-pf", window=1, particles=3000, progress=False).tracks.tracks[0]
+    assert w1.status[3] == "underdetermined"
+    pf = reconstruct(ann, "pf", progress=False, options=FAST_PF).tracks.tracks[0]
+    w3 = reconstruct(ann, "paper-pf", window=3, particles=20000, progress=False).tracks.tracks[0]
+    for est, tol in ((pf, 0.8), (w3, 3.0)):
+        assert est.status[3] == est.status[6] == "ok"
+        err = position_errors(est, truth)
+        assert err[3] < tol and err[6] < tol, (est, err)
+
+
+def test_windows_are_centred_and_end_on_their_frame():
+    assert window_frames(4, 10, 3) == [3, 5, 4]
+    assert window_frames(0, 10, 3) == [2, 1, 0]
+    assert window_frames(9, 10, 5) == [5, 6, 7, 8, 9]
+    assert window_frames(5, 10, 10)[-1] == 5 and len(window_frames(5, 10, 10)) == 10
+    assert window_frames(2, 10, 1) == [2]
+
+
+def test_seeds_make_results_reproducible(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=10)
+    cfg = PaperPFConfig(particles=2000, window=3)
+    a = reconstruct(ann, "paper-pf", seed=1, progress=False, options=cfg).tracks
+    b = reconstruct(ann, "paper-pf", seed=1, progress=False, options=cfg).tracks
+    c = reconstruct(ann, "paper-pf", seed=2, progress=False, options=cfg).tracks
+    np.testing.assert_array_equal(a.tracks[0].states, b.tracks[0].states)
+    assert not np.array_equal(a.tracks[0].states, c.tracks[0].states)
+    p1 = reconstruct(ann, "pf", seed=4, progress=False, options=FAST_PF).tracks
+    p2 = reconstruct(ann, "pf", seed=4, progress=False, options=FAST_PF).tracks
+    np.testing.assert_array_equal(p1.tracks[0].states, p2.tracks[0].states)
+
+
+def test_several_targets_share_one_camera(clip_0000):
+    ann = perfect_annotations(clip_0000, workers=10)
+    twin = ann.targets[0]._replace(id="twin")
+    subs = ann.submissions + tuple(s._replace(target="twin") for s in ann.submissions)
+    both = ann._replace(targets=ann.targets + (twin,), submissions=subs)
+    tracks = reconstruct(both, "pf", progress=False, options=FAST_PF).tracks
+    assert [t.target for t in tracks.tracks] == [ann.targets[0].id, "twin"]
+    for t in tracks.tracks:
+        np.testing.assert_allclose(t.states[:, 4], tracks.camera.f)
+
+
+def test_cli_writes_tracks_and_filtering_in_the_published_format(tmp_path, clip_0000, capsys):
+    ann = perfect_annotations(clip_0000, workers=10)
+    path = tmp_path / "annotations.json"
+    save_annotations(ann, path)
+    assert load_annotations(path).video == ann.video
+    out = tmp_path / "out"
+    code = main(["reconstruct", str(path), "--method", "paper-pf", "--window", "3", "--particles", "2000",
+                 "--seed", "0", "--out", str(out), "--quiet"])
+    assert code == 0
+    doc = json.loads((out / "tracks.json").read_text())
+    assert doc["format"] == "popup.tracks/1" and doc["method"] == "paper-pf"
+    assert doc["params"]["particles"] == 2000 and doc["params"]["window"] == 3 and doc["params"]["seed"] == 0
+    assert set(doc["camera"]) == {"f", "cx", "cy", "image_size"}
+    state = doc["tracks"][0]["states"][0]
+    assert set(state) == {"frame", "time", "status", "x", "y", "z", "yaw", "f", "std", "lines_used"}
+    assert set(state["std"]) == {"x", "y", "z", "yaw", "f"}
+    assert len(doc["tracks"][0]["states"]) == len(ann.video.frames)
+    filtering = json.loads((out / "filtering.json").read_text())
+    assert filtering["counts"]["sets"] == len(ann.submissions)
+    assert "wrote" in capsys.readouterr().out
