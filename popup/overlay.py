@@ -48,7 +48,7 @@ from .annotations import Annotations, load_annotations
 from .errors import InputError
 from .files import output_folder, read_json, write_text
 from .filtering import FilterReport, filter_outliers
-from .geometry import EDGES, ENTRIES, FRONT_FACE, Camera, Dimensions, project_cuboid
+from .geometry import EDGES, ENTRIES, FRONT_FACE, Camera, Dimensions, cuboid_corners, project_points
 from .likelihood import line_residuals
 from .tracks import Track, Tracks, load_tracks
 
@@ -113,16 +113,22 @@ class OverlayResult(NamedTuple):
 
 # --- finding the inputs ---------------------------------------------------------------
 
-def find_annotations(tracks_path: Path, source: dict[str, Any] | None = None) -> Path | None:
-    """The annotations behind a tracks file: beside it, else named by a scene's ``source``."""
-    beside = Path(tracks_path).parent / "annotations.json"
-    if beside.exists():
-        return beside
-    if source is None and (Path(tracks_path).parent / "scene.json").exists():
-        doc = read_json(Path(tracks_path).parent / "scene.json")
+def find_annotations(tracks_path: Path, tracks: Tracks, source: dict[str, Any] | None = None) -> Path | None:
+    """The annotations behind a tracks file: ``annotations.json`` beside it, else the file named by the
+    tracks' ``params.annotations``, else by a scene's ``source.annotations`` (``source`` or the
+    ``scene.json`` beside the tracks); relative names resolve from the working folder, then the tracks' folder.
+    """
+    folder = Path(tracks_path).parent
+    if (folder / "annotations.json").exists():
+        return folder / "annotations.json"
+    if source is None and (folder / "scene.json").exists():
+        doc = read_json(folder / "scene.json")
         source = doc.get("source") if isinstance(doc, dict) else None
-    named = (source or {}).get("annotations")
-    return resolve_path(named, [Path(tracks_path).parent]) if isinstance(named, str) else None
+    for named in (tracks.params.get("annotations"), (source or {}).get("annotations")):
+        found = resolve_path(named, [folder]) if isinstance(named, str) else None
+        if found is not None:
+            return found
+    return None
 
 
 def resolve_path(name: str, folders: list[Path]) -> Path | None:
@@ -199,10 +205,10 @@ def box_pixels(state: NDArray, dims: Dimensions, camera: Camera) -> NDArray[np.f
     if not np.all(np.isfinite(state)):
         return None
     x, y, z, yaw, f = state
-    px = project_cuboid(x, y, z, yaw, dims, f, camera.cx, camera.cy)
-    depth_ok = np.all(np.isfinite(px))
-    near = project_cuboid(x, y, z - MIN_DEPTH, yaw, dims, f, camera.cx, camera.cy)
-    return px if depth_ok and np.all(np.isfinite(near)) else None
+    corners = cuboid_corners(x, y, z, yaw, dims)
+    if corners[:, 2].min() < MIN_DEPTH:
+        return None
+    return project_points(corners, f, camera.cx, camera.cy)
 
 
 # --- drawing ---------------------------------------------------------------------------
@@ -406,11 +412,13 @@ def write_video(path: Path, images: Iterable[NDArray], size: tuple[int, int], fp
     pad_w, pad_h = w % 2, h % 2
     writer = imageio_ffmpeg.write_frames(str(path), (w + pad_w, h + pad_h), fps=fps, codec="libx264",
                                          pix_fmt_out="yuv420p", macro_block_size=2, quality=VIDEO_QUALITY,
-                                         ffmpeg_log_level="error", output_params=["-preset", "veryfast", "-movflags", "+faststart"])
+                                         ffmpeg_log_level="error",
+                                         output_params=["-preset", "veryfast", "-movflags", "+faststart"])
     writer.send(None)
     try:
         for im in images:
-            writer.send(np.ascontiguousarray(cv2.copyMakeBorder(im, 0, pad_h, 0, pad_w, cv2.BORDER_CONSTANT)[:, :, ::-1]))
+            padded = cv2.copyMakeBorder(im, 0, pad_h, 0, pad_w, cv2.BORDER_CONSTANT)
+            writer.send(np.ascontiguousarray(padded[:, :, ::-1]))
     finally:
         writer.close()
 
@@ -463,10 +471,10 @@ def overlay_cli(tracks_path: Path, out: Path, annotations: Path | None = None, t
     tracks_path = Path(tracks_path)
     tracks = load_tracks(tracks_path)
     if annotations is None:
-        annotations = find_annotations(tracks_path)
+        annotations = find_annotations(tracks_path, tracks)
         if annotations is None:
-            raise InputError(tracks_path, "", "cannot find the annotations: none beside the tracks file and no "
-                             "scene naming them; pass --annotations")
+            raise InputError(tracks_path, "", "cannot find the annotations: none beside the tracks file, "
+                             "none named by the tracks or a scene; pass --annotations")
     ann = load_annotations(annotations)
     if not ann.video.frames:
         raise InputError(annotations, "video.frames", "expected at least one frame")

@@ -342,8 +342,9 @@ def verify_export(export_dir: Path, threshold_px: float = 2.0, progress: bool = 
     if tracks_path is not None:
         scene_check = check_scene_against_tracks(scene, load_tracks(tracks_path))
     else:
-        notes.append(f"note: the scene's tracks ({scene.source.get('tracks')}) were not found; "
-                     "the scene itself was not checked against them")
+        named = scene.source.get("tracks")
+        why = f"the scene's tracks ({named}) were not found" if named else "the scene names no tracks file"
+        notes.append(f"note: {why}; the scene itself was not checked against tracks")
     for name, folder, module in tqdm(folders, desc="verify", unit="export", file=sys.stderr,
                                      disable=not progress, leave=False):
         start = time.perf_counter()
@@ -381,7 +382,7 @@ def render_mujoco(scene: Scene, folder: Path, frames: NDArray, out: Path, ann: A
     row_of = {int(f): j for j, f in enumerate(ref.frames)}
     out.mkdir()
     cars = [a for a in scene.actors if a.kind != "ego"]
-    for frame, rgb in images.items():
+    for frame, rgb in tqdm(images.items(), desc="mujoco blend", unit="frame", file=sys.stderr, leave=False):
         source = read_frame(frame_image(ann, frame) if ann is not None else None, (cam.width, cam.height))
         img = cv2.addWeighted(rgb[:, :, ::-1], MUJOCO_ALPHA, source, 1.0 - MUJOCO_ALPHA, 0.0)
         j = row_of.get(frame)
@@ -402,7 +403,8 @@ def source_annotations(scene: Scene, scene_path: Path, annotations: Path | None)
 
     if annotations is None:
         tracks_path = find_tracks(scene, scene_path)
-        annotations = find_annotations(tracks_path, scene.source) if tracks_path is not None else None
+        annotations = (find_annotations(tracks_path, load_tracks(tracks_path), scene.source)
+                       if tracks_path is not None else None)
     return load_annotations(annotations) if annotations is not None else None
 
 

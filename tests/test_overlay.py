@@ -221,3 +221,14 @@ def test_bad_input_is_one_clear_error_and_nothing_is_written(sample, tmp_path):
                  "--out", str(tmp_path / "exists")])
     assert code == 2
     assert list((tmp_path / "exists").iterdir()) == []
+
+
+def test_annotations_named_by_the_tracks_are_found(sample, tmp_path):
+    _, tracks, _, _, _ = sample
+    save_tracks(tracks._replace(params={"annotations": str(SAMPLE / "annotations.json")}), tmp_path / "tracks.json")
+    assert main(["overlay", str(tmp_path / "tracks.json"), "--out", str(tmp_path / "o")]) == 0
+    assert len(list((tmp_path / "o" / "frames").glob("*.png"))) == 7  # the annotated frames only
+    cap = cv2.VideoCapture(str(tmp_path / "o" / "overlay.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 7
+    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(2.0)  # the sampling rate of the annotated frames
+    cap.release()
