@@ -57,11 +57,11 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
         if not len(present):
             continue
         xy = actor.pose[present, :2]
-        ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.5, zorder=3, path_effects=_outline(), label=actor.id)
+        ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.5, zorder=3, path_effects=_outline(3.0), label=actor.id)
         prints = footprints(actor)
         for j, k in enumerate(present[::every]):
             ax.add_patch(Polygon(prints[k], closed=True, fill=j == 0, facecolor=colour, edgecolor="black"
-                                 if j == 0 else colour, lw=1.0, alpha=0.9, zorder=4))
+                                 if j == 0 else colour, lw=1.2, zorder=4, path_effects=_outline(2.2)))
         ax.annotate(actor.id, xy[0], textcoords="offset points", xytext=(4, 6), fontsize=8, zorder=6)
 
     cam = scene.camera.position[:, :2]
@@ -95,7 +95,8 @@ def _rgb(bgr: tuple[int, int, int]) -> tuple[float, float, float]:
     return bgr[2] / 255, bgr[1] / 255, bgr[0] / 255
 
 
-def _outline() -> list:
+def _outline(width: float) -> list:
+    """A dark stroke of ``width`` [pt] under a line, so light colours read on the grey road."""
     from matplotlib import patheffects
 
-    return [patheffects.withStroke(linewidth=3, foreground="black")]
+    return [patheffects.withStroke(linewidth=width, foreground="#202020")]

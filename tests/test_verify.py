@@ -75,6 +75,21 @@ def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
     assert (tmp_path / "verify" / "birdseye.png").stat().st_size > 10_000
 
 
+CRASH = SAMPLE.parent / "synthetic-crash"
+
+
+@pytest.mark.skipif(not (CRASH / "scene.json").exists(), reason="scenes/synthetic-crash is not in this checkout")
+def test_clean_synthetic_crash_export_verifies_under_one_pixel(tmp_path):
+    export_scene(CRASH / "scene.json", tmp_path / "export", ALL)
+    v, scene, _ = verify_export(tmp_path / "export", progress=False)
+    assert v.ok
+    assert v.frames == tuple(range(46))
+    for c in v.checks:
+        assert c.error is None and not c.missing, c.name
+        assert len(c.rows) == 2 * 46, c.name  # both cars in view in every frame 0-45
+        assert c.worst.max_px < 1.0, (c.name, c.worst)
+
+
 def test_scene_is_checked_against_its_tracks(tmp_path):
     """A level static camera: the scene's boxes reproject onto the tracks' to well under a pixel."""
     truth = load_tracks(SAMPLE / "truth.json", family="popup.truth")
