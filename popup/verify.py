@@ -54,7 +54,7 @@ from .annotations import Annotations, load_annotations
 from .errors import InputError
 from .export import MARKER, exporter, exporter_names
 from .files import output_folder, read_json, write_text
-from .geometry import Camera, project_cuboid, project_points
+from .geometry import Camera, Dimensions, project_cuboid, project_points
 from .scene import ActorPoses, CameraTrack, Scene, box_corners_world, load_scene
 from .tracks import Tracks, load_tracks
 
@@ -190,7 +190,8 @@ def camera_at(track: CameraTrack, scene_times: NDArray, t: NDArray) -> tuple[NDA
     return rot.as_matrix(), centre
 
 
-def project_boxes(pose: NDArray, dims, rotation: NDArray, centre: NDArray, camera: Camera) -> NDArray[np.float64]:
+def project_boxes(pose: NDArray, dims: Dimensions, rotation: NDArray, centre: NDArray,
+                  camera: Camera) -> NDArray[np.float64]:
     """Projected corners ``(m, 8, 2)`` [px] of world poses ``(m, 4)``; NaN where a corner is nearer than MIN_DEPTH."""
     corners = box_corners_world(pose, dims)  # (m, 8, 3)
     cam = np.einsum("mki,mij->mkj", corners - centre[:, None, :], rotation)  # R^T (p - C)
@@ -418,12 +419,18 @@ def verify_cli(export_dir: Path, out: Path, threshold_px: float = 2.0, annotatio
         raise InputError(out, "", "output folder exists (use --force to replace it)")
     verification, scene, folders = verify_export(Path(export_dir), threshold_px)
     ann = source_annotations(scene, Path(export_dir) / "scene.json", annotations)
+    ok = verification.ok
     with output_folder(Path(out), force=force) as tmp:
         extra = []
         if "mujoco" in folders:
-            extra = render_mujoco(scene, folders["mujoco"], np.array(verification.frames), tmp / "mujoco", ann)
+            try:
+                extra = render_mujoco(scene, folders["mujoco"], np.array(verification.frames), tmp / "mujoco", ann)
+            except InputError:
+                raise
+            except Exception as exc:  # no GL, a broken model: the picture is missing, so the check fails
+                extra, ok = [f"FAIL mujoco: offscreen render failed: {type(exc).__name__}: {exc}"], False
         plot_birdseye(scene, tmp / "birdseye.png")
         lines = verification.summary() + extra + [f"wrote {Path(out)} in {time.perf_counter() - start:.1f} s"]
         write_text(tmp / "discrepancy.csv", _csv(verification))
         write_text(tmp / "summary.txt", "\n".join(lines) + "\n")
-    return verification.ok, lines
+    return ok, lines
