@@ -31,7 +31,9 @@ drawn on top as wireframes for comparison.
 
 Outputs (one folder, built under a temporary name): ``discrepancy.csv``
 (exporter, actor, frame, time, largest and mean corner distance [px]),
-``summary.txt`` (the printed lines), ``mujoco/*.png`` and ``birdseye.png``.
+``per_frame.csv`` (per source frame, each exporter's largest discrepancy
+[px]), ``summary.txt`` (the printed lines), ``mujoco/*.png`` and
+``birdseye.png``.
 """
 
 from __future__ import annotations
@@ -371,6 +373,21 @@ def _csv(verification: Verification) -> str:
     return buf.getvalue()
 
 
+def _per_frame_csv(verification: Verification) -> str:
+    """One row per source frame: the largest discrepancy over the actors [px] in one column per exporter."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame"] + [c.name for c in verification.checks])
+    worst: dict[tuple[str, int], float] = {}
+    for c in verification.checks:
+        for r in c.rows:
+            worst[c.name, r.frame] = max(worst.get((c.name, r.frame), 0.0), r.max_px)
+    for frame in verification.frames:
+        w.writerow([frame] + [f"{worst[c.name, frame]:.4f}" if (c.name, frame) in worst else ""
+                              for c in verification.checks])
+    return buf.getvalue()
+
+
 def render_mujoco(scene: Scene, folder: Path, frames: NDArray, out: Path, ann: Annotations | None) -> list[str]:
     """MuJoCo's offscreen render of ``frames`` through the exported camera, blended over the source frames."""
     from .overlay import PNG_PARAMS, TRACK_COLOURS, draw_box, draw_text, frame_image, read_frame
@@ -432,5 +449,6 @@ def verify_cli(export_dir: Path, out: Path, threshold_px: float = 2.0, annotatio
         plot_birdseye(scene, tmp / "birdseye.png")
         lines = verification.summary() + extra + [f"wrote {Path(out)} in {time.perf_counter() - start:.1f} s"]
         write_text(tmp / "discrepancy.csv", _csv(verification))
+        write_text(tmp / "per_frame.csv", _per_frame_csv(verification))
         write_text(tmp / "summary.txt", "\n".join(lines) + "\n")
     return ok, lines

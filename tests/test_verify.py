@@ -72,6 +72,8 @@ def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
     np.testing.assert_allclose(blend[patch], 0.5 * render[patch] + 0.5 * source[patch], atol=1.5)
     rows = (tmp_path / "verify" / "discrepancy.csv").read_text().splitlines()
     assert len(rows) == 1 + len(ALL) * 93
+    per_frame = (tmp_path / "verify" / "per_frame.csv").read_text().splitlines()
+    assert per_frame[0] == "frame," + ",".join(sorted(ALL)) and len(per_frame) == 32
     assert (tmp_path / "verify" / "birdseye.png").stat().st_size > 10_000
 
 
