@@ -128,9 +128,9 @@ class Verification(NamedTuple):
         if sc is not None and sc.worst is not None:
             w = sc.worst
             word = "WARN" if w.max_px > self.threshold_px else "ok"
-            out.append(f"{SCENE:>12}: {word} the scene against its tracks at the annotated frames: max "
-                       f"{w.max_px:.3f} px ({w.actor}, frame {w.frame}), {len(sc.rows)} boxes (reported, not "
-                       "failed: the scene builder stands boxes upright on the world's ground)")
+            out.append(f"{SCENE:>12}: {word} max {w.max_px:.3f} px ({w.actor}, frame {w.frame}) against its "
+                       f"tracks, {len(sc.rows)} boxes at the annotated frames (reported, never failed: the scene "
+                       "stands boxes upright on its ground, so a tilted camera shows here)")
         for c in self.checks:
             w = c.worst
             if c.error is not None:
