@@ -1,0 +1,377 @@
+"""The ``scenes/synthetic-crash`` sample scene: a two-car collision at a junction seen by a traffic camera.
+
+:func:`make_synthetic_crash` is the entry point; regenerate the scene with::
+
+    python -m popup.synthetic scenes/synthetic-crash --force
+
+The ground truth is a world-frame kinematic model (the world frame of
+:mod:`popup.geometry`: origin on the ground under the camera, +x its forward
+direction, z up):
+
+- a fixed, level camera :data:`CAMERA_HEIGHT` above the ground with the
+  pinhole :data:`CAMERA` (a 1280x720 traffic camera, 65 degrees wide);
+- two perpendicular roads crossing at :data:`JUNCTION`, 45 degrees to the
+  camera's view; each car keeps to the right-hand lane of its road;
+- both cars drive at constant speeds (``car-2`` runs the red light) until
+  ``car-2`` hits ``car-1``'s left side at :data:`COLLISION_TIME` (first
+  contact of the boxes, by construction and checked on a 1 ms grid);
+- after the contact the cars' velocities blend linearly over
+  :data:`CRUSH_TIME` into their common (momentum-conserving, perfectly
+  plastic) velocity, so their boxes interpenetrate by the crush depth; then
+  they slide together at :data:`SLIDE_DECELERATION` to rest.  Headings stay
+  constant (no spin).
+
+The frames are that truth scene rendered through the camera by the MuJoCo
+exporter (its model with the crossing road's surface added) at the frames
+sampled at 2 fps; the crowd simulator (:func:`popup.crowd.simulate_crowd`,
+:meth:`~popup.crowd.CrowdModel.paper`, seed 0) annotates them; both cars are
+targets, fully visible (no occlusion labels), with no other vehicle to
+mistake them for.
+
+Camera-frame truth (``truth.json``) is Popup's KITTI-style state (bottom
+centre in the camera frame, ``rotation_y``).
+
+Why a level camera only 3.5 m up: the estimators assume a level camera a
+few metres above the road (the paper's bounds, :data:`popup.baseline.BOUNDS`:
+the bottom centre within 4 m of the optical axis vertically and 30 m
+sideways; the pf's motion model lets the bottom centre's camera-frame height
+wander by only 0.1 m/sqrt(s), while under a pitched camera it changes with
+depth), and the focal-length search does not reach beyond 1000 px.  A camera
+higher than 4 m, or pitched down, is reconstructed wrongly by them today.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .annotations import CameraSpec, save_annotations
+from .crowd import CrowdModel, simulate_crowd
+from .errors import InputError
+from .export import exporter
+from .files import output_folder, write_text
+from .geometry import Camera, Dimensions, project_cuboid, world_from_camera_rotation, yaw_camera_from_world
+from .scene import CAR, Actor, CameraTrack, Road, Scene, save_scene, scene_collisions
+from .tracks import OK, Track, Tracks, save_tracks
+
+NAME = "synthetic-crash"
+CAMERA = Camera(f=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
+"""The traffic camera's pinhole [px]: 1280x720, focal length 1000 px (65 degrees horizontal field of view)."""
+CAMERA_HEIGHT = 3.5
+"""Height of the level camera above the road [m] (a camera on a signal pole)."""
+FOCAL_KNOWN = True
+"""Whether the annotations give the focal length (a calibrated traffic camera) or leave it to be estimated."""
+FPS = 10.0
+"""Video frame rate [Hz]."""
+SAMPLE_STEP = 5
+"""Every 5th frame is sampled for annotation: 2 fps, as in the paper's study."""
+LAST_FRAME = 40
+"""The clip is frames 0..40 (4.0 s); frames 0, 5, ..., 40 are annotated (9 frames)."""
+JUNCTION = np.array([22.0, 0.0])
+"""Where the two roads' centrelines cross [m, world]."""
+LANE_WIDTH = 3.5
+"""[m]"""
+ROAD_REACH = 70.0
+"""Half length of each road [m]."""
+COLLISION_TIME = 3.45
+"""First contact of the two cars [s from frame 0]."""
+CRUSH_TIME = 0.12
+"""Duration of the impact [s]: the cars' velocities blend into their common velocity."""
+SLIDE_DECELERATION = 7.0
+"""Deceleration of the locked pair after the impact [m/s^2] (tyres sliding on dry asphalt)."""
+HIT_OFFSET = 0.9
+"""How far ahead of car-1's centre the centre of car-2's front hits car-1's left side [m]."""
+STEP = 1e-3
+"""Integration step of the kinematic model [s]."""
+SKY = (150, 185, 220)
+"""RGB painted where the render shows nothing (MuJoCo's black background above the horizon)."""
+
+
+class CarPlan(NamedTuple):
+    """One car of the crash: heading [rad, world], speed before the impact [m/s], mass [kg] and its
+    bottom centre at the first contact [m]."""
+
+    id: str
+    dimensions: Dimensions
+    heading: float
+    speed: float
+    mass: float
+    contact_xy: NDArray[np.float64]
+
+
+class Motion(NamedTuple):
+    """World-frame bottom-centre positions ``(n, 2)`` [m] and velocities ``(n, 2)`` [m/s] at ``times`` (n,)."""
+
+    times: NDArray[np.float64]
+    xy: NDArray[np.float64]
+    velocity: NDArray[np.float64]
+
+
+def _unit(angle: float) -> NDArray[np.float64]:
+    return np.array([math.cos(angle), math.sin(angle)])
+
+
+def crash_plan() -> tuple[CarPlan, CarPlan]:
+    """The two cars, placed so that car-2's front face meets car-1's left side at :data:`COLLISION_TIME`.
+
+    Car-1 comes from the far left towards the camera's right (heading -135
+    degrees), car-2 from the far right (heading 135 degrees); each keeps half
+    a lane to the right of its road's centreline.
+    """
+    dims1, dims2 = Dimensions(4.6, 1.8, 1.45), Dimensions(4.4, 1.8, 1.55)
+    h1, h2 = math.radians(-135.0), math.radians(135.0)
+    u1, u2 = _unit(h1), _unit(h2)
+    left1 = _unit(h1 + math.pi / 2)  # car-1's left side faces car-2's approach: left1 == -u2
+    # car-1 on its lane: J + w/2 u2 + s1 u1; car-2: J - w/2 u1 + s2 u2 (right-hand traffic).
+    # At contact: c2 - c1 = (W1/2 + L2/2) left1 + HIT_OFFSET u1.
+    s1 = -LANE_WIDTH / 2 - HIT_OFFSET
+    s2 = LANE_WIDTH / 2 - (dims1.width / 2 + dims2.length / 2)
+    c1 = JUNCTION + LANE_WIDTH / 2 * u2 + s1 * u1
+    c2 = JUNCTION - LANE_WIDTH / 2 * u1 + s2 * u2
+    assert np.allclose(c2 - c1, (dims1.width / 2 + dims2.length / 2) * left1 + HIT_OFFSET * u1)
+    return CarPlan("car-1", dims1, h1, 8.5, 1400.0, c1), CarPlan("car-2", dims2, h2, 10.0, 1550.0, c2)
+
+
+def crash_motion(plans: tuple[CarPlan, ...], end: float) -> list[Motion]:
+    """Both cars' motion on a :data:`STEP` grid from 0 to ``end`` [s] (velocities piecewise linear in time)."""
+    n = int(round(end / STEP)) + 1
+    t = np.arange(n) * STEP
+    k_c = int(round(COLLISION_TIME / STEP))
+    before = [np.tile(p.speed * _unit(p.heading), (n, 1)) for p in plans]
+    impact = [v[k_c] for v in before]
+    common = sum(p.mass * v for p, v in zip(plans, impact)) / sum(p.mass for p in plans)
+    after = t - COLLISION_TIME
+    blend = np.clip(after / CRUSH_TIME, 0.0, 1.0)[:, None]
+    slide = np.clip(1.0 - SLIDE_DECELERATION * np.clip(after - CRUSH_TIME, 0.0, None) / np.linalg.norm(common),
+                    0.0, 1.0)[:, None]
+    out = []
+    for p, v, v0 in zip(plans, before, impact):
+        v_after = np.where(after[:, None] <= CRUSH_TIME, v0 + (common - v0) * blend, common * slide)
+        vel = np.where(after[:, None] <= 0, v, v_after)
+        # Trapezoid integration (exact for piecewise-linear velocity), anchored at the contact position.
+        travelled = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * STEP, axis=0)])
+        out.append(Motion(t, p.contact_xy + travelled - travelled[k_c], vel))
+    return out
+
+
+def _actor(plan: CarPlan, motion: Motion, k: NDArray) -> Actor:
+    """A truth actor at grid indices ``k``; the truth has no uncertainty (std NaN)."""
+    n = len(k)
+    pose = np.column_stack([motion.xy[k], np.zeros(n), np.full(n, plan.heading)])
+    speed = motion.velocity[k] @ _unit(plan.heading)
+    return Actor(plan.id, CAR, plan.dimensions, np.ones(n, bool), pose, speed, np.zeros(n), np.full((n, 3), np.nan))
+
+
+def first_contact(plans: tuple[CarPlan, ...], motions: list[Motion]) -> float:
+    """First footprint overlap of the two cars on the :data:`STEP` grid [s]."""
+    k = np.arange(len(motions[0].times))
+    found = scene_collisions([_actor(p, m, k) for p, m in zip(plans, motions)], motions[0].times)
+    return found[0].time if found else math.nan
+
+
+def roads() -> tuple[Road, Road]:
+    """The two crossing roads (one lane each way), centrelines through :data:`JUNCTION` along car-1's and
+    car-2's headings."""
+    return tuple(Road(JUNCTION + np.outer([-ROAD_REACH, ROAD_REACH], _unit(p.heading)), LANE_WIDTH, 1, 1, None)
+                 for p in crash_plan())  # type: ignore[return-value]
+
+
+def camera_pose() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The camera's centre ``(3,)`` [m] and world_from_camera rotation ``(3, 3)`` (level: no pitch or roll)."""
+    return np.array([0.0, 0.0, CAMERA_HEIGHT]), world_from_camera_rotation(0.0, 0.0)
+
+
+def truth_scene() -> Scene:
+    """The ground truth as a ``popup.scene/1`` scene at the video's frames (10 Hz); road: car-1's."""
+    plans = crash_plan()
+    motions = crash_motion(plans, LAST_FRAME / FPS)
+    frames = np.arange(LAST_FRAME + 1)
+    times = frames / FPS
+    k = np.rint(times / STEP).astype(int)
+    actors = tuple(_actor(p, m, k) for p, m in zip(plans, motions))
+    centre, rotation = camera_pose()
+    n = len(times)
+    camera = CameraTrack(CAMERA, np.tile(centre, (n, 1)), np.tile(rotation, (n, 1, 1)))
+    source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.synthetic", "fps": FPS,
+              "camera": "static", "camera_height": CAMERA_HEIGHT, "pitch": 0.0, "roll": 0.0,
+              "first_contact": round(first_contact(plans, motions), 6)}
+    return Scene(FPS, times, frames.astype(float), camera, actors, roads()[0], scene_collisions(actors, times), source)
+
+
+def truth_tracks(scene: Scene, frames: NDArray | None = None) -> Tracks:
+    """The scene's actors as camera-frame ``popup.truth/1`` tracks at ``frames`` (default: every frame)."""
+    centre, rotation = scene.camera.position[0], scene.camera.rotation[0]
+    k = np.arange(len(scene.times)) if frames is None else np.searchsorted(scene.frames, frames)
+    tracks = []
+    for a in scene.actors:
+        states = np.empty((len(k), 5))
+        states[:, :3] = (a.pose[k, :3] - centre) @ rotation  # R^T (p - c), row-wise
+        states[:, 3] = yaw_camera_from_world(a.pose[k, 3], rotation)
+        states[:, 4] = CAMERA.f
+        tracks.append(Track(a.id, a.dimensions, scene.frames[k].astype(np.int64), scene.times[k], states,
+                            np.full_like(states, np.nan), (OK,) * len(k), np.zeros(len(k), dtype=np.int64)))
+    return Tracks("synthetic-ground-truth", {"generator": "popup.synthetic"}, CAMERA, tuple(tracks),
+                  format="popup.truth/1")
+
+
+def _graft_crossing_road(model: Path, crossing: Path) -> None:
+    """Copy the road geoms of the MJCF ``crossing`` into ``model``, 1 mm lower (no z-fighting at the junction)."""
+    tree = ET.parse(model)
+    world = tree.getroot().find("worldbody")
+    ground = [g for g in world if g.get("name") == "ground"][0]
+    at = list(world).index(ground) + 1
+    for geom in ET.parse(crossing).getroot().find("worldbody"):
+        name = geom.get("name", "")
+        if name.startswith("road/"):
+            x, y, z = (float(v) for v in geom.get("pos").split())
+            geom.set("name", "crossing/" + name.removeprefix("road/"))
+            geom.set("pos", f"{x:.9g} {y:.9g} {z - 0.001:.9g}")
+            world.insert(at, geom)
+            at += 1
+    tree.write(model)
+
+
+def render_video(scene: Scene, frames: NDArray, work: Path) -> dict[int, NDArray[np.uint8]]:
+    """RGB images ``(H, W, 3)`` of ``frames`` rendered by the MuJoCo exporter, with the crossing road added
+    and the empty background painted :data:`SKY`."""
+    mujoco = exporter("mujoco")
+    model_dir, crossing_dir = work / "model", work / "crossing"
+    model_dir.mkdir()
+    crossing_dir.mkdir()
+    model = mujoco.export(scene, model_dir)
+    crossing = mujoco.export(scene._replace(road=roads()[1]), crossing_dir)
+    _graft_crossing_road(model, crossing)
+    images = mujoco.render_frames(model_dir, frames)
+    for rgb in images.values():
+        rgb[~rgb.any(axis=-1)] = SKY
+    return images
+
+
+def _check_in_view(truth: Tracks) -> None:
+    """Every box corner inside the image at every frame (the scene is designed so; a guard for edits)."""
+    for tr in truth.tracks:
+        px = project_cuboid(*tr.states[:, :4].T, tr.dimensions, CAMERA.f, CAMERA.cx, CAMERA.cy)
+        inside = (px[..., 0] >= 0) & (px[..., 0] <= CAMERA.width) & (px[..., 1] >= 0) & (px[..., 1] <= CAMERA.height)
+        if not inside.all():
+            raise AssertionError(f"{tr.target} leaves the image at frames {tr.frames[~inside.all(axis=1)]}")
+
+
+def readme(scene: Scene, truth: Tracks) -> str:
+    """The scene folder's README.md."""
+    plans = crash_plan()
+    c = scene.collisions[0]
+    dist = {tr.target: np.linalg.norm(tr.states[:, :3], axis=1) for tr in truth.tracks}
+    sampled = ", ".join(str(f) for f in range(0, LAST_FRAME + 1, SAMPLE_STEP))
+    cars = "\n".join(
+        f"| `{p.id}` | {p.dimensions.length:g} x {p.dimensions.width:g} x {p.dimensions.height:g} | {p.mass:g} | "
+        f"{math.degrees(p.heading):.0f} | {p.speed:g} ({p.speed * 3.6:.0f} km/h) | "
+        f"{dist[p.id][0]:.0f} → {dist[p.id][-1]:.0f} |" for p in plans)
+    focal = ("given in the annotations (`camera.f`), as it is for a calibrated traffic camera" if FOCAL_KNOWN
+             else "left to the estimator (`camera.f` null)")
+    return f"""# Sample scene: a synthetic two-car crash at a junction (static traffic camera)
+
+Synthetic data with a known ground truth, made by `popup/synthetic.py` (seeded, reproducible):
+
+```
+python -m popup.synthetic scenes/{NAME} --force
+```
+
+**True collision time: {COLLISION_TIME:.2f} s** after frame 0 (first contact of the two boxes, at world
+({c.position[0]:.1f}, {c.position[1]:.1f}) m); the 10 Hz truth scene `scene.json` first shows an overlap at its
+step t = {c.time:.2f} s.
+
+| file | what it is |
+|---|---|
+| `frames/000000.png` … `{LAST_FRAME:06d}.png` | the {LAST_FRAME // SAMPLE_STEP + 1} annotated frames ({sampled}: every {SAMPLE_STEP}th frame of a {FPS:g} fps video, i.e. 2 fps as in the paper): the truth scene rendered offscreen through the traffic camera by the MuJoCo exporter (`exporters/mujoco.py`, car meshes; the crossing road's surface added to its model, the empty background above the horizon painted sky blue) |
+| `truth.json` | ground truth (`popup.truth/1`, camera frame: bottom centre, `rotation_y`) of `car-1` and `car-2` at every video frame 0-{LAST_FRAME} |
+| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is {focal} |
+| `scene.json` | the ground truth as a world-frame scene (`popup.scene/1`, 10 Hz, road: `car-1`'s), with its collision analysis |
+
+## The camera
+
+A fixed, level traffic camera {CAMERA_HEIGHT:g} m above the road (no pitch, no roll), {CAMERA.width}x{CAMERA.height} px,
+focal length {CAMERA.f:g} px, principal point at the image centre.  It looks along world +x; the two perpendicular
+two-lane roads ({LANE_WIDTH:g} m lanes, right-hand traffic) cross {JUNCTION[0]:g} m ahead, both at 45° to the view.
+Reconstruct it and build the scene from the camera's height (pitch and roll estimated by the scene builder):
+
+```
+popup reconstruct scenes/{NAME}/annotations.json --out out/{NAME}
+popup scene out/{NAME}/tracks.json --camera-height {CAMERA_HEIGHT:g} --out out/{NAME}/scene.json
+```
+
+Why level and only {CAMERA_HEIGHT:g} m up, not a mast-arm camera 6-8 m up looking down: the estimators assume a
+level camera a few metres above the road (the paper's bounds keep the bottom centre within 4 m of the optical
+axis vertically and 30 m sideways; the pf lets its camera-frame height drift by only 0.1 m/√s, while under a
+pitched camera it changes with depth).  An elevated, pitched camera is reconstructed wrongly by them today.
+
+## The crash
+
+| car | length x width x height [m] | mass [kg] | heading [deg, world] | speed [m/s] | distance from the camera, first → last frame [m] |
+|---|---|---|---|---|---|
+{cars}
+
+`car-1` crosses from the far left, `car-2` from the far right (running the red light); both keep their speed
+until `car-2`'s front hits `car-1`'s left side {HIT_OFFSET:g} m ahead of its centre.  During the {CRUSH_TIME:g} s
+impact both velocities blend linearly into the common, momentum-conserving velocity (a perfectly plastic impact;
+the boxes interpenetrate by the crush depth); then the locked pair slides at {SLIDE_DECELERATION:g} m/s² to rest.
+Headings stay constant (no spin).  The generator checks the first contact on a 1 ms grid.
+
+## Licence
+
+Generated data, no third-party content; same licence as the code.
+"""
+
+
+def make_synthetic_crash(out: str | Path, force: bool = False, seed: int = 0) -> Path:
+    """Write the scene folder ``out`` (see the module docstring); returns the annotations path."""
+    out = Path(out)
+    scene = truth_scene()
+    if abs(scene.source["first_contact"] - COLLISION_TIME) > 2 * STEP:
+        raise AssertionError(f"first contact at {scene.source['first_contact']} s, designed {COLLISION_TIME} s")
+    truth = truth_tracks(scene)
+    sampled = np.arange(0, LAST_FRAME + 1, SAMPLE_STEP)
+    crowd_truth = truth_tracks(scene, sampled)
+    _check_in_view(crowd_truth)
+    with output_folder(out, force=force) as tmp:
+        with tempfile.TemporaryDirectory() as work:
+            images = render_video(scene, sampled, Path(work))
+        (tmp / "frames").mkdir()
+        paths = {}
+        for frame, rgb in images.items():
+            paths[frame] = tmp / "frames" / f"{frame:06d}.png"
+            cv2.imwrite(str(paths[frame]), rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        ann = simulate_crowd(crowd_truth, (CAMERA.width, CAMERA.height), model=CrowdModel.paper(), seed=seed,
+                             frame_images=paths, fps=FPS, video_id=NAME)
+        ann = ann._replace(camera=CameraSpec(CAMERA.f if FOCAL_KNOWN else None, CAMERA.cx, CAMERA.cy))
+        save_annotations(ann, tmp / "annotations.json")
+        save_tracks(truth, tmp / "truth.json")
+        save_scene(scene, tmp / "scene.json")
+        write_text(tmp / "README.md", readme(scene, truth))
+    return out / "annotations.json"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m popup.synthetic OUT [--force]``: write the synthetic-crash sample scene."""
+    parser = argparse.ArgumentParser(prog="python -m popup.synthetic", description=main.__doc__)
+    parser.add_argument("out", type=Path, help="scene folder, e.g. scenes/synthetic-crash")
+    parser.add_argument("--force", action="store_true", help="replace an existing folder")
+    args = parser.parse_args(argv)
+    try:
+        print(f"wrote {make_synthetic_crash(args.out, force=args.force)}")
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
