@@ -8,6 +8,7 @@ exit code is 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -58,7 +59,10 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
                          engine=args.engine, progress=not args.quiet)
     args.out.mkdir(parents=True, exist_ok=True)
-    save_tracks(result.tracks, args.out / "tracks.json")
+    # Where the lines came from, relative to tracks.json, so overlays can find the frames.
+    params = {**result.tracks.params,
+              "annotations": os.path.relpath(args.annotations.resolve(), args.out.resolve())}
+    save_tracks(result.tracks._replace(params=params), args.out / "tracks.json")
     write_json(args.out / "filtering.json", result.filtering.to_json())
     for line in result.summary():
         print(line)

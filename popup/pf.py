@@ -32,8 +32,9 @@ measure its worth:
     pointing along the motion (relative to the camera: right for a static
     camera; the scene builder re-resolves with ego motion when it is known).
 
-Other fixed choices: the first informative frame is reached by likelihood
-tempering (``temper`` stages with resample and kernel roughening), the
+Other fixed choices: each frame's likelihood is taken by adaptive tempering
+(at most ``temper`` stages, each as large as keeps half the particles
+effective, with resampling and kernel roughening between them), the
 initial cloud mixes the paper's bounds-uniform prior with a proposal from the
 height lines (``z = f H / h``); resampling is systematic when the effective
 sample size drops below half.
@@ -83,7 +84,8 @@ class PFConfig(NamedTuple):
     """Particles of the focal-length pass."""
     focal_draws: int = 1_000
     """Posterior draws per frame that score each focal length."""
-    temper: int = 3
+    temper: int = 8
+    """Most tempering stages per frame."""
     uniform_fraction: float = 0.2
     min_speed: float = 1.5
     """[m/s] below this yaw is not resolved from motion."""
@@ -155,6 +157,17 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
     return p
 
 
+def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
+    """Particles in the mode of particle ``i``: within 3 scaled units in position and 30 deg in yaw.
+
+    Scales: 1 m across, 0.3 m vertically, 10% of the depth along the view.
+    """
+    scale = np.array([1.0, 0.3, 0.1 * max(p[2, i], 1.0)])
+    d2 = (((p[:3] - p[:3, i : i + 1]) / scale[:, None]) ** 2).sum(axis=0)
+    dyaw = np.abs(np.angle(np.exp(2j * (p[5] - p[5, i])))) / 2
+    return (d2 < 9.0) & (dyaw < np.radians(30.0))
+
+
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
             residuals: Residuals, keep: int = 0) -> ForwardPass:
@@ -189,8 +202,11 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
         idx = systematic_resample(log_w, rng)
-        h = (4.0 / (n * 8)) ** (1.0 / 10)  # Silverman's factor for 6 dimensions
+        # Roughen the pose only (Silverman's factor for 4 dimensions): jittering the
+        # velocities too would keep them from ever being learnt.
+        h = (4.0 / (n * 6)) ** (1.0 / 8)
         std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
+        std[[3, 4]] = 0.0
         p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
         p[5] = np.mod(p[5], np.pi)
         fs = fs[idx]
@@ -206,14 +222,26 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             if in_state:
                 fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), lo[4], hi[4])
         if len(obs[k].entries):
-            # The first informative frame is reached in tempered stages.
-            stages = config.temper if k == first else 1
-            for s in range(stages):
-                if s:
+            # Adaptive tempering: take the frame's likelihood in the largest powers that
+            # keep half the particles effective, resampling and roughening between them.
+            done = 0.0
+            for stage in range(config.temper):
+                if stage:
                     resample()
-                inc = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, residuals) / stages
-                log_z += float(np.logaddexp.reduce(log_w - np.logaddexp.reduce(log_w) + inc))
-                log_w = log_w + inc
+                ll = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, residuals)
+                phi = 1.0 - done
+                if stage < config.temper - 1 and effective_sample_size(log_w + phi * ll) < n / 2:
+                    lo_phi, hi_phi = 0.0, phi
+                    for _ in range(12):
+                        mid = 0.5 * (lo_phi + hi_phi)
+                        lo_phi, hi_phi = (mid, hi_phi) if effective_sample_size(log_w + mid * ll) >= n / 2 \
+                            else (lo_phi, mid)
+                    phi = max(lo_phi, 1e-3)
+                log_z += float(np.logaddexp.reduce(log_w - np.logaddexp.reduce(log_w) + phi * ll))
+                log_w = log_w + phi * ll
+                done += phi
+                if done >= 1.0 - 1e-9:
+                    break
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
@@ -221,14 +249,18 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
                 p[[3, 4]] = config.speed_prior * rng.standard_normal((2, n))
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
-        mean[k] = p[:5] @ w
-        d = p[:5] - mean[k][:, None]
-        cov[k] = (d * w) @ d.T
-        c2 = np.sum(w * np.exp(2j * p[5]))
-        yaw[k] = np.mod(0.5 * np.angle(c2), np.pi)
-        yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
         i = int(np.argmax(w))
         best[k] = [*p[:6, i], fs[i]]
+        # Summarise the mode that holds the best particle: the cloud can keep a second
+        # mode (another depth, the mirrored yaw) and its plain mean would fall between.
+        wl = w * _near(p, i)
+        wl /= wl.sum()
+        mean[k] = p[:5] @ wl
+        d = p[:5] - mean[k][:, None]
+        cov[k] = (d * wl) @ d.T
+        c2 = np.sum(wl * np.exp(2j * p[5]))
+        yaw[k] = np.mod(0.5 * np.angle(c2), np.pi)
+        yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
         if keep and len(obs[k].entries):
             draw = systematic_resample(log_w, rng)[:: max(n // keep, 1)]
             clouds.append(p[:, draw].copy())
