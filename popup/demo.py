@@ -1,0 +1,261 @@
+"""``popup demo``: the whole flow on the shipped sample scenes, with where each output is and key numbers.
+
+:func:`run_demo` is the entry point.  For each scene under ``scenes/`` it runs
+the stages the commands run, in order, into ``<out>/<scene>/``:
+
+=============  =====================================================  ======================================
+stage          function                                               writes
+=============  =====================================================  ======================================
+reconstruct    :func:`popup.reconstruct.reconstruct` (pf)             ``tracks.json``, ``filtering.json``
+scene          :func:`popup.scene.build_scene_cli`                    ``scene.json``
+export         :func:`popup.export.export_scene` (every exporter)     ``export/<exporter>/``
+replay         :func:`popup.export.replay_export` (SUMO, MuJoCo)      ``export/sumo/replay-traci/`` ...
+overlay        :func:`popup.overlay.overlay_cli`                      ``overlay/``
+verify         :func:`popup.verify.verify_cli`                        ``verify/``
+=============  =====================================================  ======================================
+
+The camera of each scene is placed as its :data:`RECIPES` entry says
+(``kitti-0001``: moving, from its KITTI ego poses; ``synthetic-crash``: a
+static camera of known height).  The key numbers -- position error against
+the scene's ``truth.json``, and the first collision as the scene, SUMO and
+MuJoCo report it beside the true one (the sample's own ``scene.json``) -- go
+to ``<out>/summary.json`` and into the returned lines.
+
+The demo owns its output folder: a folder it wrote before (it holds
+``summary.json`` with ``"format": "popup.demo/1"``) is replaced; any other
+existing, non-empty folder is refused.  On failure nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+from importlib import import_module
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .annotations import load_annotations
+from .errors import InputError
+from .export import export_scene, exporter, exporter_names, replay_export
+from .files import read_json, write_json
+from .reconstruct import reconstruct
+from .scene import build_scene_cli, load_scene
+from .synthetic import CAMERA_HEIGHT
+from .tracks import Tracks, load_tracks, save_tracks
+
+FORMAT = "popup.demo/1"
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+"""The shipped sample scenes."""
+REPLAYED = ("sumo", "mujoco")
+"""Exporters whose simulator the demo runs."""
+
+
+class Recipe(NamedTuple):
+    """How a sample scene's camera is placed: a static camera's height [m], or ego-pose and calib files."""
+
+    camera_height: float | None = None
+    ego_poses: str | None = None
+    calib: str | None = None
+
+
+RECIPES = {
+    "kitti-0001": Recipe(ego_poses="oxts.txt", calib="calib.txt"),
+    "synthetic-crash": Recipe(camera_height=CAMERA_HEIGHT),
+}
+
+
+class Collisions(NamedTuple):
+    """First collision time [s] of a scene by each reporter (None: none reported or no such reporter)."""
+
+    truth: float | None
+    scene: float | None
+    sumo: float | None  # SUMO's own collision detection
+    sumo_boxes: float | None  # oriented-box overlap of the poses SUMO wrote
+    mujoco: float | None  # MuJoCo contact of the box geoms
+
+
+class SceneResult(NamedTuple):
+    """One scene's demo run: where each output is, and the key numbers."""
+
+    name: str
+    outputs: dict[str, Path]
+    position_error: NDArray[np.float64]  # [m] per estimated state with truth (empty: no truth)
+    collisions: Collisions
+    replay: dict[str, list[str]]
+    verified: bool | None
+    seconds: float
+
+    def summary(self) -> list[str]:
+        lines = [f"{self.name} ({self.seconds:.1f} s):"]
+        lines += [f"  {stage:<20}{path}" for stage, path in self.outputs.items()]
+        e = self.position_error
+        if len(e):
+            lines.append(f"  position error vs truth: median {np.median(e):.2f} m, max {e.max():.2f} m "
+                         f"({len(e)} states)")
+        c = self.collisions
+        if any(v is not None for v in c):
+            lines.append("  first collision: " + "; ".join(
+                f"{who} {'none' if t is None else f'{t:.2f} s'}" for who, t in
+                (("true", c.truth), ("scene", c.scene), ("SUMO", c.sumo), ("SUMO poses", c.sumo_boxes),
+                 ("MuJoCo", c.mujoco))))
+        else:
+            lines.append("  no collision (none in the truth, the scene, SUMO or MuJoCo)")
+        for name, replay in self.replay.items():
+            lines += [f"  {name} replay: {replay[0]}"] + [f"    {line}" for line in replay[1:]]
+        if self.verified is not None:
+            lines.append(f"  verify: {'all exports agree with the scene' if self.verified else 'DISCREPANCIES'}")
+        return lines
+
+    def to_json(self) -> dict[str, Any]:
+        e = self.position_error
+        return {"outputs": {k: str(v) for k, v in self.outputs.items()},
+                "position_error_m": {"median": float(np.median(e)), "max": float(e.max()), "states": len(e)}
+                if len(e) else None,
+                "collision_time_s": self.collisions._asdict(), "verified": self.verified,
+                "seconds": round(self.seconds, 2)}
+
+
+def position_errors(tracks: Tracks, truth: Tracks) -> NDArray[np.float64]:
+    """Bottom-centre distances [m] of every ``ok`` estimated state to the truth at the same frame."""
+    truth_by = truth.by_target()
+    out = []
+    for track in tracks.tracks:
+        t = truth_by.get(track.target)
+        if t is None:
+            continue
+        row = {int(f): i for i, f in enumerate(t.frames) if t.ok[i]}
+        for i in np.flatnonzero(track.ok):
+            j = row.get(int(track.frames[i]))
+            if j is not None:
+                out.append(float(np.linalg.norm(track.states[i, :3] - t.states[j, :3])))
+    return np.array(out)
+
+
+def _optional(module: str, name: str) -> Callable | None:
+    """``popup.<module>.<name>`` when that stage is installed."""
+    try:
+        return getattr(import_module(f"popup.{module}"), name)
+    except (ImportError, AttributeError):
+        return None
+
+
+def _first(collisions) -> float | None:
+    return min((c.time for c in collisions), default=None)
+
+
+def simulator_collisions(export: Path) -> tuple[float | None, float | None, float | None]:
+    """First collision [s] in SUMO's own output, in the box overlap of SUMO's poses, and in MuJoCo's contacts,
+    after their replays have run."""
+    sumo, mujoco = exporter("sumo"), exporter("mujoco")
+    folder = export / "sumo"
+    meta = read_json(folder / sumo.MARKER)
+    events = sumo.read_collisions(folder / "replay-traci" / "collisions.xml", meta)
+    boxes = sumo.box_collisions(sumo.read_fcd(folder / "replay-traci" / "fcd.xml", meta), meta)
+    return min((t for t, _, _ in events), default=None), _first(boxes), _first(mujoco.first_contacts(export / "mujoco"))
+
+
+def true_collision(folder: Path) -> float | None:
+    """The sample's true first contact [s]: its ``scene.json``'s ``source.first_contact``, else its first
+    collision; None when the sample ships no scene."""
+    if not (folder / "scene.json").exists():
+        return None
+    truth = load_scene(folder / "scene.json")
+    return truth.source.get("first_contact", _first(truth.collisions))
+
+
+def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
+    """Run every stage on ``scenes/<name>`` into ``out`` (see the module docstring)."""
+    folder, recipe = SCENES / name, RECIPES[name]
+    start = time.perf_counter()
+
+    def stage(what: str) -> None:
+        if progress:
+            print(f"demo {name}: {what} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
+
+    out.mkdir(parents=True)
+    outputs: dict[str, Path] = {}
+    stage("reconstruct (pf)")
+    ann_path = folder / "annotations.json"
+    result = reconstruct(load_annotations(ann_path), "pf", progress=progress)
+    tracks_path = out / "tracks.json"
+    save_tracks(result.tracks, tracks_path)
+    write_json(out / "filtering.json", result.filtering.to_json())
+    outputs["tracks"], outputs["filtering"] = tracks_path, out / "filtering.json"
+    truth_path = folder / "truth.json"
+    errors = (position_errors(result.tracks, load_tracks(truth_path, family="popup.truth"))
+              if truth_path.exists() else np.array([]))
+
+    stage("scene")
+    scene_path = build_scene_cli(tracks_path, out / "scene.json", camera_height=recipe.camera_height,
+                                 ego_poses=folder / recipe.ego_poses if recipe.ego_poses else None,
+                                 calib=folder / recipe.calib if recipe.calib else None)
+    outputs["scene"] = scene_path
+
+    stage("export")
+    export = out / "export"
+    for exporter_name, main in export_scene(scene_path, export, exporter_names()):
+        outputs[f"export {exporter_name}"] = main
+
+    replay = {}
+    for simulator in REPLAYED:
+        stage(f"{simulator} replay")
+        replay[simulator] = replay_export(export / simulator)
+    sumo_own, sumo_boxes, mujoco = simulator_collisions(export)
+    collisions = Collisions(true_collision(folder), _first(load_scene(scene_path).collisions), sumo_own, sumo_boxes,
+                            mujoco)
+
+    overlay_cli = _optional("overlay", "overlay_cli")
+    if overlay_cli is not None:
+        stage("overlay")
+        overlay_cli(tracks_path, out / "overlay", annotations=ann_path, truth=truth_path if truth_path.exists()
+                    else None, scene=scene_path)
+        outputs["overlay"] = out / "overlay" / "contact_sheet.png"
+    verify_cli = _optional("verify", "verify_cli")
+    verified = None
+    if verify_cli is not None:
+        stage("verify")
+        verified, _ = verify_cli(export, out / "verify", annotations=ann_path)
+        outputs["verify"] = out / "verify" / "summary.txt"
+    return SceneResult(name, outputs, errors, collisions, replay, verified, time.perf_counter() - start)
+
+
+def _claim(out: Path) -> None:
+    """Remove a previous demo output at ``out``; refuse any other non-empty folder or a file."""
+    if not out.exists():
+        return
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+        return
+    marker = out / "summary.json"
+    if not (out.is_dir() and marker.exists() and read_json(marker).get("format") == FORMAT):
+        raise InputError(out, "", "exists and is not a popup demo output (no summary.json); choose another --out")
+    shutil.rmtree(out)
+
+
+def run_demo(out: str | Path, scenes: list[str] | None = None, progress: bool = True) -> list[str]:
+    """Run the demo on ``scenes`` (default: all of :data:`RECIPES`) into ``out``; the lines to print."""
+    out = Path(out)
+    names = list(RECIPES) if scenes is None else [s.strip() for s in scenes if s.strip()]
+    unknown = [n for n in names if n not in RECIPES]
+    if unknown or not names:
+        raise InputError(None, "--scenes", f"unknown scene '{unknown[0] if unknown else ''}' "
+                                           f"(expected a comma list of {', '.join(RECIPES)})")
+    missing = [n for n in names if not (SCENES / n / "annotations.json").exists()]
+    if missing:
+        raise InputError(SCENES / missing[0], "annotations.json", "sample scene not found")
+    _claim(out)
+    start = time.perf_counter()
+    try:
+        results = [demo_scene(name, out / name, progress) for name in names]
+        seconds = time.perf_counter() - start
+        write_json(out / "summary.json", {"format": FORMAT, "seconds": round(seconds, 2),
+                                          "scenes": {r.name: r.to_json() for r in results}})
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    lines = [line for r in results for line in r.summary()]
+    return lines + [f"summary: {out / 'summary.json'}", f"demo finished in {seconds:.1f} s"]
