@@ -18,7 +18,8 @@ The camera of each scene is placed as its :data:`RECIPES` entry says
 (``kitti-0001``: moving, from its KITTI ego poses; ``synthetic-crash``: a
 static camera of known height).  The key numbers -- position error against
 the scene's ``truth.json``, and the first collision as the scene, SUMO and
-MuJoCo report it beside the true one (the sample's own ``scene.json``) -- go
+MuJoCo report it beside the true one (from the sample's own ``scene.json``, or
+the scene built from its truth) -- go
 to ``<out>/summary.json`` and into the returned lines.
 
 The demo owns its output folder: a folder it wrote before (it holds
@@ -33,7 +34,8 @@ import sys
 import time
 from importlib import import_module
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable, Iterable
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,7 +45,8 @@ from .errors import InputError
 from .export import export_scene, exporter, exporter_names, replay_export
 from .files import read_json, write_json
 from .reconstruct import reconstruct
-from .scene import build_scene_cli, load_scene
+from .scene import Collision, build_scene, build_scene_cli, load_scene
+from .scene_builder import read_ego_poses
 from .synthetic import CAMERA_HEIGHT
 from .tracks import Tracks, load_tracks, save_tracks
 
@@ -143,7 +146,7 @@ def _optional(module: str, name: str) -> Callable | None:
         return None
 
 
-def _first(collisions) -> float | None:
+def _first(collisions: Iterable[Collision]) -> float | None:
     return min((c.time for c in collisions), default=None)
 
 
@@ -158,13 +161,18 @@ def simulator_collisions(export: Path) -> tuple[float | None, float | None, floa
     return min((t for t, _, _ in events), default=None), _first(boxes), _first(mujoco.first_contacts(export / "mujoco"))
 
 
-def true_collision(folder: Path) -> float | None:
-    """The sample's true first contact [s]: its ``scene.json``'s ``source.first_contact``, else its first
-    collision; None when the sample ships no scene."""
-    if not (folder / "scene.json").exists():
+def true_collision(folder: Path, recipe: Recipe) -> float | None:
+    """The sample's true first contact [s]: its own ``scene.json``'s ``source.first_contact`` (or first
+    collision), else the first collision of the scene built from its ``truth.json``; None when none."""
+    if (folder / "scene.json").exists():
+        truth = load_scene(folder / "scene.json")
+        return truth.source.get("first_contact", _first(truth.collisions))
+    if not (folder / "truth.json").exists():
         return None
-    truth = load_scene(folder / "scene.json")
-    return truth.source.get("first_contact", _first(truth.collisions))
+    poses = read_ego_poses(folder / recipe.ego_poses, folder / recipe.calib if recipe.calib else None) \
+        if recipe.ego_poses else None
+    truth = load_tracks(folder / "truth.json", family="popup.truth")
+    return _first(build_scene(truth, camera_height=recipe.camera_height, ego_poses=poses).collisions)
 
 
 def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
@@ -205,8 +213,8 @@ def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
         stage(f"{simulator} replay")
         replay[simulator] = replay_export(export / simulator)
     sumo_own, sumo_boxes, mujoco = simulator_collisions(export)
-    collisions = Collisions(true_collision(folder), _first(load_scene(scene_path).collisions), sumo_own, sumo_boxes,
-                            mujoco)
+    collisions = Collisions(true_collision(folder, recipe), _first(load_scene(scene_path).collisions), sumo_own,
+                            sumo_boxes, mujoco)
 
     overlay_cli = _optional("overlay", "overlay_cli")
     if overlay_cli is not None:

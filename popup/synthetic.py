@@ -37,7 +37,13 @@ the bottom centre within 4 m of the optical axis vertically and 30 m
 sideways; the pf's motion model lets the bottom centre's camera-frame height
 wander by only 0.1 m/sqrt(s), while under a pitched camera it changes with
 depth), and the focal-length search does not reach beyond 1000 px.  A camera
-higher than 4 m, or pitched down, is reconstructed wrongly by them today.
+higher than 4 m, or pitched down, is reconstructed wrongly by them today, so
+the annotations give the focal length (as known for a calibrated traffic
+camera).  Both cars keep their speed
+up to the impact and the clip ends soon after it because the pf's
+constant-velocity smoother spreads a hard deceleration over the whole track
+(with a late-braking car and a 1 s slide, even error-free lines came out
+about 10% too close early in the clip).
 """
 
 from __future__ import annotations
@@ -68,8 +74,6 @@ CAMERA = Camera(f=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
 """The traffic camera's pinhole [px]: 1280x720, focal length 1000 px (65 degrees horizontal field of view)."""
 CAMERA_HEIGHT = 3.5
 """Height of the level camera above the road [m] (a camera on a signal pole)."""
-FOCAL_KNOWN = True
-"""Whether the annotations give the focal length (a calibrated traffic camera) or leave it to be estimated."""
 FPS = 10.0
 """Video frame rate [Hz]."""
 SAMPLE_STEP = 5
@@ -143,20 +147,17 @@ def crash_plan() -> tuple[CarPlan, CarPlan]:
 
 def crash_motion(plans: tuple[CarPlan, ...], end: float) -> list[Motion]:
     """Both cars' motion on a :data:`STEP` grid from 0 to ``end`` [s] (velocities piecewise linear in time)."""
-    n = int(round(end / STEP)) + 1
-    t = np.arange(n) * STEP
+    t = np.arange(int(round(end / STEP)) + 1) * STEP
     k_c = int(round(COLLISION_TIME / STEP))
-    before = [np.tile(p.speed * _unit(p.heading), (n, 1)) for p in plans]
-    impact = [v[k_c] for v in before]
+    impact = [p.speed * _unit(p.heading) for p in plans]
     common = sum(p.mass * v for p, v in zip(plans, impact)) / sum(p.mass for p in plans)
-    after = t - COLLISION_TIME
-    blend = np.clip(after / CRUSH_TIME, 0.0, 1.0)[:, None]
+    after = (t - COLLISION_TIME)[:, None]
+    blend = np.clip(after / CRUSH_TIME, 0.0, 1.0)
     slide = np.clip(1.0 - SLIDE_DECELERATION * np.clip(after - CRUSH_TIME, 0.0, None) / np.linalg.norm(common),
-                    0.0, 1.0)[:, None]
+                    0.0, 1.0)
     out = []
-    for p, v, v0 in zip(plans, before, impact):
-        v_after = np.where(after[:, None] <= CRUSH_TIME, v0 + (common - v0) * blend, common * slide)
-        vel = np.where(after[:, None] <= 0, v, v_after)
+    for p, v0 in zip(plans, impact):
+        vel = np.where(after <= 0, v0, np.where(after <= CRUSH_TIME, v0 + (common - v0) * blend, common * slide))
         # Trapezoid integration (exact for piecewise-linear velocity), anchored at the contact position.
         travelled = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * STEP, axis=0)])
         out.append(Motion(t, p.contact_xy + travelled - travelled[k_c], vel))
@@ -275,8 +276,6 @@ def readme(scene: Scene, truth: Tracks) -> str:
         f"| `{p.id}` | {p.dimensions.length:g} x {p.dimensions.width:g} x {p.dimensions.height:g} | {p.mass:g} | "
         f"{math.degrees(p.heading):.0f} | {p.speed:g} ({p.speed * 3.6:.0f} km/h) | "
         f"{dist[p.id][0]:.0f} → {dist[p.id][-1]:.0f} |" for p in plans)
-    focal = ("given in the annotations (`camera.f`), as it is for a calibrated traffic camera" if FOCAL_KNOWN
-             else "left to the estimator (`camera.f` null)")
     return f"""# Sample scene: a synthetic two-car crash at a junction (static traffic camera)
 
 Synthetic data with a known ground truth, made by `popup/synthetic.py` (seeded, reproducible):
@@ -293,7 +292,7 @@ step t = {c.time:.2f} s.
 |---|---|
 | `frames/000000.png` … `{LAST_FRAME:06d}.png` | the {LAST_FRAME // SAMPLE_STEP + 1} annotated frames ({sampled}: every {SAMPLE_STEP}th frame of a {FPS:g} fps video, i.e. 2 fps as in the paper): the truth scene rendered offscreen through the traffic camera by the MuJoCo exporter (`exporters/mujoco.py`, car meshes; the crossing road's surface added to its model, the empty background above the horizon painted sky blue) |
 | `truth.json` | ground truth (`popup.truth/1`, camera frame: bottom centre, `rotation_y`) of `car-1` and `car-2` at every video frame 0-{LAST_FRAME} |
-| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is {focal} |
+| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is given (`camera.f`), as it is known for a calibrated traffic camera |
 | `scene.json` | the ground truth as a world-frame scene (`popup.scene/1`, 10 Hz, road: `car-1`'s), with its collision analysis |
 
 ## The camera
@@ -312,6 +311,10 @@ Why level and only {CAMERA_HEIGHT:g} m up, not a mast-arm camera 6-8 m up lookin
 level camera a few metres above the road (the paper's bounds keep the bottom centre within 4 m of the optical
 axis vertically and 30 m sideways; the pf lets its camera-frame height drift by only 0.1 m/√s, while under a
 pitched camera it changes with depth).  An elevated, pitched camera is reconstructed wrongly by them today.
+The focal length is given because their focal-length search stops at 1000 px (left to it, it finds about
+700 px, and every distance comes out about 30% short).  Both cars keep their speed up to the impact, and the
+clip ends {(LAST_FRAME / FPS - COLLISION_TIME):.2f} s after it, because the pf's constant-velocity smoother
+spreads a hard deceleration over the whole track.
 
 ## The crash
 
@@ -351,7 +354,7 @@ def make_synthetic_crash(out: str | Path, force: bool = False, seed: int = 0) ->
             cv2.imwrite(str(paths[frame]), rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
         ann = simulate_crowd(crowd_truth, (CAMERA.width, CAMERA.height), model=CrowdModel.paper(), seed=seed,
                              frame_images=paths, fps=FPS, video_id=NAME)
-        ann = ann._replace(camera=CameraSpec(CAMERA.f if FOCAL_KNOWN else None, CAMERA.cx, CAMERA.cy))
+        ann = ann._replace(camera=CameraSpec(CAMERA.f, CAMERA.cx, CAMERA.cy))
         save_annotations(ann, tmp / "annotations.json")
         save_tracks(truth, tmp / "truth.json")
         save_scene(scene, tmp / "scene.json")
