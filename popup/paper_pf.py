@@ -18,8 +18,9 @@ Choices where the paper is vague (written down here, tested where testable):
   baseline it is ``underdetermined`` when a whole entry is missing.
 * After resampling the weights are reset to uniform (standard SIR), so
   ``w_t = w_{t-1} * z`` uses the uniform post-resampling weight.
-* Move noise per step (1 sigma): :attr:`PaperPFConfig.noise`; positions are
-  clipped to the bounds and theta taken modulo pi.
+* Move noise per step (1 sigma): :attr:`PaperPFConfig.noise`, the paper gives
+  none; tuned on the tuning clips only.  Positions are clipped to the bounds
+  and theta taken modulo pi.
 * A known focal length (``camera.f`` in the annotations) is held fixed.
 * The per-state std is the weighted standard deviation of the final cloud.
 """
@@ -40,8 +41,9 @@ class PaperPFConfig(NamedTuple):
     particles: int = 50_000
     window: int = 3
     sigma_px: float = 22.0
-    noise: tuple[float, float, float, float, float] = (0.5, 0.1, 1.0, 0.05, 10.0)
-    """Move noise per step: x, y, z [m], theta [rad], f [px]."""
+    noise: tuple[float, float, float, float, float] = (0.25, 0.05, 0.5, 0.025, 5.0)
+    """Move noise per step: x, y, z [m], theta [rad], f [px].  Chosen on the tuning clips 0000-0010
+    from (0.25, 0.5, 1, 2) x (0.5, 0.1, 1, 0.05, 10): 0.5x gave the lowest position error."""
 
 
 class Estimate(NamedTuple):
