@@ -239,7 +239,8 @@ def _claim(out: Path) -> None:
         out.rmdir()
         return
     marker = out / "summary.json"
-    if not (out.is_dir() and marker.exists() and read_json(marker).get("format") == FORMAT):
+    doc = read_json(marker) if out.is_dir() and marker.exists() else None
+    if not (isinstance(doc, dict) and doc.get("format") == FORMAT):
         raise InputError(out, "", "exists and is not a popup demo output (no summary.json); choose another --out")
     shutil.rmtree(out)
 
