@@ -422,10 +422,8 @@ def box_collisions(poses: dict[str, ActorPoses], meta: dict[str, Any]) -> tuple:
 
 
 def read_back(out: Path) -> dict[str, ActorPoses]:
-    """World poses from SUMO's own FCD of a ``moveToXY`` replay (run now if not run yet)."""
+    """World poses from SUMO's own FCD of a ``moveToXY`` replay, run afresh on the files as they are."""
     out = Path(out)
     meta = _marker(out)
-    fcd = out / "replay-traci" / "fcd.xml"
-    if not fcd.exists():
-        replay(out, "traci")
-    return read_fcd(fcd, meta)
+    replay(out, "traci")
+    return read_fcd(out / "replay-traci" / "fcd.xml", meta)

@@ -50,6 +50,7 @@ ABLATIONS = {
     "pf:no-smoother": {"smoother": False},
     "pf:no-robust": {"robust": False},
     "pf:no-yaw-from-motion": {"yaw_from_motion": False},
+    "pf:no-visibility": {"visibility": False},
 }
 """Each ablation switches off one of ``pf``'s improvements (:class:`popup.pf.PFConfig`)."""
 CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "paper-pf:w5", "paper-pf:w10", "pf", *ABLATIONS)

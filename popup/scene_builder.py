@@ -31,6 +31,7 @@
 from __future__ import annotations
 
 import math
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -566,5 +567,7 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
     scene = build_scene(tracks, camera_height=camera_height,
                         pitch=None if pitch_deg is None else math.radians(pitch_deg),
                         roll=None if roll_deg is None else math.radians(roll_deg),
-                        ego_poses=poses, rate=rate, road=road, tracks_path=Path(tracks_path))
+                        ego_poses=poses, rate=rate, road=road,
+                        # Recorded relative to the scene file, so the pair can move together.
+                        tracks_path=Path(os.path.relpath(Path(tracks_path).resolve(), Path(out).resolve().parent)))
     return save_scene(scene, out)
