@@ -85,10 +85,11 @@ def test_clean_synthetic_crash_export_verifies_under_one_pixel(tmp_path):
     export_scene(CRASH / "scene.json", tmp_path / "export", ALL)
     v, scene, _ = verify_export(tmp_path / "export", progress=False)
     assert v.ok
-    assert v.frames == tuple(range(46))
+    n = int(scene.frames[-1]) + 1
+    assert v.frames == tuple(range(n))
     for c in v.checks:
         assert c.error is None and not c.missing, c.name
-        assert len(c.rows) == 2 * 46, c.name  # both cars in view in every frame 0-45
+        assert len(c.rows) == 2 * n, c.name  # both cars in view in every frame
         assert c.worst.max_px < 1.0, (c.name, c.worst)
 
 
