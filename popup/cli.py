@@ -8,7 +8,6 @@ exit code is 2.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -51,22 +50,15 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations
-    from .files import write_json
-    from .reconstruct import reconstruct
-    from .tracks import save_tracks
+    from .reconstruct import reconstruct, save_reconstruction
 
     ann = load_annotations(args.annotations)
     result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
                          engine=args.engine, progress=not args.quiet)
-    args.out.mkdir(parents=True, exist_ok=True)
-    # Where the lines came from, relative to tracks.json, so overlays can find the frames.
-    params = {**result.tracks.params,
-              "annotations": os.path.relpath(args.annotations.resolve(), args.out.resolve())}
-    save_tracks(result.tracks._replace(params=params), args.out / "tracks.json")
-    write_json(args.out / "filtering.json", result.filtering.to_json())
+    written = save_reconstruction(result, args.annotations, args.out)
     for line in result.summary():
         print(line)
-    print(f"wrote {args.out / 'tracks.json'} and {args.out / 'filtering.json'}")
+    print(f"wrote {written[0]} and {written[1]}")
     return 0
 
 

@@ -44,11 +44,11 @@ from .annotations import load_annotations
 from .errors import InputError
 from .export import export_scene, exporter, exporter_names, replay_export
 from .files import read_json, write_json
-from .reconstruct import reconstruct
+from .reconstruct import reconstruct, save_reconstruction
 from .scene import Collision, build_scene, build_scene_cli, load_scene
 from .scene_builder import read_ego_poses
 from .synthetic import CAMERA_HEIGHT
-from .tracks import Tracks, load_tracks, save_tracks
+from .tracks import Tracks, load_tracks
 
 FORMAT = "popup.demo/1"
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -189,10 +189,8 @@ def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
     stage("reconstruct (pf)")
     ann_path = folder / "annotations.json"
     result = reconstruct(load_annotations(ann_path), "pf", progress=progress)
-    tracks_path = out / "tracks.json"
-    save_tracks(result.tracks, tracks_path)
-    write_json(out / "filtering.json", result.filtering.to_json())
-    outputs["tracks"], outputs["filtering"] = tracks_path, out / "filtering.json"
+    tracks_path, outputs["filtering"] = save_reconstruction(result, ann_path, out)
+    outputs["tracks"] = tracks_path
     truth_path = folder / "truth.json"
     errors = (position_errors(result.tracks, load_tracks(truth_path, family="popup.truth"))
               if truth_path.exists() else np.array([]))

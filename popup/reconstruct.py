@@ -8,7 +8,9 @@ target gets a state for every frame of the video: ``ok`` or
 
 from __future__ import annotations
 
+import os
 import sys
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -21,7 +23,8 @@ from .geometry import Camera
 from .likelihood import FrameLines, residual_kernel
 from .paper_pf import PaperPFConfig, estimate_frame
 from .pf import PFConfig, estimate_target, focal_search
-from .tracks import OK, UNDERDETERMINED, Track, Tracks
+from .files import write_json
+from .tracks import OK, UNDERDETERMINED, Track, Tracks, save_tracks
 
 METHODS = ("pf", "paper-pf", "baseline")
 
@@ -40,6 +43,15 @@ class Reconstruction(NamedTuple):
                        + ("" if n_ok == len(t.status) else f", {len(t.status) - n_ok} underdetermined"))
         out.append(f"focal length: {self.tracks.camera.f:.1f} px")
         return out
+
+
+def save_reconstruction(result: Reconstruction, annotations: Path, out: Path) -> tuple[Path, Path]:
+    """Write ``out/tracks.json`` (naming its annotations, relative to it) and ``out/filtering.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    params = {**result.tracks.params, "annotations": os.path.relpath(Path(annotations).resolve(), out.resolve())}
+    save_tracks(result.tracks._replace(params=params), out / "tracks.json")
+    write_json(out / "filtering.json", result.filtering.to_json())
+    return out / "tracks.json", out / "filtering.json"
 
 
 def frame_lines(ann: Annotations, target: str) -> list[FrameLines]:
