@@ -21,6 +21,7 @@ missing-annotation study repeats the headline conditions with 10, 30 and
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -232,7 +233,8 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     runs: list[Run] = []
     with tqdm(total=len(jobs), desc="popup evaluate", unit="run") as bar:
         if workers > 1:
-            with ProcessPoolExecutor(workers) as pool:
+            # Spawned, not forked: numba's OpenMP runtime in this process must not be forked.
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 for run in pool.map(_run_job, jobs):
                     runs.append(run)
                     bar.update()
