@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
 
-.PHONY: demo test system-packages install evaluate bench clean
+.PHONY: demo test system-packages install evaluate evaluation-docs bench clean
 
 demo: install
 	MUJOCO_GL=egl $(VENV)/bin/popup demo --out out/demo
@@ -34,6 +34,11 @@ $(VENV)/.installed: pyproject.toml
 KITTI ?= ../shared/data/kitti_tracking
 evaluate: install
 	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out eval-report --force
+
+# The committed study: docs/evaluation/ (results, figures) and docs/EVALUATION.md (the report).
+evaluation-docs: install
+	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out docs/evaluation --force
+	sed 's#](\([a-z_]*\.png\))#](evaluation/\1)#' docs/evaluation/REPORT.md > docs/EVALUATION.md
 
 bench: install
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

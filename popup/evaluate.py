@@ -298,7 +298,7 @@ def _clean(doc: Any) -> Any:
 
 # --- REPORT.md -----------------------------------------------------------------
 
-REGENERATE = "popup evaluate --kitti ../shared/data/kitti_tracking --out eval-report --force && cp eval-report/REPORT.md docs/EVALUATION.md"
+REGENERATE = "make evaluation-docs   # popup evaluate --kitti ../shared/data/kitti_tracking --out docs/evaluation --force, then docs/EVALUATION.md"
 
 
 def _f(v: float | None, digits: int = 2) -> str:
@@ -322,7 +322,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
     prm = results["params"]
     used = [c for c in results["clips"] if c["used"]]
     lines = ["# Popup's KITTI study: the paper reproduced, and `pf`", "",
-             "Regenerate (full study; writes `eval-report/` and this file):", "", "```",
+             "Regenerate (full study; writes `docs/evaluation/` and `docs/EVALUATION.md`):", "", "```",
              REGENERATE, "```", "",
              f"{len(used)} clips, {prm['particles']:,} particles, seed {prm['seed']}, "
              f"{'quick mode, ' if prm['quick'] else ''}{prm['workers']} processes, "
