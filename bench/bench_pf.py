@@ -42,7 +42,6 @@ TRUTH = np.array([2.0, 1.65, 20.0, 0.6, CAM.f])  # x, y, z [m], yaw [rad], f [px
 SPREAD = np.array([1.0, 0.1, 2.0, 0.3, 40.0])  # particle cloud about the truth
 JITTER = np.array([0.05, 0.01, 0.05, 0.02, 1.0])  # per-update random walk
 CFG = PFConfig()
-AREA = float(CAM.width * CAM.height)
 HIDDEN_PX2 = -2.0 * CFG.sigma_px**2 * math.log(CFG.hidden_edge)
 
 
@@ -62,17 +61,17 @@ def scene_lines(rng: np.random.Generator, per_entry: int = 5) -> tuple[np.ndarra
 def frame_update(p: np.ndarray, kernel: Callable, points: np.ndarray, entries: np.ndarray,
                  rng: np.random.Generator) -> np.ndarray:
     """One filter step on particles ``p (5, N)``: weight, resample, jitter."""
-    r2, _ = kernel(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries, HIDDEN_PX2)
-    idx = systematic_resample(robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, AREA), rng)
+    r2, _ = kernel(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries, HIDDEN_PX2, lengths=False)
+    idx = systematic_resample(robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, CFG.outlier_px), rng)
     return p[:, idx] + JITTER[:, None] * rng.standard_normal(p.shape)
 
 
 def naive_update(p: list[list[float]], points: list, entries: list, rng: random.Random) -> list[list[float]]:
     """:func:`frame_update` written as per-particle Python loops (the speed baseline)."""
     length, width, height = DIMS
-    sigma2, eps = CFG.sigma_px**2, CFG.outlier_prob
+    sigma2, eps, out2 = CFG.sigma_px**2, CFG.outlier_prob, CFG.outlier_px**2
     inlier0 = math.log1p(-eps) - 2.0 * math.log(2.0 * math.pi * sigma2)
-    outlier = math.log(eps) - 2.0 * math.log(AREA)
+    outlier0 = math.log(eps) - 2.0 * math.log(2.0 * math.pi * out2)
     half = [0.5 * length, 0.5 * length, 0.5 * width, 0.5 * width, 0.5 * height, 0.5 * height]
     sx, sz, top = (1, 1, -1, -1, 1, 1, -1, -1), (1, -1, -1, 1, 1, -1, -1, 1), (0, 0, 0, 0, 1, 1, 1, 1)
     log_w = []
@@ -96,7 +95,7 @@ def naive_update(p: list[list[float]], points: list, entries: list, rng: random.
                 same = (au - pt[0]) ** 2 + (av - pt[1]) ** 2 + (bu - qt[0]) ** 2 + (bv - qt[1]) ** 2
                 swap = (au - qt[0]) ** 2 + (av - qt[1]) ** 2 + (bu - pt[0]) ** 2 + (bv - pt[1]) ** 2
                 best = min(best, min(same, swap) + (0.0 if seen[f0] or seen[f1] else HIDDEN_PX2))
-            inlier = inlier0 - 0.5 * best / sigma2
+            inlier, outlier = inlier0 - 0.5 * best / sigma2, outlier0 - 0.5 * best / out2
             hi, lo = max(inlier, outlier), min(inlier, outlier)
             total += hi + math.log1p(math.exp(lo - hi))
         log_w.append(total)
@@ -162,11 +161,12 @@ def main() -> int:
     numpy_ms = median_ms(lambda: frame_update(p, line_residuals, points, entries, rng), args.repeats)
     numba_ms = median_ms(lambda: frame_update(p, line_residuals_numba, points, entries, rng), args.repeats)
     weight = {name: median_ms(lambda k=k: k(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries,
-                                            HIDDEN_PX2), args.repeats)
+                                            HIDDEN_PX2, lengths=False), args.repeats)
               for name, k in (("numpy", line_residuals), ("numba", line_residuals_numba))}
     r2 = line_residuals(*p[:4], p[4], DIMS, CAM.cx, CAM.cy, points, entries, HIDDEN_PX2)[0]
-    log_w = robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, AREA)
-    rest = {"robust_loglik": median_ms(lambda: robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, AREA), args.repeats),
+    log_w = robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, CFG.outlier_px)
+    rest = {"robust_loglik": median_ms(lambda: robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, CFG.outlier_px),
+                                       args.repeats),
             "resample + jitter": median_ms(lambda: p[:, systematic_resample(log_w, rng)]
                                            + JITTER[:, None] * rng.standard_normal(p.shape), args.repeats)}
 

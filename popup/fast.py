@@ -87,8 +87,12 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
 def line_residuals_numba(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
     dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba."""
+    lengths: bool = True,
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+    """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba.
+
+    ``dlen`` costs next to nothing here, so ``lengths=False`` only drops it from the result.
+    """
     x, y, z, yaw = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z, yaw))
     n, m = len(x), len(entries)
     f = np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=np.float64), (n,)))
@@ -98,4 +102,4 @@ def line_residuals_numba(
     dlen = np.empty((n, m))
     _kernel(x, y, z, yaw, f, float(dims.length), float(dims.width), float(dims.height), float(cx), float(cy),
             points, np.ascontiguousarray(entries, dtype=np.int64), line_len, float(hidden_px2), r2, dlen)
-    return r2, dlen
+    return r2, (dlen if lengths else None)

@@ -56,16 +56,18 @@ class FrameLines(NamedTuple):
 def line_residuals(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
     dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    lengths: bool = True,
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """``(r2, dlen)``, each ``(N, M)``, for N hypotheses and M lines (numpy reference).
 
     ``hidden_px2`` [px^2] is added to the squared distance of edges the
     camera cannot see (people draw the edges they see), which breaks the
-    depth-reversal (Necker) ambiguity of a distant box.
+    depth-reversal (Necker) ambiguity of a distant box.  ``lengths=False``
+    skips ``dlen`` (None), which only the paper's ERR needs.
     """
     n, m = len(x), len(entries)
     r2 = np.empty((n, m))
-    dlen = np.empty((n, m))
+    dlen = np.empty((n, m)) if lengths else None
     f = np.broadcast_to(np.asarray(f, dtype=float), (n,))
     line_len = np.hypot(*(points[:, 1] - points[:, 0]).T)
     by_entry = [(e, np.flatnonzero(entries == e)) for e in range(3)]
@@ -89,6 +91,9 @@ def line_residuals(
             both = np.minimum(same, swap)
             if hidden_px2:
                 both += hidden[:, e, :, None]
+            if not lengths:
+                r2[lo:hi, cols] = both.min(axis=1)
+                continue
             best = np.argmin(both, axis=1)  # (C, Me)
             r2[lo:hi, cols] = np.take_along_axis(both, best[:, None, :], axis=1)[:, 0, :]
             d = edges[:, :, 1, :] - edges[:, :, 0, :]
@@ -129,9 +134,12 @@ def robust_loglik(r2: NDArray, sigma: float, eps: float, sigma_out: float) -> ND
     them dominate, yet still pulls a hypothesis that is far off back towards
     the lines, which a flat outlier floor would not.
     """
-    inlier = np.log1p(-eps) - 0.5 * r2 / sigma**2 - 2.0 * np.log(2.0 * np.pi * sigma**2)
-    outlier = np.log(eps) - 0.5 * r2 / sigma_out**2 - 2.0 * np.log(2.0 * np.pi * sigma_out**2)
-    return np.logaddexp(inlier, outlier).sum(axis=1)
+    # log(A + B) = log B + log1p(A / B); A / B = exp(c - k r2) never overflows (r2 >= 0, c ~ 10).
+    outlier = np.log(eps) - 2.0 * np.log(2.0 * np.pi * sigma_out**2)
+    c = np.log1p(-eps) - np.log(eps) + 2.0 * np.log(sigma_out**2 / sigma**2)
+    k = 0.5 / sigma**2 - 0.5 / sigma_out**2
+    ratio = np.exp(c - k * r2)
+    return r2.shape[1] * outlier - (0.5 / sigma_out**2) * r2.sum(axis=1) + np.log1p(ratio).sum(axis=1)
 
 
 def systematic_resample(log_w: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:

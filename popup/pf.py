@@ -129,7 +129,8 @@ def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArra
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
                   config: PFConfig, residuals: Residuals) -> NDArray:
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
-    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden)
+    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden,
+                         lengths=not config.robust)
     if config.robust:
         return robust_loglik(r2, config.sigma_px, config.outlier_prob, config.outlier_px)
     return np.log(paper_err(r2, dlen) + 1e-300)
