@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from popup.crowd import CrowdModel, load_clip, simulate_clip, simulate_crowd  # noqa: E402
 from popup.geometry import EDGE_FACES, EDGES, Camera, Dimensions, project_cuboid, visible_faces  # noqa: E402
-from popup.likelihood import BEHIND_CAMERA_PX, line_residuals, robust_loglik, systematic_resample  # noqa: E402
+from popup.likelihood import (BEHIND_CAMERA_PX, Kernels, kernels, line_residuals, robust_loglik,  # noqa: E402
+                              systematic_resample)
 from popup.pf import PFConfig  # noqa: E402
 from popup.reconstruct import reconstruct  # noqa: E402
 from popup.tracks import OK, Track, Tracks  # noqa: E402
@@ -58,11 +59,12 @@ def scene_lines(rng: np.random.Generator, per_entry: int = 5) -> tuple[np.ndarra
     return np.array(points), np.array(entries, dtype=np.int64)
 
 
-def frame_update(p: np.ndarray, kernel: Callable, points: np.ndarray, entries: np.ndarray,
+def frame_update(p: np.ndarray, engine: Kernels, points: np.ndarray, entries: np.ndarray,
                  rng: np.random.Generator) -> np.ndarray:
-    """One filter step on particles ``p (5, N)``: weight, resample, jitter."""
-    r2, _ = kernel(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries, HIDDEN_PX2, lengths=False)
-    idx = systematic_resample(robust_loglik(r2, CFG.sigma_px, CFG.outlier_prob, CFG.outlier_px), rng)
+    """One filter step on particles ``p (5, N)``: weight (pf's robust likelihood), resample, jitter."""
+    log_w = engine.robust(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries, HIDDEN_PX2,
+                          CFG.sigma_px, CFG.outlier_prob, CFG.outlier_px)
+    idx = systematic_resample(log_w, rng)
     return p[:, idx] + JITTER[:, None] * rng.standard_normal(p.shape)
 
 
@@ -146,11 +148,13 @@ def main() -> int:
 
     from popup.fast import line_residuals_numba
 
+    numpy_k, numba_k = kernels("numpy"), kernels("numba")
+
     rng = np.random.default_rng(0)
     points, entries = scene_lines(rng)
     p = TRUTH[:, None] + SPREAD[:, None] * rng.standard_normal((5, args.particles))
     t0 = time.perf_counter()
-    frame_update(p[:, :10], line_residuals_numba, points, entries, rng)
+    frame_update(p[:, :10], numba_k, points, entries, rng)
     compile_s = time.perf_counter() - t0
 
     small = p[:, :args.naive_particles].T.tolist()
@@ -158,8 +162,8 @@ def main() -> int:
     py_rng = random.Random(0)
     naive = median_ms(lambda: naive_update(small, pts, ents, py_rng), max(3, args.repeats // 2))
     naive = tuple(t * args.particles / args.naive_particles for t in naive)
-    numpy_ms = median_ms(lambda: frame_update(p, line_residuals, points, entries, rng), args.repeats)
-    numba_ms = median_ms(lambda: frame_update(p, line_residuals_numba, points, entries, rng), args.repeats)
+    numpy_ms = median_ms(lambda: frame_update(p, numpy_k, points, entries, rng), args.repeats)
+    numba_ms = median_ms(lambda: frame_update(p, numba_k, points, entries, rng), args.repeats)
     weight = {name: median_ms(lambda k=k: k(p[0], p[1], p[2], p[3], p[4], DIMS, CAM.cx, CAM.cy, points, entries,
                                             HIDDEN_PX2, lengths=False), args.repeats)
               for name, k in (("numpy", line_residuals), ("numba", line_residuals_numba))}

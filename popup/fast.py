@@ -24,15 +24,21 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from .geometry import EDGE_FACES, EDGES, Dimensions  # noqa: E402
-from .likelihood import BEHIND_CAMERA_PX  # noqa: E402
+from .likelihood import BEHIND_CAMERA_PX, robust_terms  # noqa: E402
 
 BLOCK = 256
 """Particles per parallel work item."""
 
 
+RESIDUALS, SQUARED_ONLY, ROBUST = 0, 1, 2
+"""Kernel modes: r2 and dlen; r2 only; the robust log-likelihood summed per particle."""
+
+
 @numba.njit(parallel=True, cache=True, fastmath=False)
-def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, line_len, hidden_px2, r2, dlen):
+def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, line_len, hidden_px2,
+            mode, robust, r2, dlen, loglik):
     n, m = len(x), len(entries)
+    base, c_ratio, k_in, k_out = robust[0], robust[1], robust[2], robust[3]
     sx = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])  # KITTI devkit corner order
     sz = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
     top = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
@@ -65,6 +71,7 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
                         f0, f1 = EDGE_FACES[e, g, 0], EDGE_FACES[e, g, 1]
                         seen = dot[f0] + half[f0] < 0.0 or dot[f1] + half[f1] < 0.0
                         pen[e, g] = 0.0 if seen else hidden_px2
+            total = 0.0
             for j in range(m):
                 e = entries[j]
                 px, py, qx, qy = points[j, 0, 0], points[j, 0, 1], points[j, 1, 0], points[j, 1, 1]
@@ -78,10 +85,31 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
                     if val < best:
                         best = val
                         arg = g
-                a, b = EDGES[e, arg, 0], EDGES[e, arg, 1]
-                du, dv = u[b] - u[a], v[b] - v[a]
+                if mode == ROBUST:
+                    # As popup.likelihood.robust_loglik, term by term.
+                    total += base - k_out * best + math.log1p(math.exp(c_ratio - k_in * best))
+                    continue
                 r2[i, j] = best
-                dlen[i, j] = abs(math.sqrt(du * du + dv * dv) - line_len[j])
+                if mode == RESIDUALS:
+                    a, b = EDGES[e, arg, 0], EDGES[e, arg, 1]
+                    du, dv = u[b] - u[a], v[b] - v[a]
+                    dlen[i, j] = abs(math.sqrt(du * du + dv * dv) - line_len[j])
+            if mode == ROBUST:
+                loglik[i] = total
+
+
+def _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, mode, robust=(0.0, 0.0, 0.0, 0.0)):
+    x, y, z, yaw = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z, yaw))
+    n, m = len(x), len(entries)
+    f = np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=np.float64), (n,)))
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(m, 2, 2)
+    line_len = np.hypot(*(points[:, 1] - points[:, 0]).T)
+    shape = (n, m) if mode != ROBUST else (0, 0)
+    r2, dlen, loglik = np.empty(shape), np.empty(shape if mode == RESIDUALS else (0, 0)), np.empty(n)
+    _kernel(x, y, z, yaw, f, float(dims.length), float(dims.width), float(dims.height), float(cx), float(cy),
+            points, np.ascontiguousarray(entries, dtype=np.int64), line_len, float(hidden_px2), mode,
+            np.asarray(robust, dtype=np.float64), r2, dlen, loglik)
+    return r2, dlen, loglik
 
 
 def line_residuals_numba(
@@ -89,17 +117,16 @@ def line_residuals_numba(
     dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
     lengths: bool = True,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-    """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba.
-
-    ``dlen`` costs next to nothing here, so ``lengths=False`` only drops it from the result.
-    """
-    x, y, z, yaw = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z, yaw))
-    n, m = len(x), len(entries)
-    f = np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=np.float64), (n,)))
-    points = np.ascontiguousarray(points, dtype=np.float64).reshape(m, 2, 2)
-    line_len = np.hypot(*(points[:, 1] - points[:, 0]).T)
-    r2 = np.empty((n, m))
-    dlen = np.empty((n, m))
-    _kernel(x, y, z, yaw, f, float(dims.length), float(dims.width), float(dims.height), float(cx), float(cy),
-            points, np.ascontiguousarray(entries, dtype=np.int64), line_len, float(hidden_px2), r2, dlen)
+    """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba."""
+    r2, dlen, _ = _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2,
+                       RESIDUALS if lengths else SQUARED_ONLY)
     return r2, (dlen if lengths else None)
+
+
+def robust_frame_loglik_numba(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float, dims: Dimensions, cx: float, cy: float,
+    points: NDArray, entries: NDArray, hidden_px2: float, sigma: float, eps: float, sigma_out: float,
+) -> NDArray[np.float64]:
+    """:func:`popup.likelihood.robust_frame_loglik` fused into one pass, shape ``(N,)``: no ``(N, M)`` arrays."""
+    base, c_ratio, k_in, k_out = robust_terms(sigma, eps, sigma_out)
+    return _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, ROBUST, (base, c_ratio, k_in, k_out))[2]

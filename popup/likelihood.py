@@ -102,22 +102,26 @@ def line_residuals(
     return r2, dlen
 
 
-Residuals = Callable[..., "tuple[NDArray[np.float64], NDArray[np.float64]]"]
+class Kernels(NamedTuple):
+    """The hot-path functions of one engine: :func:`line_residuals` and :func:`robust_frame_loglik`."""
+
+    residuals: Callable[..., tuple[NDArray[np.float64], NDArray[np.float64] | None]]
+    robust: Callable[..., NDArray[np.float64]]
 
 
-def residual_kernel(engine: str = "auto") -> Residuals:
-    """The :func:`line_residuals` implementation for ``engine``: numpy, numba or auto."""
+def kernels(engine: str = "auto") -> Kernels:
+    """The numpy reference, the numba kernels (``fast`` extra), or numba when installed (auto)."""
     if engine == "numpy":
-        return line_residuals
+        return Kernels(line_residuals, robust_frame_loglik)
     try:
-        from .fast import line_residuals_numba
+        from .fast import line_residuals_numba, robust_frame_loglik_numba
     except ImportError:
         if engine == "numba":
             from .errors import InputError
 
             raise InputError(None, "--engine", "numba is not installed (pip install 'popup[fast]')") from None
-        return line_residuals
-    return line_residuals_numba
+        return Kernels(line_residuals, robust_frame_loglik)
+    return Kernels(line_residuals_numba, robust_frame_loglik_numba)
 
 
 def paper_err(r2: NDArray, dlen: NDArray, sigma: float = 22.0) -> NDArray[np.float64]:
@@ -125,6 +129,13 @@ def paper_err(r2: NDArray, dlen: NDArray, sigma: float = 22.0) -> NDArray[np.flo
     norm = 1.0 / (sigma * np.sqrt(2.0 * np.pi))
     d2 = 0.5 * r2
     return norm * (np.exp(-0.5 * d2 / sigma**2) + np.exp(-0.5 * dlen**2 / sigma**2)).sum(axis=1)
+
+
+def robust_terms(sigma: float, eps: float, sigma_out: float) -> tuple[float, float, float, float]:
+    """Constants of the robust mixture per line: ``log p = base - k_out r2 + log1p(exp(c - k_in r2))``."""
+    base = np.log(eps) - 2.0 * np.log(2.0 * np.pi * sigma_out**2)
+    c = np.log1p(-eps) - np.log(eps) + 2.0 * np.log(sigma_out**2 / sigma**2)
+    return float(base), float(c), 0.5 / sigma**2 - 0.5 / sigma_out**2, 0.5 / sigma_out**2
 
 
 def robust_loglik(r2: NDArray, sigma: float, eps: float, sigma_out: float) -> NDArray[np.float64]:
@@ -135,11 +146,17 @@ def robust_loglik(r2: NDArray, sigma: float, eps: float, sigma_out: float) -> ND
     the lines, which a flat outlier floor would not.
     """
     # log(A + B) = log B + log1p(A / B); A / B = exp(c - k r2) never overflows (r2 >= 0, c ~ 10).
-    outlier = np.log(eps) - 2.0 * np.log(2.0 * np.pi * sigma_out**2)
-    c = np.log1p(-eps) - np.log(eps) + 2.0 * np.log(sigma_out**2 / sigma**2)
-    k = 0.5 / sigma**2 - 0.5 / sigma_out**2
-    ratio = np.exp(c - k * r2)
-    return r2.shape[1] * outlier - (0.5 / sigma_out**2) * r2.sum(axis=1) + np.log1p(ratio).sum(axis=1)
+    base, c, k_in, k_out = robust_terms(sigma, eps, sigma_out)
+    return r2.shape[1] * base - k_out * r2.sum(axis=1) + np.log1p(np.exp(c - k_in * r2)).sum(axis=1)
+
+
+def robust_frame_loglik(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float, dims: Dimensions, cx: float, cy: float,
+    points: NDArray, entries: NDArray, hidden_px2: float, sigma: float, eps: float, sigma_out: float,
+) -> NDArray[np.float64]:
+    """The robust log-likelihood of a frame's lines for N hypotheses, shape ``(N,)`` (numpy reference)."""
+    r2, _ = line_residuals(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, lengths=False)
+    return robust_loglik(r2, sigma, eps, sigma_out)
 
 
 def systematic_resample(log_w: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from .baseline import BOUNDS
 from .geometry import Dimensions
-from .likelihood import FrameLines, Residuals, paper_err, systematic_resample
+from .likelihood import FrameLines, Kernels, paper_err, systematic_resample
 
 
 class PaperPFConfig(NamedTuple):
@@ -66,7 +66,7 @@ def _weighted_std(p: NDArray, w: NDArray) -> NDArray:
 
 
 def estimate_frame(obs: list[FrameLines], t: int, dims: Dimensions, f: float | None, cx: float, cy: float,
-                   config: PaperPFConfig, rng: np.random.Generator, residuals: Residuals) -> Estimate:
+                   config: PaperPFConfig, rng: np.random.Generator, kernels: Kernels) -> Estimate:
     """Run Algorithm 1 over frame ``t``'s window; ``f`` None means estimate it."""
     if config.window == 1:
         if not obs[t].present.all():
@@ -93,7 +93,7 @@ def estimate_frame(obs: list[FrameLines], t: int, dims: Dimensions, f: float | N
         p += noise[:, None] * rng.standard_normal((5, n))
         p[[0, 1, 2, 4]] = np.clip(p[[0, 1, 2, 4]], lo[[0, 1, 2, 4], None], hi[[0, 1, 2, 4], None])
         p[3] = np.mod(p[3], np.pi)
-        r2, dlen = residuals(p[0], p[1], p[2], p[3], p[4], dims, cx, cy, step.points, step.entries)
+        r2, dlen = kernels.residuals(p[0], p[1], p[2], p[3], p[4], dims, cx, cy, step.points, step.entries)
         log_w = np.log(paper_err(r2, dlen, config.sigma_px) + 1e-300)
     w = np.exp(log_w - log_w.max())
     w /= w.sum()

@@ -49,8 +49,7 @@ from numpy.typing import NDArray
 
 from .baseline import BOUNDS
 from .geometry import Dimensions
-from .likelihood import (FrameLines, Residuals, effective_sample_size, paper_err, robust_loglik,
-                         systematic_resample)
+from .likelihood import FrameLines, Kernels, effective_sample_size, paper_err, systematic_resample
 
 
 class PFConfig(NamedTuple):
@@ -127,12 +126,12 @@ def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArra
 
 
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
-                  config: PFConfig, residuals: Residuals) -> NDArray:
+                  config: PFConfig, kernels: Kernels) -> NDArray:
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
-    r2, dlen = residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden,
-                         lengths=not config.robust)
     if config.robust:
-        return robust_loglik(r2, config.sigma_px, config.outlier_prob, config.outlier_px)
+        return kernels.robust(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden,
+                              config.sigma_px, config.outlier_prob, config.outlier_px)
+    r2, dlen = kernels.residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden)
     return np.log(paper_err(r2, dlen) + 1e-300)
 
 
@@ -171,7 +170,7 @@ def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
 
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
-            residuals: Residuals, keep: int = 0) -> ForwardPass:
+            kernels: Kernels, keep: int = 0) -> ForwardPass:
     """Filter one target through its frames.
 
     ``f`` is a known focal length [px] or ``"walk"`` (a per-particle random
@@ -229,7 +228,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             for stage in range(config.temper):
                 if stage:
                     resample()
-                ll = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, residuals)
+                ll = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, kernels)
                 phi = 1.0 - done
                 if stage < config.temper - 1 and effective_sample_size(log_w + phi * ll) < n / 2:
                     lo_phi, hi_phi = 0.0, phi
@@ -311,14 +310,14 @@ def resolve_yaw(yaw: NDArray, velocity: NDArray, min_speed: float) -> NDArray:
 
 def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
                     config: PFConfig, rng: np.random.Generator,
-                    residuals: Residuals, f_std: float = np.nan) -> TargetEstimate:
+                    kernels: Kernels, f_std: float = np.nan) -> TargetEstimate:
     """States for one target's frames with a known (or per-particle, if None) focal length."""
     K = len(obs)
     if not any(len(o.entries) for o in obs):
         return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool))
     times = np.array([o.time for o in obs])
     fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, config, rng,
-                 residuals)
+                 kernels)
     states = np.zeros((K, 5))
     std = np.zeros((K, 5))
     if config.smoother:
@@ -351,7 +350,7 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
                  config: PFConfig, seed: int,
-                 residuals: Residuals) -> tuple[float, float, NDArray, NDArray]:
+                 kernels: Kernels) -> tuple[float, float, NDArray, NDArray]:
     """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
     For a box of known size, ``(x, y, z, f) -> a (x, y, z, f)`` changes the
@@ -369,16 +368,16 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     log_bf = np.zeros(len(grid))
     for i, (obs, dims) in enumerate(observations):
         rng = np.random.default_rng([seed, i, 1])
-        fp = forward(obs, dims, f0, cx, cy, config.search_particles, config, rng, residuals,
+        fp = forward(obs, dims, f0, cx, cy, config.search_particles, config, rng, kernels,
                      keep=config.focal_draws)
         informative = [o for o in obs if len(o.entries)]
         for o, cloud in zip(informative, fp.clouds):
             m = cloud.shape[1]
-            ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, residuals)
+            ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels)
             for g, fg in enumerate(grid):
                 scaled = cloud.copy()
                 scaled[:5] *= fg / f0
-                ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, residuals)
+                ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels)
                 log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
     fine = np.geomspace(lo, hi, 400)
     log_post = np.interp(np.log(fine), np.log(grid), log_bf)  # log-uniform prior: flat in log f

@@ -20,7 +20,7 @@ from .annotations import Annotations
 from .baseline import BaselineConfig, fit_frame
 from .filtering import FilterReport, filter_outliers
 from .geometry import Camera
-from .likelihood import FrameLines, residual_kernel
+from .likelihood import FrameLines, kernels
 from .paper_pf import PaperPFConfig, estimate_frame
 from .pf import PFConfig, estimate_target, focal_search
 from .files import write_json
@@ -86,7 +86,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
     clean, report = filter_outliers(ann)
     W, H = ann.video.image_size
     cx, cy, f_known = ann.camera.cx, ann.camera.cy, ann.camera.f
-    residuals = residual_kernel(engine)
+    engine_kernels = kernels(engine)
     observations = [(t, frame_lines(clean, t.id)) for t in ann.targets]
     n_frames = len(ann.video.frames)
     params: dict[str, Any] = {"seed": seed, "engine": engine}
@@ -122,7 +122,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             rng = np.random.default_rng([seed, i])
             rows = []
             for t in range(n_frames):
-                rows.append(estimate_frame(obs, t, target.dimensions, f_known, cx, cy, cfg, rng, residuals))
+                rows.append(estimate_frame(obs, t, target.dimensions, f_known, cx, cy, cfg, rng, engine_kernels))
                 bar.update()
             estimates.append((np.array([r.state for r in rows]), np.array([r.std for r in rows]),
                               np.array([r.ok for r in rows])))
@@ -140,13 +140,13 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             usable = [(obs, t.dimensions) for t, obs in observations if any(len(o.entries) for o in obs)]
             if usable:
                 with _progress(len(usable), progress, "pf focal length") as bar:
-                    f_use, f_std, _, _ = focal_search(usable, cx, cy, cfg, seed, residuals)
+                    f_use, f_std, _, _ = focal_search(usable, cx, cy, cfg, seed, engine_kernels)
                     bar.update(len(usable))
                 f_est = f_use
         bar = _progress(len(observations) * n_frames, progress, "pf")
         for i, (target, obs) in enumerate(observations):
             rng = np.random.default_rng([seed, i])
-            est = estimate_target(obs, target.dimensions, f_use, cx, cy, cfg, rng, residuals, f_std)
+            est = estimate_target(obs, target.dimensions, f_use, cx, cy, cfg, rng, engine_kernels, f_std)
             estimates.append((est.states, est.std, est.ok))
             bar.update(n_frames)
         bar.close()

@@ -8,9 +8,9 @@ import pytest
 pytest.importorskip("numba")
 
 from popup.crowd import CrowdModel, simulate_crowd  # noqa: E402
-from popup.fast import line_residuals_numba  # noqa: E402
+from popup.fast import line_residuals_numba, robust_frame_loglik_numba  # noqa: E402
 from popup.geometry import Camera, Dimensions  # noqa: E402
-from popup.likelihood import line_residuals  # noqa: E402
+from popup.likelihood import line_residuals, robust_frame_loglik  # noqa: E402
 from popup.pf import PFConfig  # noqa: E402
 from popup.reconstruct import reconstruct  # noqa: E402
 from popup.tracks import OK, Track, Tracks  # noqa: E402
@@ -39,6 +39,13 @@ def test_numba_matches_numpy(present, hidden_px2, per_particle_f):
     for a, b in zip(fast, ref):
         assert a.shape == b.shape == (n, len(entries))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+    r2_only = line_residuals_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, lengths=False)
+    np.testing.assert_array_equal(r2_only[0], fast[0])
+    assert r2_only[1] is None
+    fused = robust_frame_loglik_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, 8.0, 0.15,
+                                      60.0)
+    plain = robust_frame_loglik(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, 8.0, 0.15, 60.0)
+    np.testing.assert_allclose(fused, plain, rtol=1e-12, atol=1e-9)
 
 
 def test_ties_go_to_the_first_edge():
