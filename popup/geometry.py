@@ -259,12 +259,19 @@ def yaw_world_from_camera(
 
 
 def yaw_camera_from_world(yaw_world: NDArray | float, rotation: NDArray | None = None) -> NDArray | float:
-    """Inverse of :func:`yaw_world_from_camera` for boxes upright in the camera frame."""
+    """The camera-frame yaw whose heading points along world yaw [rad]: the exact inverse of
+    :func:`yaw_world_from_camera` for any camera attitude (the KITTI heading lies in the camera's x-z
+    plane, so under a pitched camera it is the one direction of that plane above the world heading)."""
     r = world_from_camera_rotation() if rotation is None else np.asarray(rotation)
-    yaw_world = np.asarray(yaw_world, dtype=float)
-    h_world = np.stack([np.cos(yaw_world), np.sin(yaw_world), np.zeros_like(yaw_world)], axis=-1)
-    h = h_world @ r  # camera-frame heading
-    return wrap_angle(np.arctan2(-h[..., 2], h[..., 0]))
+    w = np.asarray(yaw_world, dtype=float)
+    cw, sw = np.cos(w), np.sin(w)
+    # World xy of R (cos a, 0, -sin a) is parallel to (cos w, sin w) when a = atan2(num, den).
+    num = r[1, 0] * cw - r[0, 0] * sw
+    den = r[1, 2] * cw - r[0, 2] * sw
+    a = np.arctan2(num, den)
+    h = heading_vector_camera(a) @ r.T
+    a = np.where(h[..., 0] * cw + h[..., 1] * sw < 0, a + np.pi, a)
+    return wrap_angle(a)
 
 
 def heading_vector_camera(yaw: NDArray | float) -> NDArray[np.float64]:

@@ -71,33 +71,46 @@ class PFConfig(NamedTuple):
     """White acceleration noise [m/s^2] (cv)."""
     walk_sigma: float = 3.0
     """Position random-walk noise [m/sqrt(s)] (random-walk)."""
+    vertical_accel_sigma: float = 0.3
+    """White acceleration noise along the camera's y axis [m/s^2] (cv)."""
     y_sigma: float = 0.1
-    """Vertical random walk of the bottom centre [m/sqrt(s)]."""
+    """Vertical random walk of the bottom centre [m/sqrt(s)] (random-walk)."""
     yaw_sigma: float = 0.15
     """Yaw random walk [rad/sqrt(s)]."""
     f_sigma: float = 10.0
     """Focal random walk when not shared [px/sqrt(s)]."""
     speed_prior: float = 10.0
-    """Initial velocity spread [m/s]."""
+    """Initial velocity spread across the ground [m/s]."""
+    vertical_speed_prior: float = 1.0
+    """Initial velocity spread along the camera's y axis [m/s]."""
+    bounds: tuple[tuple[float, float], ...] = ((-60.0, 60.0), (-10.0, 30.0), (1.0, 140.0))
+    """Where the initial cloud may put a bottom centre: x, y, z [m].  Wider than the paper's in y, so
+    an elevated traffic camera (vehicles far below the optical axis) is covered."""
     search_particles: int = 10_000
     """Particles of the focal-length pass."""
     focal_draws: int = 1_000
     """Posterior draws per frame that score each focal length."""
     temper: int = 8
     """Most tempering stages per frame."""
-    uniform_fraction: float = 0.2
+    uniform_fraction: float = 0.05
     min_speed: float = 1.5
     """[m/s] below this yaw is not resolved from motion."""
+
+
+# Rows of a particle cloud: position [m], velocity [m/s] in the camera frame, yaw [rad].
+X, Y, Z, VX, VY, VZ, YAW = range(7)
+LINEAR = 6
+"""The rows 0-5 move linearly (:func:`transition`); yaw is a separate random walk."""
 
 
 class ForwardPass(NamedTuple):
     """Per-frame filtered summaries of one target."""
 
-    mean: NDArray[np.float64]  # (K, 5): x, y, z, vx, vz
-    cov: NDArray[np.float64]  # (K, 5, 5)
+    mean: NDArray[np.float64]  # (K, 6): x, y, z, vx, vy, vz
+    cov: NDArray[np.float64]  # (K, 6, 6)
     yaw: NDArray[np.float64]  # (K,) axial mean in [0, pi)
     yaw_var: NDArray[np.float64]  # (K,)
-    argmax: NDArray[np.float64]  # (K, 7): x, y, z, vx, vz, yaw, f of the best particle
+    argmax: NDArray[np.float64]  # (K, 8): x, y, z, vx, vy, vz, yaw, f of the best particle
     f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
     log_evidence: float
     clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
@@ -110,18 +123,24 @@ class TargetEstimate(NamedTuple):
 
 
 def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Linear-Gaussian transition of ``[x, y, z, vx, vz]`` over ``dt`` [s]: ``(F, Q)``."""
-    F = np.eye(5)
-    Q = np.zeros((5, 5))
-    Q[1, 1] = config.y_sigma**2 * dt
+    """Linear-Gaussian transition of ``[x, y, z, vx, vy, vz]`` over ``dt`` [s]: ``(F, Q)``.
+
+    Constant velocity in all three camera axes: a vehicle on the ground seen by
+    a pitched camera moves in y as well.  Vertical acceleration noise is small
+    (``vertical_accel_sigma``), so for a level camera y stays nearly constant.
+    """
+    F = np.eye(LINEAR)
+    Q = np.zeros((LINEAR, LINEAR))
     if config.motion == "cv":
-        F[0, 3] = F[2, 4] = dt
-        q = config.accel_sigma**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        Q[np.ix_([0, 3], [0, 3])] = q
-        Q[np.ix_([2, 4], [2, 4])] = q
+        F[X, VX] = F[Y, VY] = F[Z, VZ] = dt
+        block = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        for pos, vel, sigma in ((X, VX, config.accel_sigma), (Y, VY, config.vertical_accel_sigma),
+                                (Z, VZ, config.accel_sigma)):
+            Q[np.ix_([pos, vel], [pos, vel])] = sigma**2 * block
     else:
-        Q[0, 0] = Q[2, 2] = config.walk_sigma**2 * dt
-        Q[3, 3] = Q[4, 4] = 1e-12  # velocities unused
+        Q[X, X] = Q[Z, Z] = config.walk_sigma**2 * dt
+        Q[Y, Y] = config.y_sigma**2 * dt
+        Q[VX, VX] = Q[VY, VY] = Q[VZ, VZ] = 1e-12  # velocities unused
     return F, Q
 
 
@@ -129,20 +148,21 @@ def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx:
                   config: PFConfig, kernels: Kernels) -> NDArray:
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
     if config.robust:
-        return kernels.robust(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden,
+        return kernels.robust(p[X], p[Y], p[Z], p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden,
                               config.sigma_px, config.outlier_prob, config.outlier_px)
-    r2, dlen = kernels.residuals(p[0], p[1], p[2], p[5], f, dims, cx, cy, obs.points, obs.entries, hidden)
+    r2, dlen = kernels.residuals(p[X], p[Y], p[Z], p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden)
     return np.log(paper_err(r2, dlen) + 1e-300)
 
 
 def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy: float, n: int,
                    config: PFConfig, rng: np.random.Generator) -> NDArray:
-    """Rows x, y, z, vx, vz, yaw; a mix of the bounds-uniform prior and a height-line proposal."""
-    lo, hi = np.array(BOUNDS).T
-    p = np.empty((6, n))
-    p[[0, 1, 2]] = lo[:3, None] + (hi - lo)[:3, None] * rng.random((3, n))
-    p[[3, 4]] = config.speed_prior * rng.standard_normal((2, n))
-    p[5] = np.pi * rng.random(n)
+    """Rows as :data:`X` ... :data:`YAW`; a mix of the bounds-uniform prior and a height-line proposal."""
+    bounds = np.array(config.bounds)
+    lo, hi = bounds.T
+    p = np.empty((7, n))
+    p[[X, Y, Z]] = lo[:3, None] + (hi - lo)[:3, None] * rng.random((3, n))
+    _draw_velocities(p, config, rng)
+    p[YAW] = np.pi * rng.random(n)
     heights = obs.points[obs.entries == 2]
     if len(heights):
         k = int(n * (1 - config.uniform_fraction))
@@ -150,11 +170,18 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
         h_px = np.maximum(np.hypot(*(pick[:, 1] - pick[:, 0]).T), 1.0)
         bottom = np.where((pick[:, 1, 1] > pick[:, 0, 1])[:, None], pick[:, 1], pick[:, 0])
         fk = f[:k]
-        z = np.clip(fk * dims.height / h_px * np.exp(0.1 * rng.standard_normal(k)), *BOUNDS[2])
-        p[2, :k] = z
-        p[0, :k] = np.clip((bottom[:, 0] - cx) * z / fk + dims.width * rng.standard_normal(k), *BOUNDS[0])
-        p[1, :k] = np.clip((bottom[:, 1] - cy) * z / fk + 0.2 * rng.standard_normal(k), *BOUNDS[1])
+        z = np.clip(fk * dims.height / h_px * np.exp(0.1 * rng.standard_normal(k)), *bounds[2])
+        p[Z, :k] = z
+        p[X, :k] = np.clip((bottom[:, 0] - cx) * z / fk + dims.width * rng.standard_normal(k), *bounds[0])
+        p[Y, :k] = np.clip((bottom[:, 1] - cy) * z / fk + 0.2 * rng.standard_normal(k), *bounds[1])
     return p
+
+
+def _draw_velocities(p: NDArray, config: PFConfig, rng: np.random.Generator) -> None:
+    """Velocities from their prior, in place: ``speed_prior`` across the ground, less vertically."""
+    n = p.shape[1]
+    p[[VX, VZ]] = config.speed_prior * rng.standard_normal((2, n))
+    p[VY] = config.vertical_speed_prior * rng.standard_normal(n)
 
 
 def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
@@ -162,9 +189,9 @@ def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
 
     Scales: 1 m across, 0.3 m vertically, 10% of the depth along the view.
     """
-    scale = np.array([1.0, 0.3, 0.1 * max(p[2, i], 1.0)])
+    scale = np.array([1.0, 0.3, 0.1 * max(p[Z, i], 1.0)])
     d2 = (((p[:3] - p[:3, i : i + 1]) / scale[:, None]) ** 2).sum(axis=0)
-    dyaw = np.abs(np.angle(np.exp(2j * (p[5] - p[5, i])))) / 2
+    dyaw = np.abs(np.angle(np.exp(2j * (p[YAW] - p[YAW, i])))) / 2
     return (d2 < 9.0) & (dyaw < np.radians(30.0))
 
 
@@ -178,7 +205,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     draws per frame with lines (for :func:`focal_search`).
     """
     K = len(obs)
-    lo, hi = np.array(BOUNDS).T
+    lo, hi = np.array(BOUNDS).T  # the paper's focal bounds
     in_state = f == "walk"
     fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
     clouds = []
@@ -186,15 +213,15 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     p = _initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng)
     log_w = np.zeros(n)
     log_z = 0.0
-    mean = np.zeros((K, 5))
-    cov = np.zeros((K, 5, 5))
+    mean = np.zeros((K, LINEAR))
+    cov = np.zeros((K, LINEAR, LINEAR))
     yaw = np.zeros(K)
     yaw_var = np.zeros(K)
-    best = np.zeros((K, 7))
+    best = np.zeros((K, 8))
     f_stats = np.zeros((K, 2))
     # Frames before the first with lines carry no information: a flat summary lets
     # the smoother extrapolate back into them.
-    cov[:first] = 1e6 * np.eye(5)
+    cov[:first] = 1e6 * np.eye(LINEAR)
     yaw_var[:first] = 1e3
 
     def resample() -> None:
@@ -206,9 +233,9 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
         # velocities too would keep them from ever being learnt.
         h = (4.0 / (n * 6)) ** (1.0 / 8)
         std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
-        std[[3, 4]] = 0.0
+        std[[VX, VY, VZ]] = 0.0
         p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
-        p[5] = np.mod(p[5], np.pi)
+        p[YAW] = np.mod(p[YAW], np.pi)
         fs = fs[idx]
         log_w = np.zeros(n)
 
@@ -216,9 +243,9 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
         if k > first:
             dt = max(obs[k].time - obs[k - 1].time, 1e-3)
             F, Q = transition(dt, config)
-            L = np.linalg.cholesky(Q + 1e-12 * np.eye(5))
-            p[:5] = F @ p[:5] + L @ rng.standard_normal((5, n))
-            p[5] = np.mod(p[5] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
+            L = np.linalg.cholesky(Q + 1e-12 * np.eye(LINEAR))
+            p[:LINEAR] = F @ p[:LINEAR] + L @ rng.standard_normal((LINEAR, n))
+            p[YAW] = np.mod(p[YAW] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
             if in_state:
                 fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), lo[4], hi[4])
         if len(obs[k].entries):
@@ -246,19 +273,19 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
                 resample()
-                p[[3, 4]] = config.speed_prior * rng.standard_normal((2, n))
+                _draw_velocities(p, config, rng)
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
         i = int(np.argmax(w))
-        best[k] = [*p[:6, i], fs[i]]
+        best[k] = [*p[:, i], fs[i]]
         # Summarise the mode that holds the best particle: the cloud can keep a second
         # mode (another depth, the mirrored yaw) and its plain mean would fall between.
         wl = w * _near(p, i)
         wl /= wl.sum()
-        mean[k] = p[:5] @ wl
-        d = p[:5] - mean[k][:, None]
+        mean[k] = p[:LINEAR] @ wl
+        d = p[:LINEAR] - mean[k][:, None]
         cov[k] = (d * wl) @ d.T
-        c2 = np.sum(wl * np.exp(2j * p[5]))
+        c2 = np.sum(wl * np.exp(2j * p[YAW]))
         yaw[k] = np.mod(0.5 * np.angle(c2), np.pi)
         yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
         if keep and len(obs[k].entries):
@@ -273,7 +300,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    """RTS-smoothed ``[x, y, z, vx, vz]`` means and covariances, and smoothed axial yaw and its variance."""
+    """RTS-smoothed ``[x, y, z, vx, vy, vz]`` means and covariances, and smoothed axial yaw and its variance."""
     K = len(times)
     m = fp.mean.copy()
     P = fp.cov.copy()
@@ -324,20 +351,20 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
         m, P, yaw, yv = rts_smooth(fp, times, config)
         states[:, :3] = m[:, :3]
         std[:, :3] = np.sqrt(np.maximum(np.diagonal(P, axis1=1, axis2=2)[:, :3], 0.0))
-        velocity = m[:, [3, 4]]
+        velocity = m[:, [VX, VZ]]
         states[:, 3] = yaw
         std[:, 3] = np.sqrt(yv)
     else:
         states[:, :3] = fp.argmax[:, :3]
         std[:, :3] = np.sqrt(np.maximum(np.diagonal(fp.cov, axis1=1, axis2=2)[:, :3], 0.0))
-        velocity = fp.argmax[:, [3, 4]]
-        states[:, 3] = fp.argmax[:, 5]
+        velocity = fp.argmax[:, [VX, VZ]]
+        states[:, 3] = fp.argmax[:, YAW]
         std[:, 3] = np.sqrt(fp.yaw_var)
     if config.yaw_from_motion and config.motion == "cv":
         states[:, 3] = resolve_yaw(states[:, 3], velocity, config.min_speed)
     states[:, 3] = np.mod(states[:, 3] + np.pi, 2 * np.pi) - np.pi
     if f is None:
-        states[:, 4] = fp.f[:, 0] if config.smoother else fp.argmax[:, 6]
+        states[:, 4] = fp.f[:, 0] if config.smoother else fp.argmax[:, 7]
         std[:, 4] = fp.f[:, 1]
     else:
         states[:, 4] = f
@@ -376,7 +403,7 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
             ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels)
             for g, fg in enumerate(grid):
                 scaled = cloud.copy()
-                scaled[:5] *= fg / f0
+                scaled[:LINEAR] *= fg / f0
                 ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels)
                 log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
     fine = np.geomspace(lo, hi, 400)

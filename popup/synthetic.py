@@ -8,7 +8,8 @@ The ground truth is a world-frame kinematic model (the world frame of
 :mod:`popup.geometry`: origin on the ground under the camera, +x its forward
 direction, z up):
 
-- a fixed, level camera :data:`CAMERA_HEIGHT` above the ground with the
+- a fixed camera :data:`CAMERA_HEIGHT` above the ground, pitched down by
+  :data:`CAMERA_PITCH`, with the
   pinhole :data:`CAMERA` (a 1280x720 traffic camera, 65 degrees wide);
 - two perpendicular roads crossing at :data:`JUNCTION`, 45 degrees to the
   camera's view; each car keeps to the right-hand lane of its road;
@@ -31,15 +32,13 @@ mistake them for.
 Camera-frame truth (``truth.json``) is Popup's KITTI-style state (bottom
 centre in the camera frame, ``rotation_y``).
 
-Why a level camera only 3.5 m up: the estimators assume a level camera a
-few metres above the road (the paper's bounds, :data:`popup.baseline.BOUNDS`:
-the bottom centre within 4 m of the optical axis vertically and 30 m
-sideways; the pf's motion model lets the bottom centre's camera-frame height
-wander by only 0.1 m/sqrt(s), while under a pitched camera it changes with
-depth), and the focal-length search does not reach beyond 1000 px.  A camera
-higher than 4 m, or pitched down, is reconstructed wrongly by them today, so
-the annotations give the focal length (as known for a calibrated traffic
-camera).  Both cars keep their speed
+The camera is a mast-arm traffic camera, :data:`CAMERA_HEIGHT` up and pitched
+down by :data:`CAMERA_PITCH`.  Camera-frame boxes stay upright about the
+camera's y axis (KITTI's convention), so under the pitch the crowd's lines
+are drawn on that upright box, not on the rendered, ground-upright one: a tilt
+of 15 degrees that the reconstruction inherits.  The annotations give the
+focal length (as known for a calibrated traffic camera): left free, the
+search is bounded by the paper's 500-1000 px.  Both cars keep their speed
 up to the impact and the clip ends soon after it because the pf's
 constant-velocity smoother spreads a hard deceleration over the whole track
 (with a late-braking car and a 1 s slide, even error-free lines came out
@@ -72,8 +71,10 @@ from .tracks import OK, Track, Tracks, save_tracks
 NAME = "synthetic-crash"
 CAMERA = Camera(f=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
 """The traffic camera's pinhole [px]: 1280x720, focal length 1000 px (65 degrees horizontal field of view)."""
-CAMERA_HEIGHT = 3.5
-"""Height of the level camera above the road [m] (a camera on a signal pole)."""
+CAMERA_HEIGHT = 6.5
+"""Height of the camera above the road [m] (a camera on a signal mast arm)."""
+CAMERA_PITCH = float(np.radians(15.0))
+"""How far the camera looks down [rad] (positive down, as popup.geometry.world_from_camera_rotation)."""
 FPS = 10.0
 """Video frame rate [Hz]."""
 SAMPLE_STEP = 5
@@ -187,8 +188,8 @@ def roads() -> tuple[Road, Road]:
 
 
 def camera_pose() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The camera's centre ``(3,)`` [m] and world_from_camera rotation ``(3, 3)`` (level: no pitch or roll)."""
-    return np.array([0.0, 0.0, CAMERA_HEIGHT]), world_from_camera_rotation(0.0, 0.0)
+    """The camera's centre ``(3,)`` [m] and world_from_camera rotation ``(3, 3)`` (pitched down, no roll)."""
+    return np.array([0.0, 0.0, CAMERA_HEIGHT]), world_from_camera_rotation(CAMERA_PITCH, 0.0)
 
 
 def truth_scene() -> Scene:
@@ -203,7 +204,7 @@ def truth_scene() -> Scene:
     n = len(times)
     camera = CameraTrack(CAMERA, np.tile(centre, (n, 1)), np.tile(rotation, (n, 1, 1)))
     source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.synthetic", "fps": FPS,
-              "camera": "static", "camera_height": CAMERA_HEIGHT, "pitch": 0.0, "roll": 0.0,
+              "camera": "static", "camera_height": CAMERA_HEIGHT, "pitch": CAMERA_PITCH, "roll": 0.0,
               "first_contact": round(first_contact(plans, motions), 6)}
     return Scene(FPS, times, frames.astype(float), camera, actors, roads()[0], scene_collisions(actors, times), source)
 
@@ -297,7 +298,7 @@ step t = {c.time:.2f} s.
 
 ## The camera
 
-A fixed, level traffic camera {CAMERA_HEIGHT:g} m above the road (no pitch, no roll), {CAMERA.width}x{CAMERA.height} px,
+A fixed traffic camera on a mast arm {CAMERA_HEIGHT:g} m above the road, pitched down {np.degrees(CAMERA_PITCH):.0f}° (no roll), {CAMERA.width}x{CAMERA.height} px,
 focal length {CAMERA.f:g} px, principal point at the image centre.  It looks along world +x; the two perpendicular
 two-lane roads ({LANE_WIDTH:g} m lanes, right-hand traffic) cross {JUNCTION[0]:g} m ahead, both at 45° to the view.
 Reconstruct it and build the scene from the camera's height (pitch and roll estimated by the scene builder):
@@ -307,12 +308,10 @@ popup reconstruct scenes/{NAME}/annotations.json --out out/{NAME}
 popup scene out/{NAME}/tracks.json --camera-height {CAMERA_HEIGHT:g} --out out/{NAME}/scene.json
 ```
 
-Why level and only {CAMERA_HEIGHT:g} m up, not a mast-arm camera 6-8 m up looking down: the estimators assume a
-level camera a few metres above the road (the paper's bounds keep the bottom centre within 4 m of the optical
-axis vertically and 30 m sideways; the pf lets its camera-frame height drift by only 0.1 m/√s, while under a
-pitched camera it changes with depth).  An elevated, pitched camera is reconstructed wrongly by them today.
-The focal length is given because their focal-length search stops at 1000 px (left to it, it finds about
-700 px, and every distance comes out about 30% short).  Both cars keep their speed up to the impact, and the
+Camera-frame boxes stay upright about the camera's y axis (KITTI's `rotation_y` convention), so the crowd's lines
+are drawn on that upright box; under the pitch it is tilted from the rendered car by the pitch angle.
+The focal length is given, as it is known for a calibrated traffic camera (the search is bounded by the paper's
+500-1000 px).  Both cars keep their speed up to the impact, and the
 clip ends {(LAST_FRAME / FPS - COLLISION_TIME):.2f} s after it, because the pf's constant-velocity smoother
 spreads a hard deceleration over the whole track.
 

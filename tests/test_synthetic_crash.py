@@ -71,7 +71,7 @@ def test_truth_scene_has_the_designed_collision():
 def test_camera_frame_truth_is_the_world_truth(truth):
     """The scene builder turns the camera-frame truth back into the world truth (within 1 cm, 1 mrad)."""
     shipped = load_scene(SCENE / "scene.json")
-    rebuilt = build_scene(truth, camera_height=synthetic.CAMERA_HEIGHT, pitch=0.0, roll=0.0)
+    rebuilt = build_scene(truth, camera_height=synthetic.CAMERA_HEIGHT, pitch=synthetic.CAMERA_PITCH, roll=0.0)
     np.testing.assert_allclose(rebuilt.times, shipped.times)
     for actor in shipped.actors:
         got = rebuilt.actor(actor.id)
