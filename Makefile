@@ -4,15 +4,24 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6
+APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 postgresql
+POSTGRES_URL := postgresql://popup:popup@127.0.0.1/postgres
 
-.PHONY: demo test system-packages install evaluate evaluation-docs bench clean
+.PHONY: demo test postgres system-packages install evaluate evaluation-docs bench clean
 
 demo: install
 	MUJOCO_GL=egl $(VENV)/bin/popup demo --out out/demo
 
-test: install
-	MUJOCO_GL=egl $(PY) -m pytest -q
+test: install postgres
+	MUJOCO_GL=egl POPUP_TEST_POSTGRES=$(POSTGRES_URL) $(PY) -m pytest -q
+
+# The local PostgreSQL cluster running, with a role for the web app's PostgreSQL tests.
+postgres: system-packages
+	@if [ "$$(id -u)" = 0 ]; then SUDO=; AS_PG="runuser -u postgres --"; else SUDO=sudo; AS_PG="sudo -u postgres"; fi; \
+	cluster=$$(pg_lsclusters -h | awk 'NR==1 {print $$1, $$2}'); \
+	$$SUDO pg_ctlcluster $$cluster start 2>/dev/null || true; \
+	$$AS_PG psql -qtAc "SELECT 1 FROM pg_roles WHERE rolname = 'popup'" | grep -q 1 || \
+	  $$AS_PG psql -qc "CREATE ROLE popup LOGIN SUPERUSER PASSWORD 'popup'"
 
 # Debian packages: headless MuJoCo rendering (EGL, OSMesa) and Chromium for the web-app tests.
 system-packages:

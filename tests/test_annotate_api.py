@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import secrets
 from pathlib import Path
 
@@ -19,10 +20,22 @@ DATA = Path(__file__).parent / "data" / "annotate" / "kitti"
 FRAMES = DATA / "image_02" / "0001"
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory):
+def fresh_postgres_database() -> str:
+    """A new, empty database on the server named by POPUP_TEST_POSTGRES (set by `make test`)."""
+    psycopg = pytest.importorskip("psycopg")
+    server = os.environ.get("POPUP_TEST_POSTGRES")
+    if not server:
+        pytest.skip("no PostgreSQL server: set POPUP_TEST_POSTGRES=postgresql://user:pass@host/db")
+    name = "popup_test_" + secrets.token_hex(4)
+    with psycopg.connect(server, autocommit=True) as con:
+        con.execute(f"CREATE DATABASE {name}")
+    return server.rsplit("/", 1)[0] + "/" + name
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def served(request, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("api")
-    db = tmp / "popup.db"
+    db = tmp / "popup.db" if request.param == "sqlite" else fresh_postgres_database()
     assert main(["job", "create", "--db", str(db), "--frames", str(FRAMES), "--target", "car-1=toyota-corolla-2019",
                  "--workers", "2", "--id", "j1", "--focal", "721.5377"]) == 0
     tokens = {w["name"]: w["token"] for w in Database(db).workers("j1")}
@@ -45,7 +58,7 @@ def frames_of(server, token):
     return r.json()["assignments"]
 
 
-def count(db: Path) -> int:
+def count(db: Path | str) -> int:
     return len(Database(db).submissions("j1"))
 
 
