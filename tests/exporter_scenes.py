@@ -102,3 +102,15 @@ def kitti_scene() -> Scene:
 
     tracks = load_tracks(SAMPLE / "truth.json", family="popup.truth")
     return build_scene(tracks, ego_poses=read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt"))
+
+
+def assert_poses_match(scene: Scene, back: dict, position_m: float, yaw_deg: float) -> None:
+    """Every actor read back at its present times, within ``position_m`` and ``yaw_deg`` of the scene."""
+    assert set(back) == {a.id for a in scene.actors}
+    for actor in scene.actors:
+        got = back[actor.id]
+        np.testing.assert_allclose(got.times, scene.times[actor.present], atol=1e-9)
+        want = actor.pose[actor.present]
+        assert np.abs(got.pose[:, :3] - want[:, :3]).max() < position_m, actor.id
+        dyaw = np.angle(np.exp(1j * (got.pose[:, 3] - want[:, 3])))
+        assert np.degrees(np.abs(dyaw)).max() < yaw_deg, actor.id

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exporter_scenes import crossing_scene, kitti_scene
+from exporter_scenes import assert_poses_match, crossing_scene, kitti_scene
 from popup.geometry import project_points
 
 mujoco_exporter = pytest.importorskip("exporters.mujoco")
@@ -52,14 +52,7 @@ def test_model_compiles_and_steps(exported):
 def test_round_trip_within_1_cm(exported):
     scene, out = exported
     back = mujoco_exporter.read_back(out)
-    assert set(back) == {a.id for a in scene.actors}
-    for actor in scene.actors:
-        got = back[actor.id]
-        np.testing.assert_allclose(got.times, scene.times[actor.present])
-        want = actor.pose[actor.present]
-        assert np.abs(got.pose[:, :3] - want[:, :3]).max() < 0.01
-        dyaw = np.angle(np.exp(1j * (got.pose[:, 3] - want[:, 3])))
-        assert np.degrees(np.abs(dyaw)).max() < 0.1
+    assert_poses_match(scene, back, 0.01, 0.1)
 
 
 def test_camera_read_back(exported):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from exporter_scenes import crossing_scene, kitti_scene
+from exporter_scenes import assert_poses_match, crossing_scene, kitti_scene
 from popup.geometry import project_points
 
 usd_exporter = pytest.importorskip("exporters.usd")
@@ -96,14 +96,7 @@ def test_validators_report_no_errors(exported):
 def test_time_samples_round_trip_within_1_mm(exported):
     scene, main = exported
     back = usd_exporter.read_back(main.parent)
-    assert set(back) == {a.id for a in scene.actors}
-    for actor in scene.actors:
-        got = back[actor.id]
-        np.testing.assert_allclose(got.times, scene.times[actor.present], atol=1e-9)
-        want = actor.pose[actor.present]
-        assert np.abs(got.pose[:, :3] - want[:, :3]).max() < 1e-3
-        dyaw = np.angle(np.exp(1j * (got.pose[:, 3] - want[:, 3])))
-        assert np.degrees(np.abs(dyaw)).max() < 0.01  # quatf: float precision
+    assert_poses_match(scene, back, 1e-3, 0.01)
 
 
 def test_camera_read_back(exported):
