@@ -37,7 +37,7 @@ def served(request, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("api")
     db = tmp / "popup.db" if request.param == "sqlite" else fresh_postgres_database()
     assert main(["job", "create", "--db", str(db), "--frames", str(FRAMES), "--target", "car-1=toyota-corolla-2019",
-                 "--workers", "2", "--id", "j1", "--focal", "721.5377"]) == 0
+                 "--workers", "2", "--id", "j1", "--focal", "721.5377", "--store", str(tmp / "frames")]) == 0
     tokens = {w["name"]: w["token"] for w in Database(db).workers("j1")}
     with ServerProcess(db, log=tmp / "server.log") as server:
         yield server, tokens, db

@@ -48,7 +48,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--cy", type=float, default=None, help="principal point y [px] (default: image centre)")
     c.add_argument("--id", default=None, help="job id (default: generated)")
     c.add_argument("--name", default=None, help="video id in the export (default: the video or folder name)")
-    c.add_argument("--store", type=Path, default=None, help="folder for the sampled frames (default: <db>.frames)")
+    c.add_argument("--store", type=Path, default=None, help="folder for the sampled frames (default: <db>.frames beside a SQLite file, ./popup-frames for PostgreSQL)")
     c.add_argument("--url", default="http://127.0.0.1:8000", help="server address used in the printed links")
     c.set_defaults(run=_run_create)
 
