@@ -87,7 +87,9 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
                         arg = g
                 if mode == ROBUST:
                     # As popup.likelihood.robust_loglik, term by term.
-                    total += base - k_out * best + math.log1p(math.exp(c_ratio - k_in * best))
+                    d = c_ratio - k_in * best
+                    # Below -40 the inlier share is under 1e-17 of the term: skip exp and log1p.
+                    total += base - k_out * best + (math.log1p(math.exp(d)) if d > -40.0 else 0.0)
                     continue
                 r2[i, j] = best
                 if mode == RESIDUALS:
