@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .geometry import Camera, Dimensions, KittiCalib, read_kitti_calib
+from .geometry import Dimensions, KittiCalib, read_kitti_calib
 from .tracks import OK, Track, Tracks
 
 __all__ = ["KittiLabels", "read_labels", "read_oxts", "read_kitti_calib", "sequence_paths", "truth_tracks"]
@@ -132,7 +132,3 @@ def truth_tracks(labels: KittiLabels, calib: KittiCalib, track_ids: list[int], f
         out.append(Track(f"kitti-{tid}", dims, frames_arr.copy(), (frames_arr - frames_arr[0]) / fps, states,
                          np.full_like(states, np.nan), tuple(status), np.zeros(len(frames_arr), dtype=np.int64)))
     return Tracks("kitti-ground-truth", {}, calib.camera, tuple(out), format="popup.truth/1")
-
-
-def camera_of(calib: KittiCalib) -> Camera:
-    return calib.camera
