@@ -9,8 +9,10 @@ measure its worth:
     (:func:`focal_search`), and the final pass runs with f fixed there.
     Off: ``f`` is a per-particle random walk, as in the paper.
 ``motion``
-    ``"cv"``: constant velocity in the camera's x-z plane driven by white
-    acceleration noise, scaled by the real time gap between sampled frames;
+    ``"cv"``: constant velocity in all three camera axes driven by white
+    acceleration noise (small vertically), scaled by the real time gap
+    between sampled frames, so a pitched traffic camera's vehicles, whose
+    camera-frame height changes with depth, are followed too;
     ``"random-walk"``: the paper's uncorrelated position noise.  The same
     linear-Gaussian transition ``(F, Q)`` (:func:`transition`) moves the
     particles and drives the smoother.
@@ -34,9 +36,11 @@ measure its worth:
 
 Other fixed choices: each frame's likelihood is taken by adaptive tempering
 (at most ``temper`` stages, each as large as keeps half the particles
-effective, with resampling and kernel roughening between them), the
-initial cloud mixes the paper's bounds-uniform prior with a proposal from the
-height lines (``z = f H / h``); resampling is systematic when the effective
+effective, with resampling and kernel roughening of the pose between them);
+the initial cloud mixes a uniform prior over :attr:`PFConfig.bounds` with a
+proposal from the height lines (``z = f H / h``), and after the first frame the
+velocities are drawn afresh from their prior; each frame is summarised by the
+mode that holds the best particle; resampling is systematic when the effective
 sample size drops below half.
 """
 
