@@ -141,3 +141,9 @@ def test_a_frame_where_everyone_skipped_is_underdetermined_not_dropped(tmp_path,
     assert len(states) == len(ann.video.frames)
     assert states[4]["status"] == "underdetermined" and states[4]["x"] is None and states[4]["lines_used"] == 0
     assert all(s["status"] == "ok" for i, s in enumerate(states) if i != 4)
+    # The filters estimate that frame from its neighbours.
+    assert main(["reconstruct", str(f), "--method", "pf", "--particles", "3000", "--out", str(out), "--quiet"]) == 0
+    states = json.loads((out / "tracks.json").read_text())["tracks"][0]["states"]
+    assert states[4]["status"] == "ok" and states[4]["lines_used"] == 0
+    truth = clip_0000.truth.tracks[0].states[4, :3]
+    assert np.linalg.norm([states[4][k] - v for k, v in zip("xyz", truth)]) < 0.12 * truth[2]
