@@ -19,8 +19,6 @@ from .files import read_json, write_json
 from .geometry import ENTRIES, Dimensions
 
 FORMAT = "popup.annotations/1"
-SKIP_REASONS = ("occluded", "instructions")
-"""Fixed skip reasons; any other text is the worker's own ("Other")."""
 
 
 class DimensionLine(NamedTuple):
@@ -94,8 +92,6 @@ class Annotations(NamedTuple):
     def frame_by_index(self) -> dict[int, Frame]:
         return {fr.index: fr for fr in self.video.frames}
 
-    def target_by_id(self) -> dict[str, Target]:
-        return {t.id: t for t in self.targets}
 
 
 # --- reading -----------------------------------------------------------------

@@ -39,7 +39,6 @@ class BaselineConfig(NamedTuple):
 
 class BaselineFit(NamedTuple):
     state: NDArray[np.float64]  # (5,) x, y, z, yaw, f; NaN if underdetermined
-    cost: float  # mean squared endpoint distance [px^2]
     ok: bool
 
 
@@ -62,7 +61,7 @@ def fit_frame(obs: FrameLines, dims: Dimensions, f: float | None, cx: float, cy:
               config: BaselineConfig, rng: np.random.Generator) -> BaselineFit:
     """Fit one frame; ``f`` None means estimate it within the bounds."""
     if not obs.present.all():
-        return BaselineFit(np.full(5, np.nan), np.nan, False)
+        return BaselineFit(np.full(5, np.nan), False)
     points, entries = average_lines(obs)
     bounds = np.array(BOUNDS)
     if f is not None:
@@ -110,4 +109,4 @@ def fit_frame(obs: FrameLines, dims: Dimensions, f: float | None, cx: float, cy:
                        options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 400})
         if best is None or res.fun < best.fun:
             best = res
-    return BaselineFit(lo + span * best.x, float(best.fun), True)
+    return BaselineFit(lo + span * best.x, True)

@@ -116,7 +116,6 @@ class ForwardPass(NamedTuple):
     yaw_var: NDArray[np.float64]  # (K,)
     argmax: NDArray[np.float64]  # (K, 8): x, y, z, vx, vy, vz, yaw, f of the best particle
     f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
-    log_evidence: float
     clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
 
 
@@ -216,7 +215,6 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
     p = _initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng)
     log_w = np.zeros(n)
-    log_z = 0.0
     mean = np.zeros((K, LINEAR))
     cov = np.zeros((K, LINEAR, LINEAR))
     yaw = np.zeros(K)
@@ -268,7 +266,6 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
                         lo_phi, hi_phi = (mid, hi_phi) if effective_sample_size(log_w + mid * ll) >= n / 2 \
                             else (lo_phi, mid)
                     phi = max(lo_phi, 1e-3)
-                log_z += float(np.logaddexp.reduce(log_w - np.logaddexp.reduce(log_w) + phi * ll))
                 log_w = log_w + phi * ll
                 done += phi
                 if done >= 1.0 - 1e-9:
@@ -300,7 +297,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             resample()
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
-    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, log_z, tuple(clouds))
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds))
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:

@@ -73,13 +73,13 @@ def _progress(total: int, enabled: bool, desc: str) -> tqdm:
     return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, leave=False)
 
 
-def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, particles: int | None = None,
+def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = None, particles: int | None = None,
                 seed: int = 0, engine: str = "auto", progress: bool = True,
                 options: PFConfig | PaperPFConfig | BaselineConfig | None = None) -> Reconstruction:
     """Filter outliers and estimate every target's per-frame state with ``method``.
 
     ``options`` overrides the method's configuration (the evaluation's
-    ablations); ``particles`` and ``window`` override its fields.
+    ablations); ``particles`` and ``window`` (paper-pf), when given, override its fields.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
@@ -90,7 +90,8 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
     observations = [(t, frame_lines(clean, t.id)) for t in ann.targets]
     n_frames = len(ann.video.frames)
     params: dict[str, Any] = {"seed": seed, "engine": engine}
-    f_est, f_std = (f_known, 0.0) if f_known is not None else (np.nan, np.nan)
+    f_std = 0.0 if f_known is not None else np.nan
+    f_shared = f_known  # one focal length for the whole video, when a method has one
     estimates = []
 
     if method == "baseline":
@@ -106,9 +107,6 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             estimates.append((np.array([ft.state for ft in fits]), np.full((n_frames, 5), np.nan),
                               np.array([ft.ok for ft in fits])))
         bar.close()
-        if f_known is None:
-            fs = np.concatenate([e[0][e[2], 4] for e in estimates])
-            f_est = float(np.median(fs)) if len(fs) else np.nan
 
     elif method == "paper-pf":
         cfg = options if isinstance(options, PaperPFConfig) else PaperPFConfig()
@@ -127,14 +125,11 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             estimates.append((np.array([r.state for r in rows]), np.array([r.std for r in rows]),
                               np.array([r.ok for r in rows])))
         bar.close()
-        if f_known is None:
-            fs = np.concatenate([e[0][e[2], 4] for e in estimates])
-            f_est = float(np.median(fs)) if len(fs) else np.nan
 
     else:
         cfg = options if isinstance(options, PFConfig) else PFConfig()
         cfg = cfg._replace(particles=particles or cfg.particles)
-        params.update({k: v for k, v in cfg._asdict().items()})
+        params.update(cfg._asdict())
         f_use = f_known
         if f_known is None and cfg.shared_focal:
             usable = [(obs, t.dimensions) for t, obs in observations if any(len(o.entries) for o in obs)]
@@ -142,7 +137,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
                 with _progress(len(usable), progress, "pf focal length") as bar:
                     f_use, f_std, _, _ = focal_search(usable, cx, cy, cfg, seed, engine_kernels)
                     bar.update(len(usable))
-                f_est = f_use
+                f_shared = f_use
         bar = _progress(len(observations) * n_frames, progress, "pf")
         for i, (target, obs) in enumerate(observations):
             rng = np.random.default_rng([seed, i])
@@ -150,9 +145,6 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
             estimates.append((est.states, est.std, est.ok))
             bar.update(n_frames)
         bar.close()
-        if f_known is None and not cfg.shared_focal:
-            fs = np.concatenate([e[0][e[2], 4] for e in estimates])
-            f_est = float(np.median(fs)) if len(fs) else np.nan
 
     tracks = []
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
@@ -162,5 +154,9 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int = 3, partic
         tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(ok[:, None], std, np.nan),
                             tuple(OK if k else UNDERDETERMINED for k in ok),
                             np.array([len(o.entries) for o in obs], dtype=np.int64)))
-    camera = Camera(float(f_est), cx, cy, W, H)
+    if f_shared is None:
+        # Per-frame estimates of f (baseline, paper-pf, pf without a shared f): report their median.
+        fs = np.concatenate([states[ok, 4] for states, _, ok in estimates])
+        f_shared = float(np.median(fs)) if len(fs) else np.nan
+    camera = Camera(float(f_shared), cx, cy, W, H)
     return Reconstruction(Tracks(method, params, camera, tuple(tracks)), report)
