@@ -25,7 +25,6 @@ matrix, in Popup's world frame) and ``popup_kitti.json`` (track ids, times).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
-from popup.files import write_json, write_text
+from popup.files import read_marker, write_json, write_text
 from popup.geometry import Dimensions, cuboid_corners, project_points, wrap_angle, yaw_camera_from_world, \
     yaw_world_from_camera
 from popup.scene import CAR, ActorPoses, Scene
@@ -110,10 +109,7 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     from popup.kitti import read_labels
 
     out = Path(out)
-    marker = out / MARKER
-    if not marker.exists():
-        raise InputError(out, MARKER, "not a KITTI export folder")
-    meta = json.loads(marker.read_text())
+    meta = read_marker(out, MARKER, "KITTI")
     seq = meta["sequence"]
     labels = read_labels(out / "label_02" / f"{seq}.txt")
     poses = np.loadtxt(out / "poses" / f"{seq}.txt", ndmin=2).reshape(-1, 3, 4)
@@ -125,7 +121,7 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
         m = poses[rows.frame - meta["first_frame"]]
         rot, centre = m[:, :, :3], m[:, :, 3]
         world = np.einsum("nij,nj->ni", rot, rows.location) + centre
-        yaw = np.unwrap([float(yaw_world_from_camera(ry, r)) for ry, r in zip(rows.rotation_y, rot)])
+        yaw = np.unwrap(yaw_world_from_camera(rows.rotation_y, rot))
         times = np.array([meta["frame_times"][str(int(f))] for f in rows.frame])
         result[aid] = ActorPoses(times, np.column_stack([world, yaw]))
     return result
@@ -135,7 +131,7 @@ def dimensions(out: Path) -> dict[str, Dimensions]:
     """Box sizes per actor id as written in the labels (KITTI's h, w, l reordered)."""
     from popup.kitti import read_labels
 
-    meta = json.loads((Path(out) / MARKER).read_text())
+    meta = read_marker(out, MARKER, "KITTI")
     labels = read_labels(Path(out) / "label_02" / f"{meta['sequence']}.txt")
     return {aid: Dimensions(*labels.dimensions[labels.track_id == int(tid)][0])
             for tid, aid in meta["tracks"].items() if np.any(labels.track_id == int(tid))}

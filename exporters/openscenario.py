@@ -23,7 +23,6 @@ Files: ``scene.xosc``, ``road.xodr``, ``popup_openscenario.json`` (ids, t0).
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import subprocess
@@ -34,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
-from popup.files import write_json
+from popup.files import read_marker, write_json
 from popup.scene import ActorPoses, Scene
 
 NAME = "openscenario"
@@ -144,10 +143,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
 def read_back(out: Path) -> dict[str, ActorPoses]:
     """The trajectories of ``scene.xosc`` back to world bottom-centre poses per actor id."""
     out = Path(out)
-    marker = out / MARKER
-    if not marker.exists():
-        raise InputError(out, MARKER, "not an OpenSCENARIO export folder")
-    meta = json.loads(marker.read_text())
+    meta = read_marker(out, MARKER, "OpenSCENARIO")
     root = ET.parse(out / "scene.xosc").getroot()
     centres = {obj.get("name"): float(obj.find(".//BoundingBox/Center").get("x"))
                for obj in root.iter("ScenarioObject")}

@@ -35,7 +35,6 @@ reports oriented-box overlaps of the poses SUMO wrote.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import shutil
@@ -47,7 +46,8 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
-from popup.files import write_json, write_text
+from popup.files import read_marker, write_json, write_text
+from popup.geometry import wrap_angle
 from popup.scene import Actor, ActorPoses, Scene, scene_collisions
 
 NAME = "sumo"
@@ -78,8 +78,7 @@ def sumo_angle(yaw: np.ndarray) -> np.ndarray:
 
 def yaw_from_sumo(angle: np.ndarray) -> np.ndarray:
     """Inverse of :func:`sumo_angle` (wrapped to (-pi, pi])."""
-    a = np.radians(90.0 - np.asarray(angle, dtype=float))
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+    return wrap_angle(np.radians(90.0 - np.asarray(angle, dtype=float)))
 
 
 def vehicle_ids(actors: tuple[Actor, ...]) -> dict[str, str]:
@@ -285,10 +284,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
 
 
 def _marker(out: Path) -> dict[str, Any]:
-    path = Path(out) / MARKER
-    if not path.exists():
-        raise InputError(out, MARKER, "not a SUMO export folder (no popup_sumo.json)")
-    return json.loads(path.read_text())
+    return read_marker(out, MARKER, "SUMO")
 
 
 def _traci_replay(out: Path, meta: dict[str, Any], folder: Path) -> None:

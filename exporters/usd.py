@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from popup.geometry import Camera
+from popup.geometry import Camera, wrap_angle
 from popup.scene import ActorPoses, CameraTrack, Scene
 
 from .car_mesh import unit_car
@@ -249,12 +249,8 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
         quat = [orient.Get(Usd.TimeCode(c)) for c in codes]
         # Rotation about +z only: yaw = 2 atan2(qz, qw).
         yaw = np.array([2.0 * np.arctan2(q.GetImaginary()[2], q.GetReal()) for q in quat])
-        poses[prim.GetCustomDataByKey("trackId")] = ActorPoses(codes / rate, np.column_stack([xyz, _wrap(yaw)]))
+        poses[prim.GetCustomDataByKey("trackId")] = ActorPoses(codes / rate, np.column_stack([xyz, wrap_angle(yaw)]))
     return poses
-
-
-def _wrap(a: NDArray) -> NDArray:
-    return np.angle(np.exp(1j * a))
 
 
 def camera_read_back(out: Path) -> CameraTrack:

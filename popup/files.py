@@ -56,6 +56,14 @@ def read_json(path: str | Path) -> Any:
         raise InputError(path, "", f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
 
 
+def read_marker(folder: str | Path, name: str, what: str) -> Any:
+    """The JSON marker file ``name`` an exporter left in ``folder``; its absence means not a ``what`` export."""
+    path = Path(folder) / name
+    if not path.is_file():
+        raise InputError(folder, name, f"not a {what} export folder (no {name})")
+    return read_json(path)
+
+
 @contextmanager
 def output_folder(path: str | Path, force: bool = False) -> Iterator[Path]:
     """Build a whole output folder under a temporary name and move it into place.

@@ -250,11 +250,11 @@ def yaw_world_from_camera(
 ) -> NDArray | float:
     """World yaw [rad] of a box whose camera-frame yaw is KITTI ``rotation_y``.
 
-    ``rotation`` is the world-from-camera rotation (default: level camera,
+    ``rotation`` is the world-from-camera rotation, or a stack of them (default: level camera,
     for which world yaw ``= -yaw_cam - pi/2``).  Wrapped to ``(-pi, pi]``.
     """
     r = world_from_camera_rotation() if rotation is None else np.asarray(rotation)
-    h = heading_vector_camera(yaw_cam) @ r.T
+    h = np.einsum("...ij,...j->...i", r, heading_vector_camera(yaw_cam))  # r may be a stack (n, 3, 3)
     return wrap_angle(np.arctan2(h[..., 1], h[..., 0]))
 
 

@@ -40,8 +40,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .geometry import (Camera, Dimensions, cuboid_corners, heading_vector_camera, read_kitti_calib,
-                       world_from_camera_rotation)
+from .geometry import (Camera, Dimensions, cuboid_corners, read_kitti_calib, world_from_camera_rotation,
+                       yaw_world_from_camera)
 from .scene import CAR, EGO, Actor, CameraTrack, Road, Scene, save_scene, scene_collisions
 from .tracks import Track, Tracks, load_tracks
 
@@ -289,8 +289,7 @@ def _track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scen
     rot = world_from_cam[key_index, :3, :3]
     pos = np.einsum("nij,nj->ni", rot, s[:, :3]) + world_from_cam[key_index, :3, 3]
     # The box's bottom centre is on its bottom face; the heading is taken onto the ground.
-    head = np.einsum("nij,nj->ni", rot, heading_vector_camera(s[:, 3]))
-    yaw = np.arctan2(head[:, 1], head[:, 0])
+    yaw = yaw_world_from_camera(s[:, 3], rot)
     ahead, _ = _pchip(t_key, pos[:, :2], np.clip(t_key + TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     behind, _ = _pchip(t_key, pos[:, :2], np.clip(t_key - TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     span = np.minimum(t_key + TRAVEL_WINDOW / 2, t_key[-1]) - np.maximum(t_key - TRAVEL_WINDOW / 2, t_key[0])
