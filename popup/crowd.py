@@ -54,17 +54,13 @@ from .annotations import (Annotations, CameraSpec, DimensionLine, Frame, Skip, S
                           save_annotations)
 from .errors import InputError
 from .files import write_text
-from .geometry import EDGES, ENTRIES, Camera, Dimensions, cuboid_corners, project_cuboid, read_kitti_calib
+from .geometry import (EDGE_FACES, EDGES, ENTRIES, Camera, Dimensions, cuboid_corners, project_cuboid, project_points,
+                       read_kitti_calib, visible_faces)
 from .kitti import KittiLabels, read_labels, read_oxts, sequence_paths, truth_tracks
 from .tracks import Tracks, save_tracks
 
 KITTI_FPS = 10.0
 """Frame rate of KITTI tracking videos [Hz]."""
-
-# Faces of the KITTI-ordered cuboid (corners 0-3 bottom, 4-7 top).
-_FACES = np.array([[0, 1, 2, 3], [4, 5, 6, 7], [0, 1, 5, 4], [2, 3, 7, 6], [0, 3, 7, 4], [1, 2, 6, 5]])
-# _EDGE_FACES[entry, edge] = the two faces that share that edge.
-_EDGE_FACES = np.array([[[k for k in range(6) if set(e) <= set(_FACES[k])] for e in entry] for entry in EDGES])
 
 OTHER_REASONS = {"truncated": "the object runs off the given image", "short": "it's mostly back view",
                  "small": "Bad angle, low resolution"}
@@ -136,17 +132,6 @@ class CrowdSimulation(NamedTuple):
 
     annotations: Annotations
     withheld: tuple[Submission, ...]
-
-
-def visible_edges(corners_cam: NDArray) -> NDArray[np.bool_]:
-    """Which cuboid edges are visible from the camera origin, shape ``(3, 4)`` (entry, edge).
-
-    An edge is visible when one of its two faces faces the camera.
-    """
-    centre = corners_cam.mean(axis=0)
-    face_centres = corners_cam[_FACES].mean(axis=1)
-    facing = np.einsum("ij,ij->i", face_centres - centre, face_centres) < 0
-    return facing[_EDGE_FACES].any(axis=-1)
 
 
 def _inside(points: NDArray, size: tuple[int, int]) -> NDArray[np.bool_]:
@@ -229,10 +214,11 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                     other = others[draw_rng.integers(len(others))]
                     state, dims, offset = other.state, other.dimensions, np.zeros((8, 2))
                 corners_cam = cuboid_corners(*state, dims)
-                corners = project_cuboid(*state, dims, cam.f, cam.cx, cam.cy)
+                corners = project_points(corners_cam, cam.f, cam.cx, cam.cy)
+                visible = visible_faces(*state, dims)[EDGE_FACES].any(-1)  # (3, 4): edges the worker sees
                 crop = _crop(corners, image_size, model, draw_rng)
                 for entry in range(3):
-                    entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, crop, vis, image_size,
+                    entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, visible, crop, vis, image_size,
                                                model, skill[k], propensity[k], draw_rng))
                 sets.append((worker, frame, track.target, crop))
 
@@ -264,7 +250,8 @@ def _crop(corners: NDArray, size: tuple[int, int], model: CrowdModel, rng: np.ra
     return box if np.all(box[2:] - box[:2] >= 2.0) else _box(corners, size)
 
 
-def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, corners_cam: NDArray, crop: NDArray,
+def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, corners_cam: NDArray,
+                visible: NDArray, crop: NDArray,
                 vis: Visibility, size: tuple[int, int], model: CrowdModel, skill: float, propensity: float,
                 rng: np.random.Generator) -> _Entry:
     """The lines one worker draws for one entry, and how likely they are to press "I cannot draw".
@@ -276,7 +263,6 @@ def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, c
     drawable = _inside(edges_px, size).all(-1)  # (3, 4)
     if not drawable[entry].any():
         return _Entry(set_index, entry, (), 1.0, OTHER_REASONS["truncated"], seconds)
-    visible = visible_edges(corners_cam)
     lengths = np.linalg.norm(edges_px[..., 1, :] - edges_px[..., 0, :], axis=-1)
 
     def pick(e: int, exclude: int | None = None) -> int | None:

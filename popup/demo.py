@@ -32,9 +32,8 @@ from __future__ import annotations
 import shutil
 import sys
 import time
-from importlib import import_module
 from pathlib import Path
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -44,11 +43,13 @@ from .annotations import load_annotations
 from .errors import InputError
 from .export import export_scene, exporter, exporter_names, replay_export
 from .files import read_json, write_json
+from .overlay import overlay_cli
 from .reconstruct import reconstruct, save_reconstruction
 from .scene import Collision, build_scene, build_scene_cli, load_scene
 from .scene_builder import read_ego_poses
 from .synthetic import CAMERA_HEIGHT
 from .tracks import Tracks, load_tracks
+from .verify import verify_cli
 
 FORMAT = "popup.demo/1"
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -138,14 +139,6 @@ def position_errors(tracks: Tracks, truth: Tracks) -> NDArray[np.float64]:
     return np.array(out)
 
 
-def _optional(module: str, name: str) -> Callable | None:
-    """``popup.<module>.<name>`` when that stage is installed."""
-    try:
-        return getattr(import_module(f"popup.{module}"), name)
-    except (ImportError, AttributeError):
-        return None
-
-
 def _first(collisions: Iterable[Collision]) -> float | None:
     return min((c.time for c in collisions), default=None)
 
@@ -214,18 +207,13 @@ def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
     collisions = Collisions(true_collision(folder, recipe), _first(load_scene(scene_path).collisions), sumo_own,
                             sumo_boxes, mujoco)
 
-    overlay_cli = _optional("overlay", "overlay_cli")
-    if overlay_cli is not None:
-        stage("overlay")
-        overlay_cli(tracks_path, out / "overlay", annotations=ann_path, truth=truth_path if truth_path.exists()
-                    else None, scene=scene_path)
-        outputs["overlay"] = out / "overlay" / "contact_sheet.png"
-    verify_cli = _optional("verify", "verify_cli")
-    verified = None
-    if verify_cli is not None:
-        stage("verify")
-        verified, _ = verify_cli(export, out / "verify", annotations=ann_path)
-        outputs["verify"] = out / "verify" / "summary.txt"
+    stage("overlay")
+    overlay_cli(tracks_path, out / "overlay", annotations=ann_path, truth=truth_path if truth_path.exists() else None,
+                scene=scene_path)
+    outputs["overlay"] = out / "overlay" / "contact_sheet.png"
+    stage("verify")
+    verified, _ = verify_cli(export, out / "verify", annotations=ann_path)
+    outputs["verify"] = out / "verify" / "summary.txt"
     return SceneResult(name, outputs, errors, collisions, replay, verified, time.perf_counter() - start)
 
 

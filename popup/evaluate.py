@@ -276,7 +276,8 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
 
 
 def _num(v: float) -> float | None:
-    return round(float(v), 6) if np.isfinite(v) else None
+    # Six significant digits, not decimals: p-values below 5e-7 must not turn into 0.
+    return float(f"{float(v):.6g}") if np.isfinite(v) else None
 
 
 def _list(a: NDArray) -> list[float | None]:

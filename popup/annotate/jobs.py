@@ -10,6 +10,7 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from ..annotations import FORMAT as ANNOTATIONS_FORMAT
 from ..annotations import annotations_to_json, parse_annotations
 from ..errors import InputError
 from ..geometry import ENTRIES
@@ -171,7 +172,7 @@ def export_document(db: Database, job_id: str, relative_to: Path | None = None) 
         raise InputError(None, "JOB", f"no job '{job_id}'")
     frames = db.frames(job_id)
     doc = {
-        "format": "popup.annotations/1",
+        "format": ANNOTATIONS_FORMAT,
         "video": {"id": job["video_id"], "fps": job["fps"], "image_size": [job["width"], job["height"]],
                   "frames": [{"index": fr["index"], "time": fr["time"], "image": fr["path"]} for fr in frames]},
         "camera": {"f": job["f"], "cx": job["cx"], "cy": job["cy"]},
@@ -201,13 +202,10 @@ def job_status(db: Database, job_id: str) -> dict[str, Any]:
         if (name, fid, tid) in done_keys:
             per_worker[name]["done"] += 1
             per_frame[frame_index[fid]]["done"] += 1
-    seconds: dict[str, list[float]] = {e: [] for e in ENTRIES}
     lines = {e: 0 for e in ENTRIES}
     skips: list[dict[str, Any]] = []
     for s in subs:
         for ln in s["body"]["lines"]:
-            if ln.get("seconds") is not None:
-                seconds[ln["entry"]].append(float(ln["seconds"]))
             if ln.get("skipped"):
                 skips.append({"worker": s["worker"], "frame": s["frame"], "target": s["target"],
                               "entry": ln["entry"], "reason": ln.get("reason", "other")})
