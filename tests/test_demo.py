@@ -50,6 +50,8 @@ def test_key_numbers_are_sane(demo):
     assert times["truth"] == pytest.approx(COLLISION_TIME, abs=0.002)
     for reporter in ("scene", "sumo_boxes", "mujoco"):
         assert times[reporter] == pytest.approx(COLLISION_TIME, abs=0.5), reporter
+        # and the simulators replay the scene's own contact to within one 10 Hz step
+        assert times[reporter] == pytest.approx(times["scene"], abs=0.1 + 1e-9), reporter
     assert any("position error vs truth" in line for line in lines)
     assert summary["seconds"] < 120
 

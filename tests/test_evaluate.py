@@ -40,6 +40,9 @@ def test_simulate_kitti_sequence_writes_annotations_and_truth(tmp_path):
                if ln.get("skipped")}
     assert len(skipped) == pytest.approx(0.3 * 150, abs=1)
     assert len(entries) > 100
+    drawn = {(s["worker"], s["frame"], ln["entry"]) for s in doc["submissions"] for ln in s["lines"]
+             if not ln.get("skipped")}
+    assert not drawn & skipped and len(drawn) + len(skipped) == 150  # every entry: lines or "I cannot draw"
     truth = load_tracks(out.parent / "truth.json", family="popup.truth")
     assert truth.camera.f == pytest.approx(721.5377)
 
@@ -69,6 +72,14 @@ def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
         assert all(0 <= e <= np.pi / 2 + 1e-9 for e in r["orientation_error_rad"] if e is not None)
     pf_cov = [r["coverage"] for r in runs if r["condition"] == "pf"]
     assert min(pf_cov) == 1.0
+    # Even at 500 particles pf is far ahead of the paper's single-frame filter (measured: 0.8 / 2.2 m
+    # against 8.2 / 14.8 m median on 0000 / 0012), and its focal length within 10%.
+    for seq in ("0000", "0012"):
+        median = {r["condition"]: np.nanmedian(np.array(r["position_error_m"], dtype=float))
+                  for r in runs if r["sequence"] == seq and r["self_filter"] is None}
+        assert median["pf"] < 4.0 and median["pf"] < 0.5 * median["paper-pf:w1"], (seq, median)
+        assert all(r["f_error_px"] < 72.0 for r in runs
+                   if r["sequence"] == seq and r["condition"] == "pf" and r["self_filter"] is None)
     report = path.read_text()
     assert "popup evaluate --kitti" in report.splitlines()[5]
     assert "| 0000 | KITTI id 0 |" in report and "held-out (0011-0020)" in report
