@@ -31,3 +31,14 @@ def unit_car():
     mesh.apply_transform(rotate)
     mesh.apply_translation([0.0, 0.5, 0.0])
     return mesh
+
+
+ACTOR_COLOURS = ((0.85, 0.15, 0.1), (0.1, 0.35, 0.85), (0.95, 0.7, 0.1), (0.2, 0.7, 0.3), (0.6, 0.2, 0.7),
+                 (0.1, 0.7, 0.75))
+"""Display colours of the reconstructed actors, in scene order (RGB, 0-1)."""
+EGO_COLOUR = (0.9, 0.9, 0.9)
+
+
+def actor_colour(kind: str, i: int) -> tuple[float, float, float]:
+    """The display colour of the ``i``-th actor of the scene, shared by the MuJoCo and USD exports."""
+    return EGO_COLOUR if kind == "ego" else ACTOR_COLOURS[i % len(ACTOR_COLOURS)]

@@ -51,7 +51,7 @@ from numpy.typing import NDArray
 from popup.geometry import Camera
 from popup.scene import ActorPoses, CameraTrack, Collision, Scene
 
-from .car_mesh import unit_car
+from .car_mesh import actor_colour, unit_car
 
 MODEL = "scene.xml"
 TRAJECTORIES = "trajectories.npz"
@@ -61,8 +61,6 @@ CAMERA_RIG = "camera_rig"
 PIXEL_PITCH = 5e-6  # [m] nominal sensor pixel size; MuJoCo needs a sensor size, its value changes no pixel
 # Popup camera frame (x right, y down, z forward) -> MuJoCo camera frame (x right, y up, looks down -z).
 _CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
-_COLOURS = ((0.85, 0.15, 0.1), (0.1, 0.35, 0.85), (0.95, 0.7, 0.1), (0.2, 0.7, 0.3), (0.6, 0.2, 0.7), (0.1, 0.7, 0.75))
-_EGO_COLOUR = (0.9, 0.9, 0.9)
 
 
 def export(scene: Scene, out: Path, *, shape: str = "car", **opts) -> Path:
@@ -146,7 +144,7 @@ def _mjcf(scene: Scene, shape: str) -> str:
     meshes, bodies = [], []
     for i, actor in enumerate(scene.actors):
         length, width, height = actor.dimensions
-        rgb = _EGO_COLOUR if actor.kind == "ego" else _COLOURS[i % len(_COLOURS)]
+        rgb = actor_colour(actor.kind, i)
         box_group = 3 if shape == "car" else 0
         geoms = [f'<geom name="{_name(actor.id)}/box" type="box" size="{_fmt([length / 2, width / 2, height / 2])}" '
                  f'pos="0 0 {height / 2:.9g}" group="{box_group}" rgba="{_fmt(rgb)} 1"/>']

@@ -47,13 +47,11 @@ from numpy.typing import NDArray
 from popup.geometry import Camera, wrap_angle
 from popup.scene import ActorPoses, CameraTrack, Scene
 
-from .car_mesh import unit_car
+from .car_mesh import actor_colour, unit_car
 
 FORMATS = ("usda", "usdc", "usdz")
 APERTURE = 20.955  # horizontal aperture [mm, by USD convention]; only ratios affect the image
 _CV_TO_USD = np.diag([1.0, -1.0, -1.0])
-_COLOURS = ((0.85, 0.15, 0.1), (0.1, 0.35, 0.85), (0.95, 0.7, 0.1), (0.2, 0.7, 0.3), (0.6, 0.2, 0.7), (0.1, 0.7, 0.75))
-_EGO_COLOUR = (0.9, 0.9, 0.9)
 
 
 def export(scene: Scene, out: Path, *, usd_format: str = "usda", **opts) -> Path:
@@ -97,7 +95,7 @@ def _write_stage(scene: Scene, out: Path, ext: str) -> Path:
     actors = UsdGeom.Scope.Define(stage, "/World/Actors").GetPrim()
     Usd.ModelAPI(actors).SetKind(Kind.Tokens.group)
     for i, actor in enumerate(scene.actors):
-        rgb = _EGO_COLOUR if actor.kind == "ego" else _COLOURS[i % len(_COLOURS)]
+        rgb = actor_colour(actor.kind, i)
         _add_actor(stage, actors.GetPath(), actor, codes, asset.name, rgb)
     _add_camera(stage, scene, codes)
     stage.GetRootLayer().Save()

@@ -69,7 +69,7 @@ from numpy.typing import NDArray
 from .annotations import _Doc, check_format
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import ENTRIES, Camera, Dimensions, project_points
+from .geometry import ENTRIES, Camera, Dimensions
 
 FORMAT = "popup.scene/1"
 CAR, EGO = "car", "ego"
@@ -146,23 +146,6 @@ class ActorPoses(NamedTuple):
 
 # --- helpers over the types ------------------------------------------------------
 
-def camera_from_world(scene: Scene, k: int) -> NDArray[np.float64]:
-    """4x4 transform taking world points to the source camera's frame at scene time ``k``."""
-    r = scene.camera.rotation[k]
-    out = np.eye(4)
-    out[:3, :3] = r.T
-    out[:3, 3] = -r.T @ scene.camera.position[k]
-    return out
-
-
-def project_world(scene: Scene, k: int, points: NDArray) -> NDArray[np.float64]:
-    """Pixels ``(..., 2)`` of world points ``(..., 3)`` seen by the source camera at time ``k`` (NaN behind it)."""
-    t = camera_from_world(scene, k)
-    p = np.asarray(points, dtype=float) @ t[:3, :3].T + t[:3, 3]
-    c = scene.camera.camera
-    return project_points(p, c.f, c.cx, c.cy)
-
-
 def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
     """World box corners ``(..., 8, 3)`` of poses ``(..., 4)``, in the KITTI devkit's corner order.
 
@@ -178,11 +161,6 @@ def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
     return np.stack([pose[..., :1] + c * along - s * left,
                      pose[..., 1:2] + s * along + c * left,
                      pose[..., 2:3] + up + 0 * c], axis=-1)
-
-
-def actor_corners_world(actor: Actor, k: int) -> NDArray[np.float64]:
-    """The 8 world corners ``(8, 3)`` [m] of ``actor`` at scene time ``k`` (NaN when not present)."""
-    return box_corners_world(actor.pose[k], actor.dimensions)
 
 
 def footprints(actor: Actor) -> NDArray[np.float64]:
