@@ -56,7 +56,8 @@ from .errors import InputError
 from .files import write_text
 from .geometry import (EDGE_FACES, EDGES, ENTRIES, Camera, Dimensions, cuboid_corners, project_cuboid, project_points,
                        read_kitti_calib, visible_faces)
-from .kitti import KittiLabels, read_labels, read_oxts, sequence_paths, truth_tracks
+from .kitti import KittiLabels, read_labels, sequence_paths, truth_tracks
+from .scene_builder import read_oxts_poses
 from .tracks import Tracks, save_tracks
 
 KITTI_FPS = 10.0
@@ -361,52 +362,6 @@ class KittiClip(NamedTuple):
     frame_images: dict[int, Path]
 
 
-def _calib_matrix(text: str, key: str, shape: tuple[int, int]) -> NDArray[np.float64]:
-    for line in text.splitlines():
-        parts = line.replace(":", " ").split()
-        if parts and parts[0] == key:
-            return np.array(parts[1:1 + shape[0] * shape[1]], dtype=float).reshape(shape)
-    raise KeyError(key)
-
-
-def imu_from_cam0(calib_path: str | Path) -> NDArray[np.float64]:
-    """The 4x4 transform from rectified camera-0 coordinates to the IMU (oxts) frame [m].
-
-    Built from the tracking calib's ``R_rect``, ``Tr_velo_cam`` and ``Tr_imu_velo``.
-    """
-    path = Path(calib_path)
-    text = path.read_text()
-    try:
-        r_rect = np.eye(4)
-        r_rect[:3, :3] = _calib_matrix(text, "R_rect", (3, 3))
-        velo_to_cam, imu_to_velo = np.eye(4), np.eye(4)
-        velo_to_cam[:3] = _calib_matrix(text, "Tr_velo_cam", (3, 4))
-        imu_to_velo[:3] = _calib_matrix(text, "Tr_imu_velo", (3, 4))
-    except (KeyError, ValueError) as exc:
-        raise InputError(path, str(exc).strip("'"), "missing or malformed calibration matrix") from None
-    return np.linalg.inv(r_rect @ velo_to_cam @ imu_to_velo)
-
-
-def world_from_imu(oxts: NDArray) -> NDArray[np.float64]:
-    """Ego poses ``(n, 4, 4)`` from oxts rows, as the KITTI devkit builds them [m].
-
-    Mercator east/north/up with the scale of the first row's latitude; rotation
-    ``Rz(yaw) Ry(pitch) Rx(roll)``.
-    """
-    lat, lon, alt, roll, pitch, yaw = oxts[:, :6].T
-    earth = 6378137.0
-    scale = np.cos(np.radians(lat[0]))
-    t = np.stack([scale * np.radians(lon) * earth, scale * earth * np.log(np.tan(np.radians(90 + lat) / 2)), alt], 1)
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    poses = np.zeros((len(oxts), 4, 4))
-    poses[:, 0, :3] = np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], 1)
-    poses[:, 1, :3] = np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], 1)
-    poses[:, 2, :3] = np.stack([-sp, cp * sr, cp * cr], 1)
-    poses[:, :3, 3] = t
-    poses[:, 3, 3] = 1.0
-    return poses
-
-
 def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
     """The paper's target rule, made deterministic.
 
@@ -471,7 +426,9 @@ def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None
     seq, paths = _check_sequence(kitti_root, sequence)
     labels = read_labels(paths.labels)
     calib = read_kitti_calib(paths.calib)
-    poses = world_from_imu(read_oxts(paths.oxts)) @ imu_from_cam0(paths.calib)
+    cam2_from_cam0 = np.eye(4)
+    cam2_from_cam0[:3, 3] = calib.t_cam2
+    poses = read_oxts_poses(paths.oxts, paths.calib).world_from_camera @ cam2_from_cam0  # world from camera 0
     choice = select_target(labels, poses, seq)
     if track_ids is None:
         track_ids = [] if choice.track_id is None else [choice.track_id]
