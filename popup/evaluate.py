@@ -34,12 +34,14 @@ from numpy.typing import NDArray
 from scipy.stats import ranksums
 from tqdm import tqdm
 
+from .annotations import Annotations
 from .crowd import CrowdModel, crowd_statistics, load_clip, simulate_clip, statistics_table
 from .errors import InputError
 from .files import output_folder, write_json, write_text
 from .geometry import orientation_error, paper_angular_diff
 from .pf import PFConfig
 from .reconstruct import reconstruct
+from .tracks import Tracks
 
 TUNING = tuple(f"{s:04d}" for s in range(0, 11))
 HELD_OUT = tuple(f"{s:04d}" for s in range(11, 21))
@@ -108,24 +110,22 @@ def _clip_seed(seed: int, sequence: str) -> int:
     return int(np.random.SeedSequence([seed, int(sequence)]).generate_state(1)[0])
 
 
-def run_condition(kitti_root: str, sequence: str, condition: str, self_filter: float | None, particles: int,
-                  seed: int) -> Run:
-    """Simulate the clip's crowd and score one condition against the truth."""
-    clip = load_clip(kitti_root, sequence)
-    sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), _clip_seed(seed, sequence))
+def run_condition(sequence: str, condition: str, self_filter: float | None, annotations: Annotations,
+                  truth_tracks: Tracks, particles: int, seed: int) -> Run:
+    """Reconstruct one clip's simulated crowd work with one condition and score it against the truth."""
     method, window, options = _method(condition)
     start = time.perf_counter()
-    rec = reconstruct(sim.annotations, method, window=window, particles=particles, seed=seed, progress=False,
+    rec = reconstruct(annotations, method, window=window, particles=particles, seed=seed, progress=False,
                       options=options)
     seconds = time.perf_counter() - start
-    truth, est = clip.truth.tracks[0], rec.tracks.tracks[0]
+    truth, est = truth_tracks.tracks[0], rec.tracks.tracks[0]
     ok = est.ok
     est_states = np.where(ok[:, None], est.states, np.nan)
     return Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
                np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
                np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
                np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
-               float(abs(rec.tracks.camera.f - clip.truth.camera.f)), seconds)
+               float(abs(rec.tracks.camera.f - truth_tracks.camera.f)), seconds)
 
 
 def _run_job(job: tuple) -> Run:
@@ -225,9 +225,13 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     levels: list[float | None] = [None, *((0.5,) if quick else MISSING_LEVELS)]
     missing_conds = tuple(c for c in MISSING_CONDITIONS if c in conds)
     cost = {"paper-pf:w10": 10, "paper-pf:w5": 5, "paper-pf:w3": 3, "baseline": 0.3}
-    jobs = [(str(root), c.sequence, cond, lvl, particles, seed) for c in chosen for lvl in levels
-            for cond in (conds if lvl is None else missing_conds)]
-    jobs.sort(key=lambda j: -cost.get(j[2], 2))
+    # Each clip's crowd is simulated once per self-filtering level and shared by all its conditions.
+    sims = {(c.sequence, lvl): simulate_clip(c, replace(CrowdModel.paper(), self_filter=lvl),
+                                             _clip_seed(seed, c.sequence))
+            for c in chosen for lvl in levels}
+    jobs = [(c.sequence, cond, lvl, sims[c.sequence, lvl].annotations, c.truth, particles, seed) for c in chosen
+            for lvl in levels for cond in (conds if lvl is None else missing_conds)]
+    jobs.sort(key=lambda j: -cost.get(j[1], 2))
     workers = workers or min(2, os.cpu_count() or 1)
     started = time.perf_counter()
     runs: list[Run] = []
@@ -244,8 +248,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
                 bar.update()
     wall = time.perf_counter() - started
 
-    sims = [(simulate_clip(c, CrowdModel.paper(), _clip_seed(seed, c.sequence)), c.truth) for c in chosen]
-    stats = crowd_statistics(sims)
+    stats = crowd_statistics([(sims[c.sequence, None], c.truth) for c in chosen])
     splits = {k: tuple(s for s in v if s in {c.sequence for c in chosen}) for k, v in SPLITS.items()}
     splits = {k: v for k, v in splits.items() if v}
     summary = summary_tables(runs, conds, splits)
