@@ -107,6 +107,31 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_sample_scene(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sample-scene", help="regenerate a shipped sample scene (kitti-0001 or synthetic-crash)")
+    p.add_argument("name", choices=("kitti-0001", "synthetic-crash"))
+    p.add_argument("--out", type=Path, required=True, help="scene folder, e.g. scenes/kitti-0001")
+    p.add_argument("--kitti", type=Path, default=None, help="KITTI tracking root (kitti-0001 is cut from sequence 0001)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing synthetic-crash folder")
+    p.set_defaults(run=_run_sample_scene)
+
+
+def _run_sample_scene(args: argparse.Namespace) -> int:
+    if args.name == "kitti-0001":
+        if args.kitti is None:
+            raise InputError(None, "--kitti", "kitti-0001 is cut from KITTI tracking sequence 0001: give --kitti ROOT")
+        from .crowd import make_sample_scene
+
+        path = make_sample_scene(args.kitti, args.out, seed=args.seed)
+    else:
+        from .synthetic import make_synthetic_crash
+
+        path = make_synthetic_crash(args.out, force=args.force, seed=args.seed)
+    print(f"wrote {path}")
+    return 0
+
+
 # --- scene / export / replay / demo (issue: scene builder and exporters) --------
 
 def _add_scene(sub: argparse._SubParsersAction) -> None:
@@ -238,8 +263,8 @@ def _add_annotate(sub: argparse._SubParsersAction) -> None:
     add_commands(sub)
 
 
-COMMANDS = [_add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_scene, _add_export, _add_replay, _add_demo,
-            _add_overlay, _add_verify, _add_annotate]
+COMMANDS = [_add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_sample_scene, _add_scene, _add_export,
+            _add_replay, _add_demo, _add_overlay, _add_verify, _add_annotate]
 
 
 def main(argv: list[str] | None = None) -> int:

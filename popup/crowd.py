@@ -40,9 +40,7 @@ carry only their dimensions.  All randomness comes from one seed.
 
 from __future__ import annotations
 
-import argparse
 import shutil
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -594,23 +592,3 @@ def make_sample_scene(kitti_root: str | Path, out: str | Path, seed: int = 0) ->
     sim = simulate_clip(clip, CrowdModel.paper(), seed)
     save_annotations(sim.annotations, out / "annotations.json")
     return out / "annotations.json"
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m popup.crowd --make-sample-scene --kitti ROOT --out scenes/kitti-0001``."""
-    parser = argparse.ArgumentParser(prog="python -m popup.crowd", description=main.__doc__)
-    parser.add_argument("--make-sample-scene", action="store_true", required=True)
-    parser.add_argument("--kitti", type=Path, required=True)
-    parser.add_argument("--out", type=Path, default=Path("scenes/kitti-0001"))
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    try:
-        print(f"wrote {make_sample_scene(args.kitti, args.out, args.seed)}")
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

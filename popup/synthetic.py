@@ -2,7 +2,7 @@
 
 :func:`make_synthetic_crash` is the entry point; regenerate the scene with::
 
-    python -m popup.synthetic scenes/synthetic-crash --force
+    popup sample-scene synthetic-crash --out scenes/synthetic-crash --force
 
 The ground truth is a world-frame kinematic model (the world frame of
 :mod:`popup.geometry`: origin on the ground under the camera, +x its forward
@@ -47,9 +47,7 @@ about 10% too close early in the clip).
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -61,7 +59,6 @@ from numpy.typing import NDArray
 
 from .annotations import CameraSpec, save_annotations
 from .crowd import CrowdModel, simulate_crowd
-from .errors import InputError
 from .export import exporter
 from .files import output_folder, write_text
 from .geometry import Camera, Dimensions, project_cuboid, world_from_camera_rotation, yaw_camera_from_world
@@ -282,7 +279,7 @@ def readme(scene: Scene, truth: Tracks) -> str:
 Synthetic data with a known ground truth, made by `popup/synthetic.py` (seeded, reproducible):
 
 ```
-python -m popup.synthetic scenes/{NAME} --force
+popup sample-scene {NAME} --out scenes/{NAME} --force
 ```
 
 **True collision time: {COLLISION_TIME:.2f} s** after frame 0 (first contact of the two boxes, at world
@@ -359,21 +356,3 @@ def make_synthetic_crash(out: str | Path, force: bool = False, seed: int = 0) ->
         save_scene(scene, tmp / "scene.json")
         write_text(tmp / "README.md", readme(scene, truth))
     return out / "annotations.json"
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m popup.synthetic OUT [--force]``: write the synthetic-crash sample scene."""
-    parser = argparse.ArgumentParser(prog="python -m popup.synthetic", description=main.__doc__)
-    parser.add_argument("out", type=Path, help="scene folder, e.g. scenes/synthetic-crash")
-    parser.add_argument("--force", action="store_true", help="replace an existing folder")
-    args = parser.parse_args(argv)
-    try:
-        print(f"wrote {make_synthetic_crash(args.out, force=args.force)}")
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -96,3 +96,11 @@ def test_forced_self_filter_fraction():
     ann = simulate_crowd(truth, SIZE, model=CrowdModel(self_filter=0.3), seed=0)
     skipped = sum(len(s.skips) for s in ann.submissions)
     assert skipped == pytest.approx(0.3 * 3 * len(ann.submissions), abs=1)
+
+
+def test_sample_scene_command_needs_kitti_for_kitti_0001(tmp_path, capsys):
+    from popup.cli import main
+
+    assert main(["sample-scene", "kitti-0001", "--out", str(tmp_path / "k")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--kitti" in err[0] and not (tmp_path / "k").exists()
