@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import shutil
-import subprocess
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -58,13 +57,9 @@ def _road(scene: Scene, out: Path) -> None:
         if src.suffix == ".xodr":
             shutil.copyfile(src, out / "road.xodr")
             return
-        import sumo
+        from .sumo import _netconvert  # the SUMO exporter's netconvert: same binary, no re-centring
 
-        proc = subprocess.run([str(Path(sumo.SUMO_HOME) / "bin" / "netconvert"), "--sumo-net-file", str(src),
-                               "--opendrive-output", str(out / "road.xodr"), "--no-warnings", "true"],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise InputError(src, "road.source", "netconvert could not convert the SUMO network to OpenDRIVE")
+        _netconvert(["--sumo-net-file", str(src), "--opendrive-output", str(out / "road.xodr")], "road.source")
         return
     from scenariogeneration import xodr
 

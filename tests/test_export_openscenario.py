@@ -62,3 +62,25 @@ def test_an_actor_seen_once_stands_still(export, tmp_path):
     p = openscenario.read_back(tmp_path)["car-a"]
     assert p.times == pytest.approx([scene.times[5]])
     assert np.abs(p.pose[0, :3] - a.pose[5, :3]).max() < 0.01
+
+
+def test_a_users_sumo_network_becomes_the_opendrive_road_in_place(export, tmp_path):
+    """A .net.xml road is converted without netconvert re-centring it: the road stays under the actors."""
+    import xml.etree.ElementTree as ET
+
+    from exporters import sumo
+
+    scene, _, _ = export
+    sumo.export(scene, tmp_path / "sumo")
+    net = next((tmp_path / "sumo").glob("*.net.xml"))
+    out = tmp_path / "osc"
+    out.mkdir()
+    openscenario.export(scene._replace(road=scene.road._replace(source=str(net))), out)
+    starts = np.array([[float(g.get("x")), float(g.get("y"))]
+                       for g in ET.parse(out / "road.xodr").getroot().iter("geometry")])
+    shapes = np.array([[float(v) for v in xy.split(",")] for lane in ET.parse(net).getroot().iter("lane")
+                       for xy in lane.get("shape").split()])
+    # Each OpenDRIVE road piece starts on the SUMO network's own lanes (within a lane width), so both
+    # sit in the scene's world frame; a re-centred conversion would move them by the network's extent.
+    d = np.min(np.linalg.norm(starts[:, None, :] - shapes[None, :, :], axis=-1), axis=1)
+    assert len(starts) and np.all(d < scene.road.lane_width), d
