@@ -166,6 +166,7 @@ def _actor_lanes(scene: Scene, net: Path) -> tuple[ET.Element, ET.Element]:
     import warnings
 
     network = _read_net(net)
+    ids = vehicle_ids(scene.actors)  # unique: two actor ids cannot give one edge id
     nodes, edges = ET.Element("nodes"), ET.Element("edges")
     for a in scene.actors:
         pts = _front(a)[a.present]
@@ -184,7 +185,7 @@ def _actor_lanes(scene: Scene, net: Path) -> tuple[ET.Element, ET.Element]:
                 keep.append(i)
         keep.append(len(ext) - 1)
         path = ext[keep]
-        eid = f"path_{re.sub(r'[^A-Za-z0-9_.-]', '_', a.id)}"
+        eid = f"path_{ids[a.id]}"
         ET.SubElement(nodes, "node", id=f"{eid}_from", x=_fmt(path[0, 0]), y=_fmt(path[0, 1]))
         ET.SubElement(nodes, "node", id=f"{eid}_to", x=_fmt(path[-1, 0]), y=_fmt(path[-1, 1]))
         ET.SubElement(edges, "edge", id=eid, attrib={"from": f"{eid}_from", "to": f"{eid}_to"}, numLanes="1",
