@@ -70,6 +70,18 @@ def test_perfect_drops_edges_outside_the_image():
     first = [s for s in ann.submissions if s.frame == 0]
     assert all(s.crop[0] == 0.0 for s in first)
     assert all(len(s.lines) + len(s.skips) >= 3 for s in ann.submissions)
+    # Every line lies on an edge whose two ends are inside the image (so exactly on it), and each
+    # entry is either drawn or, when no edge of it is inside, reported as "I cannot draw".
+    track = shifted
+    for sub in ann.submissions:
+        i = int(np.flatnonzero(track.frames == sub.frame)[0])
+        corners = project_cuboid(*track.states[i, :4], DIMS, CAMERA.f, CAMERA.cx, CAMERA.cy)
+        for ln in sub.lines:
+            edges = corners[EDGES[ln.entry]]
+            inside = np.all((edges >= 0) & (edges <= SIZE), axis=(1, 2))
+            assert np.abs(edges[inside] - ln.points).max(axis=(1, 2)).min() < 1e-3
+        assert {ln.entry for ln in sub.lines} | {sk.entry for sk in sub.skips} == {0, 1, 2}
+    assert any(sub.skips for sub in first)  # the truncated frame loses an entry
 
 
 def test_realistic_model_is_seeded_and_noisy():
