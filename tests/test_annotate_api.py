@@ -229,3 +229,8 @@ def test_vehicle_knowledge_base():
     assert tid == "car-1" and v.dimensions == (4.630, 1.780, 1.435)
     assert lookup("tesla-model-3").dimensions.width == 1.849  # unique prefix
     assert lookup("4.5x1.8x1.5").dimensions == (4.5, 1.8, 1.5)
+    # A generic class is what its source says: the median of the listed models, to the centimetre.
+    sedans = ("toyota-camry-2018", "honda-accord-2018", "nissan-altima-2019", "chevrolet-malibu-2016")
+    assert all(VEHICLES[m].label in VEHICLES["sedan"].source for m in sedans)
+    np.testing.assert_allclose(VEHICLES["sedan"].dimensions,
+                               np.median([VEHICLES[m].dimensions for m in sedans], axis=0), atol=0.005)

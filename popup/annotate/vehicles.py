@@ -16,6 +16,8 @@ import difflib
 import re
 from typing import NamedTuple
 
+import numpy as np
+
 from ..errors import InputError
 from ..geometry import Dimensions
 
@@ -74,14 +76,6 @@ VEHICLES: dict[str, Vehicle] = {v.key: v for v in [
     # --- generic classes -----------------------------------------------------------------
     Vehicle("car", "car (unknown model)", Dimensions(3.88, 1.63, 1.53),
             "mean size of the 'Car' class in the KITTI object training labels (Geiger et al. 2012)"),
-    Vehicle("compact-car", "compact car / hatchback", Dimensions(4.30, 1.78, 1.46),
-            "typical of the class: median of the compact models listed here (Golf, Focus, Corolla hatchback)"),
-    Vehicle("sedan", "mid-size sedan", Dimensions(4.85, 1.84, 1.45),
-            "typical of the class: median of the mid-size sedans listed here (Camry, Accord, Altima, Malibu)"),
-    Vehicle("suv", "compact SUV / crossover", Dimensions(4.60, 1.86, 1.69),
-            "typical of the class: the compact SUVs listed here (RAV4, CR-V)"),
-    Vehicle("pickup", "full-size pickup truck", Dimensions(5.89, 2.05, 1.94),
-            "typical of the class: the full-size pickups listed here (F-150, Silverado)"),
     Vehicle("van", "full-size van", Dimensions(5.93, 2.03, 2.50),
             "typical of the class: long-wheelbase panel vans (Ford Transit / Mercedes Sprinter class), rounded"),
     Vehicle("bus", "city bus (12 m)", Dimensions(12.00, 2.55, 3.00),
@@ -91,6 +85,20 @@ VEHICLES: dict[str, Vehicle] = {v.key: v for v in [
     Vehicle("motorcycle", "motorcycle", Dimensions(2.10, 0.80, 1.20),
             "typical of mid-size road motorcycles, rounded"),
 ]}
+
+# Generic classes measured on the models above: the median of each dimension, to the centimetre.
+_CLASSES = {
+    "compact-car": ("compact car / hatchback", ("volkswagen-golf-2013", "ford-focus-2012",
+                                                "toyota-corolla-hatchback-2019")),
+    "sedan": ("mid-size sedan", ("toyota-camry-2018", "honda-accord-2018", "nissan-altima-2019",
+                                 "chevrolet-malibu-2016")),
+    "suv": ("compact SUV / crossover", ("toyota-rav4-2019", "honda-cr-v-2017")),
+    "pickup": ("full-size pickup truck", ("ford-f-150-2015", "chevrolet-silverado-2019")),
+}
+for _key, (_label, _models) in _CLASSES.items():
+    _dims = np.round(np.median([VEHICLES[m].dimensions for m in _models], axis=0), 2)
+    VEHICLES[_key] = Vehicle(_key, _label, Dimensions(*map(float, _dims)),
+                             "typical of the class: median of " + ", ".join(VEHICLES[m].label for m in _models))
 
 _LWH = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*[xX*]\s*([0-9]*\.?[0-9]+)\s*[xX*]\s*([0-9]*\.?[0-9]+)\s*$")
 
