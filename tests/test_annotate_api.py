@@ -9,6 +9,7 @@ import secrets
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from popup.annotate.db import Database
