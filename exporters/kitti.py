@@ -35,7 +35,7 @@ from popup.errors import InputError
 from popup.files import read_marker, write_json, write_text
 from popup.geometry import Dimensions, cuboid_corners, project_points, wrap_angle, yaw_camera_from_world, \
     yaw_world_from_camera
-from popup.scene import CAR, ActorPoses, Scene
+from popup.scene import CAR, ActorPoses, Scene, camera_at, source_frames
 
 NAME = "kitti"
 MARKER = "popup_kitti.json"
@@ -43,19 +43,18 @@ MIN_DEPTH = 0.5
 """A box whose bottom centre is nearer than this in front of the camera gets no label [m]."""
 
 
-def _at_frames(scene: Scene, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scene-time positions ``u`` of source frames, and camera rotation/centre at each (linear in u)."""
-    u = np.interp(frames, scene.frames, np.arange(len(scene.times)))
-    k = np.clip(np.rint(u).astype(int), 0, len(scene.times) - 1)
-    return u, scene.camera.rotation[k], scene.camera.position[k]
+def _at_frames(scene: Scene, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scene-step positions ``u`` of times [s], and the camera's rotation and centre there (slerp, linear)."""
+    rot, centre = camera_at(scene.camera, scene.times, times)
+    return np.interp(times, scene.times, np.arange(len(scene.times))), rot, centre
 
 
 def export(scene: Scene, out: Path, sequence: str = "0000", **opts: Any) -> Path:
     """Write KITTI tracking labels, calib and poses for ``scene``; returns the label file."""
     out = Path(out)
     cam = scene.camera.camera
-    frames = np.arange(math.ceil(scene.frames[0] - 1e-6), math.floor(scene.frames[-1] + 1e-6) + 1)
-    u, rot, centre = _at_frames(scene, frames)
+    frames, times = source_frames(scene)
+    u, rot, centre = _at_frames(scene, times)
     steps = np.arange(len(scene.times))
     cars = [a for a in scene.actors if a.kind == CAR]
     ids = {a.id: i for i, a in enumerate(cars)}
@@ -99,7 +98,7 @@ def export(scene: Scene, out: Path, sequence: str = "0000", **opts: Any) -> Path
         "exporter": NAME, "sequence": sequence, "first_frame": int(frames[0]),
         "image_size": [cam.width, cam.height],
         "tracks": {str(i): aid for aid, i in ids.items()},
-        "frame_times": {str(int(f)): float(np.interp(f, scene.frames, scene.times)) for f in frames},
+        "frame_times": {str(int(f)): float(t) for f, t in zip(frames, times)},
     })
     return out / "label_02" / f"{sequence}.txt"
 

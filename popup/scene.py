@@ -65,6 +65,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation, Slerp
 
 from .annotations import _Doc, check_format
 from .errors import InputError
@@ -145,6 +146,23 @@ class ActorPoses(NamedTuple):
 
 
 # --- helpers over the types ------------------------------------------------------
+
+def camera_at(track: CameraTrack, scene_times: NDArray, t: NDArray) -> tuple[NDArray, NDArray]:
+    """World-from-camera rotations ``(m, 3, 3)`` and centres ``(m, 3)`` at times ``t`` (slerp, linear)."""
+    if len(track.position) != len(scene_times):
+        raise ValueError(f"the camera has {len(track.position)} poses, the scene {len(scene_times)} times")
+    centre = np.column_stack([np.interp(t, scene_times, track.position[:, j]) for j in range(3)])
+    if len(scene_times) == 1:
+        return np.repeat(track.rotation[:1], len(t), axis=0), centre
+    rot = Slerp(scene_times, Rotation.from_matrix(track.rotation))(np.clip(t, scene_times[0], scene_times[-1]))
+    return rot.as_matrix(), centre
+
+
+def source_frames(scene: Scene) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Every whole source-video frame the scene spans, and its scene time [s]."""
+    frames = np.arange(int(np.ceil(scene.frames[0] - 1e-6)), int(np.floor(scene.frames[-1] + 1e-6)) + 1)
+    return frames, np.interp(frames, scene.frames, scene.times)
+
 
 def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
     """World box corners ``(..., 8, 3)`` of poses ``(..., 4)``, in the KITTI devkit's corner order.

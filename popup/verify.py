@@ -49,7 +49,6 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
 from .annotations import Annotations, load_annotations
@@ -57,7 +56,7 @@ from .errors import InputError
 from .export import MARKER, exporter, exporter_names
 from .files import output_folder, read_json, write_text
 from .geometry import Camera, Dimensions, project_cuboid, project_points
-from .scene import ActorPoses, CameraTrack, Scene, box_corners_world, load_scene
+from .scene import ActorPoses, CameraTrack, Scene, box_corners_world, camera_at, load_scene, source_frames
 from .tracks import Tracks, load_tracks
 
 MIN_DEPTH = 0.5
@@ -181,17 +180,6 @@ def poses_at(times: NDArray, pose: NDArray, t: NDArray, max_gap: float) -> NDArr
     return out
 
 
-def camera_at(track: CameraTrack, scene_times: NDArray, t: NDArray) -> tuple[NDArray, NDArray]:
-    """World-from-camera rotations ``(m, 3, 3)`` and centres ``(m, 3)`` at times ``t`` (slerp, linear)."""
-    if len(track.position) != len(scene_times):
-        raise ValueError(f"the camera has {len(track.position)} poses, the scene {len(scene_times)} times")
-    centre = np.column_stack([np.interp(t, scene_times, track.position[:, j]) for j in range(3)])
-    if len(scene_times) == 1:
-        return np.repeat(track.rotation[:1], len(t), axis=0), centre
-    rot = Slerp(scene_times, Rotation.from_matrix(track.rotation))(np.clip(t, scene_times[0], scene_times[-1]))
-    return rot.as_matrix(), centre
-
-
 def project_boxes(pose: NDArray, dims: Dimensions, rotation: NDArray, centre: NDArray,
                   camera: Camera) -> NDArray[np.float64]:
     """Projected corners ``(m, 8, 2)`` [px] of world poses ``(m, 4)``; NaN where a corner is nearer than MIN_DEPTH."""
@@ -221,14 +209,8 @@ class _Reference(NamedTuple):
     in_view: dict[str, NDArray[np.bool_]]
 
 
-def check_frames(scene: Scene) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Every whole source-video frame the scene spans, and its scene time [s]."""
-    frames = np.arange(int(np.ceil(scene.frames[0] - 1e-6)), int(np.floor(scene.frames[-1] + 1e-6)) + 1)
-    return frames, np.interp(frames, scene.frames, scene.times)
-
-
 def reference(scene: Scene) -> _Reference:
-    frames, times = check_frames(scene)
+    frames, times = source_frames(scene)
     rot, centre = camera_at(scene.camera, scene.times, times)
     pixels, view = {}, {}
     for a in scene.actors:

@@ -49,3 +49,27 @@ def test_a_broken_marker_is_one_clear_error(tmp_path):
     (tmp_path / kitti.MARKER).unlink()
     with pytest.raises(InputError, match="not a KITTI export folder"):
         kitti.read_back(tmp_path)
+
+
+def test_labels_follow_a_moving_camera_between_scene_steps(tmp_path):
+    """At a scene rate below the video's, each frame's labels are relative to the camera at that frame's time."""
+    from popup.scene import CameraTrack, camera_at, source_frames
+
+    scene = build_scene(tracks_from_world(KEY_TIMES), camera_height=HEIGHT, pitch=PITCH, roll=0.0, rate=4.0)
+    n = len(scene.times)
+    moving = scene.camera.position + np.outer(scene.times, [8.0, 1.0, 0.0])  # the camera drives at 8 m/s
+    scene = scene._replace(camera=CameraTrack(scene.camera.camera, moving, scene.camera.rotation))
+    assert n > 2 and not np.allclose(scene.frames, np.round(scene.frames))  # frames fall between steps
+    labels = read_labels(kitti.export(scene, tmp_path))
+    frames, times = source_frames(scene)
+    rot, centre = camera_at(scene.camera, scene.times, times)
+    k = int(np.flatnonzero(frames == 13)[0])
+    want = []
+    for a in scene.actors:
+        if a.present.all():
+            world = np.array([np.interp(times[k], scene.times, a.pose[:, j]) for j in range(3)])
+            want.append(rot[k].T @ (world - centre[k]))
+    got = labels.select(labels.frame == 13).location
+    assert len(got) >= 1 and len(want) == 2  # a box too near or outside the image gets no label
+    d = np.linalg.norm(got[:, None, :] - np.array(want)[None, :, :], axis=-1)
+    assert np.all(d.min(axis=1) < 0.02), d  # labels keep centimetres
