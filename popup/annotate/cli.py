@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    from .db import Database
 
 FRAMES_HELP = ("with --video: how many frames to sample (a number; default: the whole video); "
                "without --video: a folder of .png/.jpg frames (named by frame number, e.g. KITTI's 000000.png)")
@@ -78,7 +81,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     v.set_defaults(run=_run_vehicles)
 
 
-def _open(target: str, must_exist: bool = True):  # noqa: ANN202
+def _open(target: str, must_exist: bool = True) -> Database:
     from .db import open_db
 
     if must_exist and not target.startswith(("postgres://", "postgresql://")) and not Path(target).is_file():
@@ -212,9 +215,3 @@ def _run_vehicles(args: argparse.Namespace) -> int:
         d = v.dimensions
         print(f"{v.key:32s} {d.length:6.3f} x {d.width:5.3f} x {d.height:5.3f} m  {v.label}; source: {v.source}")
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from ..cli import main
-
-    sys.exit(main())

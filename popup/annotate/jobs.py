@@ -93,7 +93,7 @@ def folder_frames(folder: Path, fps: float, every: int, out: Path) -> tuple[list
     indexed = [(int(p.stem) if numbered else i, p) for i, p in enumerate(files)]
     indexed = indexed[::max(every, 1)]
     out.mkdir(parents=True, exist_ok=True)
-    frames = []
+    frames: list[dict[str, Any]] = []
     size = None
     for idx, p in indexed:
         image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)

@@ -29,6 +29,8 @@ def main(root: str) -> None:
     calib = read_kitti_calib(paths.calib)
     cam = calib.camera
     image = cv2.imread(str(paths.images / "000000.png"))
+    if image is None:
+        raise SystemExit(f"cannot read {paths.images / '000000.png'}")
     row = np.flatnonzero((labels.frame == 0) & (labels.track_id == 1))[0]
     loc = labels.location[row] + calib.t_cam2
     dims = Dimensions(*labels.dimensions[row])
@@ -43,7 +45,7 @@ def main(root: str) -> None:
         return cv2.resize(img[b:d, a:c], None, fx=zoom, fy=zoom, interpolation=cv2.INTER_CUBIC)
 
     def px(p: np.ndarray, reg: tuple[int, int, int, int]) -> tuple[int, int]:
-        return int(round((p[0] - reg[0]) * zoom)), int(round((p[1] - reg[1]) * zoom))
+        return round(float(p[0] - reg[0]) * zoom), round(float(p[1] - reg[1]) * zoom)
 
     def lines(pairs: list[tuple[int, np.ndarray]]) -> np.ndarray:
         img = crop(image, region)

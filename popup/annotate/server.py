@@ -33,7 +33,7 @@ class ServerProcess:
         self.token: str | None = None
 
     def start(self, timeout: float = 20.0) -> ServerProcess:
-        out = open(self.log, "ab") if self.log else subprocess.DEVNULL
+        out = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 (the child keeps it)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
              "--port", str(self.port)], stdout=subprocess.PIPE, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -69,7 +69,7 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self.kill()
 
-    def __enter__(self) -> ServerProcess:
+    def __enter__(self) -> ServerProcess:  # noqa: PYI034
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
