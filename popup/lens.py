@@ -74,7 +74,8 @@ def parse_distortion(obj: Any, file: str | Path | None, json_path: str) -> Disto
                          f"the {model} model takes {len(names)} coefficients [{', '.join(names)}], found {found}")
     for i, c in enumerate(coefficients):
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c):
-            raise InputError(file, f"{json_path}.coefficients[{i}]", f"expected a finite number ({names[i]}), found {c!r}")
+            raise InputError(file, f"{json_path}.coefficients[{i}]",
+                             f"expected a finite number ({names[i]}), found {c!r}")
     extra = sorted(set(obj) - {"model", "coefficients"})
     if extra:
         raise InputError(file, f"{json_path}.{extra[0]}", "unknown field (expected only model and coefficients)")
@@ -113,39 +114,46 @@ def _distort_normalised(xy: NDArray, d: Distortion) -> NDArray[np.float64]:
 
 
 def _undistort_opencv(xyd: NDArray, d: Distortion) -> NDArray[np.float64]:
-    """Newton's method on the 2-D opencv model, all points at once; NaN where it does not converge."""
+    """Newton's method on the 2-D opencv model; NaN where it does not converge.
+
+    Each iteration works only on the points not yet converged.
+    """
     k1, k2, p1, p2, k3 = d.coefficients
-    xy = xyd.copy()
+    flat = xyd.reshape(-1, 2)
+    out = flat.copy()
+    active = np.arange(len(flat))
+    xy, target = out.copy(), flat
     for _ in range(50):
-        x, y = xy[..., 0], xy[..., 1]
+        x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
-        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xyd[..., 0]
-        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xyd[..., 1]
+        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - target[:, 0]
+        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - target[:, 1]
         a = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
         b = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
-        c = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
         e = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
-        det = a * e - b * c
+        det = a * e - b * b  # the Jacobian is symmetric
         with np.errstate(divide="ignore", invalid="ignore"):
             dx = (e * fx - b * fy) / det
-            dy = (a * fy - c * fx) / det
+            dy = (a * fy - b * fx) / det
         # Damp steps so a strongly barrel-shaped lens cannot jump past its fold.
         step = np.hypot(dx, dy)
         limit = 0.5 * (1 + np.hypot(x, y))
         s = np.where(step > limit, limit / np.where(step > 0, step, 1), 1.0)
         xy = xy - np.stack([dx * s, dy * s], axis=-1)
-        done = np.hypot(fx, fy) < UNDISTORT_TOLERANCE
-        if np.all(done | ~np.isfinite(det)):
+        out[active] = xy
+        going = (np.hypot(fx, fy) >= UNDISTORT_TOLERANCE) & np.isfinite(det)
+        if not np.any(going):
             break
-    residual = np.hypot(*np.moveaxis(_distort_normalised(xy, d) - xyd, -1, 0))
+        active, xy, target = active[going], xy[going], target[going]
+    ideal = out.reshape(xyd.shape)
+    residual = np.hypot(*np.moveaxis(_distort_normalised(ideal, d) - xyd, -1, 0))
     # Beyond the fold of a barrel lens the model is not invertible: no pinhole point exists there.
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
+    r2 = ideal[..., 0] ** 2 + ideal[..., 1] ** 2
     fold = 1 + r2 * (3 * k1 + r2 * (5 * k2 + 7 * k3 * r2)) <= 0  # d(r radial)/dr <= 0
     bad = ~(residual < 1e-6) | fold
-    return np.where(bad[..., None], np.nan, xy)
+    return np.where(bad[..., None], np.nan, ideal)
 
 
 def _undistort_fisheye(xyd: NDArray, d: Distortion) -> NDArray[np.float64]:

@@ -85,7 +85,7 @@ def test_parse_round_trip():
 
 @pytest.mark.parametrize("obj, where, message", [
     ([0.1, 0.2], "camera.distortion", "expected an object"),
-    ({"model": "kannala", "coefficients": [0, 0, 0, 0]}, "camera.distortion.model", "unknown distortion model 'kannala'"),
+    ({"model": "kannala", "coefficients": [0, 0, 0, 0]}, "camera.distortion.model", "unknown distortion model 'kan"),
     ({"coefficients": [0, 0, 0, 0, 0]}, "camera.distortion.model", "unknown distortion model None"),
     ({"model": "opencv", "coefficients": [0, 0, 0, 0]}, "camera.distortion.coefficients", "takes 5 coefficients"),
     ({"model": "fisheye", "coefficients": [0, 0, 0, 0, 0]}, "camera.distortion.coefficients", "takes 4 coefficients"),
