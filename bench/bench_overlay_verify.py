@@ -27,8 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from exporter_scenes import SAMPLE, crossing_scene  # noqa: E402
+
 from popup.export import export_scene, exporter_names  # noqa: E402
-from popup.overlay import overlay_cli  # noqa: E402
+from popup.render.overlay import overlay_cli  # noqa: E402
 from popup.scene import save_scene  # noqa: E402
 from popup.tracks import load_tracks, save_tracks  # noqa: E402
 from popup.verify import verify_cli  # noqa: E402

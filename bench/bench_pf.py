@@ -29,12 +29,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from popup.crowd import CrowdModel, load_clip, simulate_clip, simulate_crowd  # noqa: E402
+from popup.estimators.engine import Kernels, kernels
+from popup.estimators.likelihood import BEHIND_CAMERA_PX, line_residuals, robust_loglik  # noqa: E402
+from popup.estimators.pf import PFConfig  # noqa: E402
+from popup.estimators.reconstruct import reconstruct  # noqa: E402
+from popup.estimators.resampling import systematic_resample  # noqa: E402
 from popup.geometry import EDGE_FACES, EDGES, Camera, Dimensions, project_cuboid, visible_faces  # noqa: E402
-from popup.likelihood import (BEHIND_CAMERA_PX, Kernels, kernels, line_residuals, robust_loglik,  # noqa: E402
-                              systematic_resample)
-from popup.pf import PFConfig  # noqa: E402
-from popup.reconstruct import reconstruct  # noqa: E402
+from popup.study.clips import load_clip, simulate_clip  # noqa: E402
+from popup.study.crowd import CrowdModel, simulate_crowd
 from popup.tracks import OK, Track, Tracks  # noqa: E402
 
 CAM = Camera(721.5377, 609.5593, 172.854, 1242, 375)
@@ -146,7 +148,7 @@ def main() -> int:
     args = ap.parse_args()
     import numba
 
-    from popup.fast import line_residuals_numba
+    from popup.estimators.fast import line_residuals_numba
 
     numpy_k, numba_k = kernels("numpy"), kernels("numba")
 

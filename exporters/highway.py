@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from popup.export import Exporter
 from popup.files import read_json, write_json
 from popup.scene import ActorPoses, Scene
 
@@ -257,3 +258,6 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     env.close()
     return {v.track["id"]: ActorPoses(times[v.track["present"]], poses[j, v.track["present"]])
             for j, v in enumerate(env.replayed)}
+
+
+EXPORTER = Exporter("highway", "highway", ("highway_env", "gymnasium"), export, read_back)

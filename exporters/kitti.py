@@ -32,9 +32,16 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
+from popup.export import Exporter
 from popup.files import read_marker, write_json, write_text
-from popup.geometry import Dimensions, cuboid_corners, project_points, wrap_angle, yaw_camera_from_world, \
-    yaw_world_from_camera
+from popup.geometry import (
+    Dimensions,
+    cuboid_corners,
+    project_points,
+    wrap_angle,
+    yaw_camera_from_world,
+    yaw_world_from_camera,
+)
 from popup.scene import CAR, ActorPoses, Scene, camera_at, source_frames
 
 NAME = "kitti"
@@ -134,3 +141,6 @@ def dimensions(out: Path) -> dict[str, Dimensions]:
     labels = read_labels(Path(out) / "label_02" / f"{meta['sequence']}.txt")
     return {aid: Dimensions(*labels.dimensions[labels.track_id == int(tid)][0])
             for tid, aid in meta["tracks"].items() if np.any(labels.track_id == int(tid))}
+
+
+EXPORTER = Exporter(NAME, "all", (), export, read_back, title="KITTI labels")

@@ -48,8 +48,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from popup.export import Exporter
 from popup.geometry import Camera
-from popup.scene import ActorPoses, CameraTrack, Collision, Scene
+from popup.scene import ActorPoses, CameraTrack, Collision, Road, Scene
 
 from .car_mesh import actor_colour, unit_car
 
@@ -63,17 +64,18 @@ PIXEL_PITCH = 5e-6  # [m] nominal sensor pixel size; MuJoCo needs a sensor size,
 _CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
 
 
-def export(scene: Scene, out: Path, *, shape: str = "car", **opts) -> Path:
+def export(scene: Scene, out: Path, *, shape: str = "car", extra_roads: tuple[Road, ...] = (), **opts) -> Path:
     """Write ``scene.xml``, ``car.stl`` and ``trajectories.npz`` into ``out``; returns the model path.
 
-    ``shape`` is ``"car"`` (extruded car mesh, box kept for contacts) or ``"box"``.
+    ``shape`` is ``"car"`` (extruded car mesh, box kept for contacts) or ``"box"``; ``extra_roads`` are
+    drawn 1 mm below the scene's road (no z-fighting where they cross), e.g. a junction's other road.
     """
     if shape not in ("car", "box"):
         raise ValueError(f"shape must be 'car' or 'box', not {shape!r}")
     out = Path(out)
     if shape == "car":
         unit_car().export(out / MESH)
-    (out / MODEL).write_text(_mjcf(scene, shape))
+    (out / MODEL).write_text(_mjcf(scene, shape, extra_roads))
     bodies = [CAMERA_RIG] + [a.id for a in scene.actors]
     pos, quat, present = mocap_trajectories(scene)
     np.savez(out / TRAJECTORIES, times=scene.times, frames=scene.frames, bodies=np.array(bodies),
@@ -111,9 +113,8 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
 
 
-def _road_geoms(scene: Scene) -> list[str]:
-    """Thin dark boxes covering the road's lanes, one per centreline segment."""
-    road = scene.road
+def _road_geoms(road: Road, prefix: str = "road", dz: float = 0.0) -> list[str]:
+    """Thin dark boxes covering the road's lanes, one per centreline segment, ``dz`` [m] below the usual."""
     p0, p1 = road.centerline[:-1], road.centerline[1:]
     d = p1 - p0
     length = np.linalg.norm(d, axis=1)
@@ -123,8 +124,8 @@ def _road_geoms(scene: Scene) -> list[str]:
     centre = 0.5 * (p0 + p1) + shift * left
     half_width = 0.5 * (road.lanes_left + road.lanes_right) * road.lane_width
     return [
-        f'<geom name="road/{j}" type="box" size="{_fmt([length[j] / 2, half_width, 0.005])}" '
-        f'pos="{_fmt([*centre[j], -0.003])}" quat="{_fmt(_yaw_quat(yaw[j]))}" material="road"/>'
+        f'<geom name="{prefix}/{j}" type="box" size="{_fmt([length[j] / 2, half_width, 0.005])}" '
+        f'pos="{_fmt([*centre[j], -0.003 + dz])}" quat="{_fmt(_yaw_quat(yaw[j]))}" material="road"/>'
         for j in range(len(length)) if length[j] > 0
     ]
 
@@ -137,7 +138,7 @@ def _camera_xml(camera: Camera) -> str:
             f'sensorsize="{_fmt(sensor)}"/>')
 
 
-def _mjcf(scene: Scene, shape: str) -> str:
+def _mjcf(scene: Scene, shape: str, extra_roads: tuple[Road, ...] = ()) -> str:
     """The MJCF text, with every body at its step-0 pose."""
     pos, quat, _ = mocap_trajectories(scene)
     cam = scene.camera.camera
@@ -173,7 +174,7 @@ def _mjcf(scene: Scene, shape: str) -> str:
   <worldbody>
     <light directional="true" pos="0 0 100" dir="0.3 0.2 -1" castshadow="false"/>
     <geom name="ground" type="plane" size="0 0 1" material="ground" contype="0" conaffinity="0"/>
-    {nl.join(_road_geoms(scene))}
+    {nl.join([g for r in extra_roads for g in _road_geoms(r, "crossing", -0.001)] + _road_geoms(scene.road))}
     <body name="{CAMERA_RIG}" mocap="true" pos="{_fmt(pos[0, 0])}" quat="{_fmt(quat[0, 0])}">
       {_camera_xml(cam)}
     </body>
@@ -345,3 +346,13 @@ def render_frames(out: Path, frame_indices) -> dict[int, NDArray[np.uint8]]:
             renderer.update_scene(data, camera=CAMERA)
             images[int(round(frame))] = renderer.render().copy()
     return images
+
+
+def collisions(out: Path) -> dict[str, tuple[Collision, ...]]:
+    """MuJoCo's first contact of each actor pair (:func:`first_contacts`)."""
+    return {"mujoco": first_contacts(out)}
+
+
+EXPORTER = Exporter("mujoco", "mujoco", ("mujoco", "PIL", "trimesh", "shapely"), export, read_back, replay=replay,
+                    render_frames=render_frames, collisions=collisions, camera_read_back=camera_read_back,
+                    options=("shape", "extra_roads"), title="MuJoCo")

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
+from popup.export import Exporter
 from popup.files import read_marker, write_json
 from popup.scene import ActorPoses, Scene
 
@@ -57,9 +58,9 @@ def _road(scene: Scene, out: Path) -> None:
         if src.suffix == ".xodr":
             shutil.copyfile(src, out / "road.xodr")
             return
-        from .sumo import _netconvert  # the SUMO exporter's netconvert: same binary, no re-centring
+        from .sumo import netconvert  # the SUMO exporter's netconvert: same binary, no re-centring
 
-        _netconvert(["--sumo-net-file", str(src), "--opendrive-output", str(out / "road.xodr")], "road.source")
+        netconvert(["--sumo-net-file", str(src), "--opendrive-output", str(out / "road.xodr")], "road.source")
         return
     from scenariogeneration import xodr
 
@@ -158,3 +159,6 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
         pose = np.column_stack([a[:, 1] + xc * np.cos(yaw), a[:, 2] + xc * np.sin(yaw), a[:, 3], yaw])
         result[meta["actors"].get(name, name)] = ActorPoses(meta["t0"] + a[:, 0], pose)
     return result
+
+
+EXPORTER = Exporter(NAME, "openscenario", ("scenariogeneration", "xmlschema"), export, read_back)

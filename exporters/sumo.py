@@ -46,9 +46,11 @@ from typing import Any
 import numpy as np
 
 from popup.errors import InputError
+from popup.export import Exporter
 from popup.files import read_marker, write_json, write_text
 from popup.geometry import wrap_angle
-from popup.scene import Actor, ActorPoses, Scene, scene_collisions
+from popup.scene import Actor, ActorPoses, Collision, Scene
+from popup.scene_builder.collisions import scene_collisions
 
 NAME = "sumo"
 MARKER = "popup_sumo.json"
@@ -109,7 +111,7 @@ def _write_network(scene: Scene, out: Path) -> None:
         if src.suffix == ".xml":
             shutil.copyfile(src, base)
         else:
-            _netconvert(["--opendrive-files", str(src), "-o", str(base)], "road.source")
+            netconvert(["--opendrive-files", str(src), "-o", str(base)], "road.source")
     else:
         line = road.centerline
         nodes = ET.Element("nodes")
@@ -124,13 +126,13 @@ def _write_network(scene: Scene, out: Path) -> None:
                               width=_fmt(road.lane_width), shape=_shape(pts), speed="50")
         _write_xml(nodes, out / "road.nod.xml")
         _write_xml(edges, out / "road.edg.xml")
-        _netconvert(["--node-files", str(out / "road.nod.xml"), "--edge-files", str(out / "road.edg.xml"),
+        netconvert(["--node-files", str(out / "road.nod.xml"), "--edge-files", str(out / "road.edg.xml"),
                      "-o", str(base)], "road")
     extra_nodes, extra_edges = _actor_lanes(scene, base)
     if len(extra_edges):
         _write_xml(extra_nodes, out / "actors.nod.xml")
         _write_xml(extra_edges, out / "actors.edg.xml")
-        _netconvert(["--sumo-net-file", str(base), "--node-files", str(out / "actors.nod.xml"),
+        netconvert(["--sumo-net-file", str(base), "--node-files", str(out / "actors.nod.xml"),
                      "--edge-files", str(out / "actors.edg.xml"), "-o", str(out / "net.net.xml")], "road")
         base.unlink()
     else:
@@ -141,7 +143,7 @@ def _shape(pts: np.ndarray) -> str:
     return " ".join(f"{_fmt(x)},{_fmt(y)}" for x, y in pts)
 
 
-def _netconvert(args: list[str], what: str) -> None:
+def netconvert(args: list[str], what: str) -> None:
     proc = subprocess.run([_binary("netconvert"), *args, "--no-turnarounds", "true",
                            "--offset.disable-normalization", "true", "--no-warnings", "true"],
                           capture_output=True, text=True)
@@ -424,3 +426,17 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     meta = _marker(out)
     replay(out, "traci")
     return read_fcd(out / "replay-traci" / "fcd.xml", meta)
+
+
+def collisions(out: Path) -> dict[str, tuple[Collision, ...]]:
+    """After a TraCI replay: SUMO's own collision events (position unknown: NaN), and the first
+    oriented-box overlap of each pair in the poses SUMO wrote."""
+    out = Path(out)
+    meta = _marker(out)
+    folder = out / "replay-traci"
+    own = tuple(Collision(t, (a, b), np.full(2, np.nan)) for t, a, b in read_collisions(folder / "collisions.xml", meta))
+    return {"sumo": own, "sumo_boxes": box_collisions(read_fcd(folder / "fcd.xml", meta), meta)}
+
+
+EXPORTER = Exporter(NAME, "sumo", ("sumo", "sumolib", "libsumo"), export, read_back, replay=replay,
+                    collisions=collisions, title="SUMO")

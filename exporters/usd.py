@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from popup.export import Exporter
 from popup.geometry import Camera, wrap_angle
 from popup.scene import ActorPoses, CameraTrack, Scene
 
@@ -267,3 +268,7 @@ def camera_read_back(out: Path) -> CameraTrack:
     matrices = np.array([np.array(usd_cam.ComputeLocalToWorldTransform(Usd.TimeCode(c))) for c in codes])
     rotation = np.transpose(matrices[:, :3, :3], (0, 2, 1)) @ _CV_TO_USD
     return CameraTrack(camera, matrices[:, 3, :3], rotation)
+
+
+EXPORTER = Exporter("usd", "usd", ("pxr", "trimesh", "shapely"), export, read_back,
+                    camera_read_back=camera_read_back, options=("usd_format",))

@@ -7,7 +7,6 @@ the file and the JSON path.  Coordinates are source-image pixels.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -17,6 +16,7 @@ from numpy.typing import NDArray
 from .errors import InputError
 from .files import read_json, write_json
 from .geometry import ENTRIES, Dimensions
+from .jsondoc import JsonDoc, check_format, image_size
 
 FORMAT = "popup.annotations/1"
 
@@ -93,102 +93,16 @@ class Annotations(NamedTuple):
         return {fr.index: fr for fr in self.video.frames}
 
 
-
-# --- reading -----------------------------------------------------------------
-
-
-class _Doc:
-    """Typed access to a JSON value that reports the JSON path on failure."""
-
-    def __init__(self, file: Path | None, value: Any, path: str = ""):
-        self.file, self.value, self.path = file, value, path
-
-    def fail(self, message: str) -> InputError:
-        return InputError(self.file, self.path or "$", message)
-
-    def __getitem__(self, key: str | int) -> _Doc:
-        sub = f"{self.path}.{key}" if isinstance(key, str) else f"{self.path}[{key}]"
-        if isinstance(key, str):
-            if not isinstance(self.value, dict):
-                raise self.fail("expected an object")
-            if key not in self.value:
-                raise InputError(self.file, sub.lstrip("."), "missing field")
-            return _Doc(self.file, self.value[key], sub.lstrip("."))
-        return _Doc(self.file, self.value[key], sub)
-
-    def get(self, key: str) -> _Doc | None:
-        if not isinstance(self.value, dict):
-            raise self.fail("expected an object")
-        if key not in self.value or self.value[key] is None:
-            return None
-        return self[key]
-
-    def items(self) -> list[_Doc]:
-        if not isinstance(self.value, list):
-            raise self.fail("expected a list")
-        return [self[i] for i in range(len(self.value))]
-
-    def str(self) -> str:
-        if not isinstance(self.value, str) or not self.value:
-            raise self.fail("expected a non-empty string")
-        return self.value
-
-    def number(self, positive: bool = False, nonnegative: bool = False) -> float:
-        v = self.value
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.fail(f"expected a number, found {json_type(v)}")
-        if not math.isfinite(v):
-            raise self.fail(f"expected a finite number, found {v}")
-        if positive and v <= 0:
-            raise self.fail(f"expected a positive number, found {v}")
-        if nonnegative and v < 0:
-            raise self.fail(f"expected a non-negative number, found {v}")
-        return float(v)
-
-    def integer(self) -> int:
-        v = self.value
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.fail(f"expected an integer, found {json_type(v)}")
-        return v
-
-    def point(self) -> list[float]:
-        items = self.items()
-        if len(items) != 2:
-            raise self.fail("expected a point [x, y]")
-        return [p.number() for p in items]
-
-
-def json_type(v: Any) -> str:
-    if v is None:
-        return "null"
-    return {bool: "a boolean", str: "a string", list: "a list", dict: "an object"}.get(type(v), repr(v))
-
-
-def check_format(doc: Any, file: Path | None, family: str) -> None:
-    """Accept ``family/1`` or ``family/1.x``; reject other major versions."""
-    fmt = _Doc(file, doc)["format"].str()
-    name, _, version = fmt.partition("/")
-    if name != family:
-        raise InputError(file, "format", f"expected '{family}/1', found '{fmt}'")
-    if version.split(".")[0] != "1":
-        raise InputError(file, "format", f"unsupported version '{fmt}' (this Popup reads {family}/1)")
-
-
 def parse_annotations(doc: Any, source: Path | None = None) -> Annotations:
     """Validate a parsed ``popup.annotations/1`` document."""
     if not isinstance(doc, dict):
         raise InputError(source, "$", "expected a JSON object")
     check_format(doc, source, "popup.annotations")
-    root = _Doc(source, doc)
+    root = JsonDoc(source, doc)
     base = source.parent if source is not None else Path(".")
 
     v = root["video"]
-    size = v["image_size"].items()
-    if len(size) != 2:
-        raise v["image_size"].fail("expected [width, height]")
-    width, height = (s.integer() for s in size)
-    if width <= 0 or height <= 0:
-        raise v["image_size"].fail("expected positive width and height")
+    width, height = image_size(v["image_size"])
     frames = []
     seen_frames: set[int] = set()
     for fd in v["frames"].items():

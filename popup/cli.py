@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 
 from .errors import InputError
+from .estimators.engine import ENGINES
+from .estimators.reconstruct import METHODS
 
 
 def _parse_sequences(text: str) -> list[str]:
@@ -37,11 +39,11 @@ def _parse_sequences(text: str) -> list[str]:
 def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="annotations -> outlier filter -> 3D tracks (tracks.json, filtering.json)")
     p.add_argument("annotations", type=Path)
-    p.add_argument("--method", choices=("pf", "paper-pf", "baseline"), default="pf")
-    p.add_argument("--window", type=int, default=3, help="paper-pf: sampled frames per window (1, 3, 5, 10)")
+    p.add_argument("--method", choices=METHODS, default="pf")
+    p.add_argument("--window", type=int, default=None, help="paper-pf: sampled frames per window (default 3)")
     p.add_argument("--particles", type=int, default=None, help="particles per filter (default: the method's)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--engine", choices=("auto", "numpy", "numba"), default="auto",
+    p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="likelihood kernel: numba when installed (auto), or force one")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -50,7 +52,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations
-    from .reconstruct import reconstruct, save_reconstruction
+    from .estimators.reconstruct import reconstruct, save_reconstruction
 
     ann = load_annotations(args.annotations)
     result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
@@ -75,7 +77,7 @@ def _add_simulate_crowd(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate_crowd(args: argparse.Namespace) -> int:
-    from .crowd import simulate_kitti_sequence
+    from .study.clips import simulate_kitti_sequence
 
     written = simulate_kitti_sequence(args.kitti, args.sequence, args.out, seed=args.seed,
                                       self_filter=args.self_filter)
@@ -98,7 +100,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate
+    from .study.evaluate import evaluate
 
     conditions = args.conditions.split(",") if args.conditions else None
     report = evaluate(args.kitti, args.out, sequences=_parse_sequences(args.sequences), conditions=conditions,
@@ -121,11 +123,11 @@ def _run_sample_scene(args: argparse.Namespace) -> int:
     if args.name == "kitti-0001":
         if args.kitti is None:
             raise InputError(None, "--kitti", "kitti-0001 is cut from KITTI tracking sequence 0001: give --kitti ROOT")
-        from .crowd import make_sample_scene
+        from .samples.kitti_0001 import make_sample_scene
 
         path = make_sample_scene(args.kitti, args.out, seed=args.seed)
     else:
-        from .synthetic import make_synthetic_crash
+        from .samples.synthetic_crash import make_synthetic_crash
 
         path = make_synthetic_crash(args.out, force=args.force, seed=args.seed)
     print(f"wrote {path}")
@@ -152,7 +154,7 @@ def _add_scene(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_scene(args: argparse.Namespace) -> int:
-    from .scene import build_scene_cli
+    from .scene_builder import build_scene_cli
 
     path = build_scene_cli(args.tracks, out=args.out, camera_height=args.camera_height, ego_poses=args.ego_poses,
                            pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road,
@@ -198,14 +200,17 @@ def _run_replay(args: argparse.Namespace) -> int:
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the whole flow on the shipped sample scenes")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--scenes", default=None, help="comma list of scene names under scenes/ (default: all)")
+    p.add_argument("--scenes", default=None, help="comma list of sample scene names (default: all)")
+    p.add_argument("--scenes-dir", type=Path, default=None,
+                   help="folder holding the sample scenes (default: the ones installed with Popup)")
     p.set_defaults(run=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    for line in run_demo(args.out, scenes=args.scenes.split(",") if args.scenes else None):
+    for line in run_demo(args.out, scenes=args.scenes.split(",") if args.scenes else None,
+                         scenes_dir=args.scenes_dir):
         print(line)
     return 0
 
@@ -226,7 +231,7 @@ def _add_overlay(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_overlay(args: argparse.Namespace) -> int:
-    from .overlay import overlay_cli
+    from .render.overlay import overlay_cli
 
     for line in overlay_cli(args.tracks, args.out, annotations=args.annotations, truth=args.truth,
                             interpolate=args.interpolate, scene=args.scene, force=args.force):

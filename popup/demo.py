@@ -9,7 +9,7 @@ stage          function                                               writes
 reconstruct    :func:`popup.reconstruct.reconstruct` (pf)             ``tracks.json``, ``filtering.json``
 scene          :func:`popup.scene.build_scene_cli`                    ``scene.json``
 export         :func:`popup.export.export_scene` (every exporter)     ``export/<exporter>/``
-replay         :func:`popup.export.replay_export` (SUMO, MuJoCo)      ``export/sumo/replay-traci/`` ...
+replay         :func:`popup.export.replay_export` (every replay)      ``export/sumo/replay-traci/`` ...
 overlay        :func:`popup.overlay.overlay_cli`                      ``overlay/``
 verify         :func:`popup.verify.verify_cli`                        ``verify/``
 =============  =====================================================  ======================================
@@ -29,11 +29,12 @@ existing, non-empty folder is refused.  On failure nothing is left behind.
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
 import sys
 import time
-from pathlib import Path
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -41,21 +42,25 @@ from numpy.typing import NDArray
 
 from .annotations import load_annotations
 from .errors import InputError
-from .export import export_scene, exporter, exporter_names, replay_export
+from .estimators.reconstruct import reconstruct, save_reconstruction
+from .export import export_scene, exporter_names, exporters_with, replay_export
 from .files import read_json, write_json
-from .overlay import overlay_cli
-from .reconstruct import reconstruct, save_reconstruction
-from .scene import Collision, build_scene, build_scene_cli, load_scene
-from .scene_builder import read_ego_poses
-from .synthetic import CAMERA_HEIGHT
+from .render.overlay import overlay_cli
+from .samples.synthetic_crash import CAMERA_HEIGHT
+from .scene import Collision, load_scene
+from .scene_builder import build_scene, build_scene_cli
+from .scene_builder.placement import read_ego_poses
 from .tracks import Tracks, load_tracks
 from .verify import verify_cli
 
 FORMAT = "popup.demo/1"
-SCENES = Path(__file__).resolve().parents[1] / "scenes"
-"""The shipped sample scenes."""
-REPLAYED = ("sumo", "mujoco")
-"""Exporters whose simulator the demo runs."""
+def shipped_scenes() -> Path:
+    """The sample scenes shipped with Popup: the ``popup_scenes`` data package (a checkout's ``scenes/``)."""
+    spec = importlib.util.find_spec("popup_scenes")
+    locations = list(spec.submodule_search_locations or []) if spec is not None else []
+    if not locations:
+        raise InputError(None, "--scenes-dir", "the sample scenes are not installed; give --scenes-dir")
+    return Path(locations[0])
 
 
 class Recipe(NamedTuple):
@@ -73,13 +78,20 @@ RECIPES = {
 
 
 class Collisions(NamedTuple):
-    """First collision time [s] of a scene by each reporter (None: none reported or no such reporter)."""
+    """First collision time [s] of a scene by each reporter (None: none reported).
+
+    ``simulators`` holds what every exporter with the ``collisions`` capability
+    reports after its replay, by reporter (``sumo``: SUMO's own detection,
+    ``sumo_boxes``: box overlap of the poses SUMO wrote, ``mujoco``: MuJoCo's
+    contacts of the box geoms).
+    """
 
     truth: float | None
     scene: float | None
-    sumo: float | None  # SUMO's own collision detection
-    sumo_boxes: float | None  # oriented-box overlap of the poses SUMO wrote
-    mujoco: float | None  # MuJoCo contact of the box geoms
+    simulators: dict[str, float | None]
+
+    def by_reporter(self) -> dict[str, float | None]:
+        return {"truth": self.truth, "scene": self.scene, **self.simulators}
 
 
 class SceneResult(NamedTuple):
@@ -100,14 +112,12 @@ class SceneResult(NamedTuple):
         if len(e):
             lines.append(f"  position error vs truth: median {np.median(e):.2f} m, max {e.max():.2f} m "
                          f"({len(e)} states)")
-        c = self.collisions
-        if any(v is not None for v in c):
+        c = self.collisions.by_reporter()
+        if any(v is not None for v in c.values()):
             lines.append("  first collision: " + "; ".join(
-                f"{who} {'none' if t is None else f'{t:.2f} s'}" for who, t in
-                (("true", c.truth), ("scene", c.scene), ("SUMO", c.sumo), ("SUMO poses", c.sumo_boxes),
-                 ("MuJoCo", c.mujoco))))
+                f"{who} {'none' if t is None else f'{t:.2f} s'}" for who, t in c.items()))
         else:
-            lines.append("  no collision (none in the truth, the scene, SUMO or MuJoCo)")
+            lines.append(f"  no collision (none reported by {', '.join(c)})")
         for name, replay in self.replay.items():
             lines += [f"  {name} replay: {replay[0]}"] + [f"    {line}" for line in replay[1:]]
         if self.verified is not None:
@@ -119,7 +129,7 @@ class SceneResult(NamedTuple):
         return {"outputs": {k: str(v) for k, v in self.outputs.items()},
                 "position_error_m": {"median": float(np.median(e)), "max": float(e.max()), "states": len(e)}
                 if len(e) else None,
-                "collision_time_s": self.collisions._asdict(), "verified": self.verified,
+                "collision_time_s": self.collisions.by_reporter(), "verified": self.verified,
                 "seconds": round(self.seconds, 2)}
 
 
@@ -143,15 +153,11 @@ def _first(collisions: Iterable[Collision]) -> float | None:
     return min((c.time for c in collisions), default=None)
 
 
-def simulator_collisions(export: Path) -> tuple[float | None, float | None, float | None]:
-    """First collision [s] in SUMO's own output, in the box overlap of SUMO's poses, and in MuJoCo's contacts,
-    after their replays have run."""
-    sumo, mujoco = exporter("sumo"), exporter("mujoco")
-    folder = export / "sumo"
-    meta = read_json(folder / sumo.MARKER)
-    events = sumo.read_collisions(folder / "replay-traci" / "collisions.xml", meta)
-    boxes = sumo.box_collisions(sumo.read_fcd(folder / "replay-traci" / "fcd.xml", meta), meta)
-    return min((t for t, _, _ in events), default=None), _first(boxes), _first(mujoco.first_contacts(export / "mujoco"))
+def simulator_collisions(export: Path) -> dict[str, float | None]:
+    """First collision [s] by every reporter of the exporters with the ``collisions`` capability, after their
+    replays have run."""
+    return {reporter: _first(found) for e in exporters_with("collisions") if (export / e.name).is_dir()
+            for reporter, found in e.collisions(export / e.name).items()}  # type: ignore[misc]
 
 
 def true_collision(folder: Path, recipe: Recipe) -> float | None:
@@ -168,9 +174,9 @@ def true_collision(folder: Path, recipe: Recipe) -> float | None:
     return _first(build_scene(truth, camera_height=recipe.camera_height, ego_poses=poses).collisions)
 
 
-def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
-    """Run every stage on ``scenes/<name>`` into ``out`` (see the module docstring)."""
-    folder, recipe = SCENES / name, RECIPES[name]
+def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | None = None) -> SceneResult:
+    """Run every stage on ``<scenes_dir>/<name>`` into ``out`` (see the module docstring)."""
+    folder, recipe = (scenes_dir or shipped_scenes()) / name, RECIPES[name]
     start = time.perf_counter()
 
     def stage(what: str) -> None:
@@ -200,12 +206,11 @@ def demo_scene(name: str, out: Path, progress: bool = True) -> SceneResult:
         outputs[f"export {exporter_name}"] = main
 
     replay = {}
-    for simulator in REPLAYED:
-        stage(f"{simulator} replay")
-        replay[simulator] = replay_export(export / simulator)
-    sumo_own, sumo_boxes, mujoco = simulator_collisions(export)
-    collisions = Collisions(true_collision(folder, recipe), _first(load_scene(scene_path).collisions), sumo_own,
-                            sumo_boxes, mujoco)
+    for e in exporters_with("replay"):
+        stage(f"{e.name} replay")
+        replay[e.name] = replay_export(export / e.name)
+    collisions = Collisions(true_collision(folder, recipe), _first(load_scene(scene_path).collisions),
+                            simulator_collisions(export))
 
     stage("overlay")
     overlay_cli(tracks_path, out / "overlay", annotations=ann_path, truth=truth_path if truth_path.exists() else None,
@@ -231,21 +236,24 @@ def _claim(out: Path) -> None:
     shutil.rmtree(out)
 
 
-def run_demo(out: str | Path, scenes: list[str] | None = None, progress: bool = True) -> list[str]:
-    """Run the demo on ``scenes`` (default: all of :data:`RECIPES`) into ``out``; the lines to print."""
+def run_demo(out: str | Path, scenes: list[str] | None = None, progress: bool = True,
+             scenes_dir: str | Path | None = None) -> list[str]:
+    """Run the demo on ``scenes`` (default: all of :data:`RECIPES`) of ``scenes_dir`` (default: the shipped
+    sample scenes) into ``out``; the lines to print."""
+    root = Path(scenes_dir) if scenes_dir is not None else shipped_scenes()
     out = Path(out)
     names = list(RECIPES) if scenes is None else [s.strip() for s in scenes if s.strip()]
     unknown = [n for n in names if n not in RECIPES]
     if unknown or not names:
         raise InputError(None, "--scenes", f"unknown scene '{unknown[0] if unknown else ''}' "
                                            f"(expected a comma list of {', '.join(RECIPES)})")
-    missing = [n for n in names if not (SCENES / n / "annotations.json").exists()]
+    missing = [n for n in names if not (root / n / "annotations.json").exists()]
     if missing:
-        raise InputError(SCENES / missing[0], "annotations.json", "sample scene not found")
+        raise InputError(root / missing[0], "annotations.json", "sample scene not found")
     _claim(out)
     start = time.perf_counter()
     try:
-        results = [demo_scene(name, out / name, progress) for name in names]
+        results = [demo_scene(name, out / name, progress, root) for name in names]
         seconds = time.perf_counter() - start
         write_json(out / "summary.json", {"format": FORMAT, "seconds": round(seconds, 2),
                                           "scenes": {r.name: r.to_json() for r in results}})

@@ -1,38 +1,140 @@
-"""Export and replay dispatch: a scene file to one folder per simulator, and a replay of one of them.
+"""Stage 4: the exporter contract, discovery by capability, and export / replay dispatch.
 
-Exporters are found through the ``popup.exporters`` entry-point group (see
-``pyproject.toml``); ``popup`` never imports one by name.  Each export
-folder gets a ``popup_export.json`` marker naming its exporter, so
-:func:`replay_export` knows which simulator to run.
+An exporter is a module of ``popup_exporters`` (the repository's
+``exporters/`` folder) with a module-level :class:`Exporter`, registered in the
+``popup.exporters`` entry-point group (``pyproject.toml``).  ``popup`` never
+imports one by name: it asks for the exporters that have a capability
+(:func:`exporters_with`), or for the one a user named (:func:`exporter`).
+
+Every exporter converts from :class:`popup.scene.Scene` (world frame of
+:mod:`popup.geometry`) to its simulator's conventions at its edge and says so
+in its module docstring.  Its heavy packages are imported inside its
+functions; :func:`require` turns a missing one into a one-line error naming
+the extra to install.  Each export folder gets a ``popup_export.json`` marker
+naming its exporter, so :func:`replay_export` and :mod:`popup.verify` know
+which module reads it back.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
-from importlib import import_module
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import output_folder, read_json, write_json
-from .scene import load_scene
+from .scene import ActorPoses, CameraTrack, Collision, Scene, load_scene
 
 MARKER = "popup_export.json"
+GROUP = "popup.exporters"
+
+
+class ExportFn(Protocol):
+    def __call__(self, scene: Scene, out: Path, **options: Any) -> Path:
+        """Write the export into the existing, empty folder ``out``; return its main file."""
+
+
+class ReadBackFn(Protocol):
+    def __call__(self, out: Path) -> dict[str, ActorPoses]:
+        """World poses per actor id, read back from the files (through the simulator where it runs one)."""
+
+
+class ReplayFn(Protocol):
+    def __call__(self, out: Path, **options: Any) -> list[str]:
+        """Run the simulator on the export; summary lines to print."""
+
+
+class RenderFramesFn(Protocol):
+    def __call__(self, out: Path, frame_indices: NDArray) -> dict[int, NDArray[np.uint8]]:
+        """RGB images ``(H, W, 3)`` through the exported source camera, by source-video frame index."""
+
+
+class CollisionsFn(Protocol):
+    def __call__(self, out: Path) -> dict[str, tuple[Collision, ...]]:
+        """First contacts as the simulator reports them, by reporter name (after :attr:`Exporter.replay`)."""
+
+
+class CameraReadBackFn(Protocol):
+    def __call__(self, out: Path) -> CameraTrack:
+        """The exported source camera at every scene time."""
+
+
+@dataclass(frozen=True)
+class Exporter:
+    """One simulator's exporter: what it needs, what it does, and the optional capabilities it has."""
+
+    name: str
+    extra: str
+    """The ``popup[...]`` extra that installs what it needs."""
+    requires: tuple[str, ...]
+    """Importable module names it needs (checked by :func:`require` before use)."""
+    export: ExportFn
+    read_back: ReadBackFn
+    replay: ReplayFn | None = None
+    render_frames: RenderFramesFn | None = None
+    collisions: CollisionsFn | None = None
+    camera_read_back: CameraReadBackFn | None = None
+    options: tuple[str, ...] = ()
+    """Keyword options of :attr:`export` that :func:`export_scene` may pass."""
+    title: str = ""
+    """How the simulator is named for people (default: :attr:`name`)."""
+
+    @property
+    def label(self) -> str:
+        return self.title or self.name
+
+
+CAPABILITIES = ("replay", "render_frames", "collisions", "camera_read_back")
+
+
+def _registered() -> dict[str, Any]:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
 
 
 def exporter_names() -> list[str]:
     """Names of the installed exporters, sorted."""
-    return sorted(ep.name for ep in entry_points(group="popup.exporters"))
+    return sorted(_registered())
 
 
-def exporter(name: str) -> ModuleType:
-    """The exporter module registered as ``name``."""
-    found = [ep for ep in entry_points(group="popup.exporters") if ep.name == name]
-    if not found:
-        raise InputError(None, "--to", f"unknown exporter '{name}' (expected one of {', '.join(exporter_names())})")
-    return import_module(found[0].value)
+def exporter(name: str) -> Exporter:
+    """The exporter registered as ``name``; its requirements are checked (:func:`require`)."""
+    registered = _registered()
+    if name not in registered:
+        raise InputError(None, "--to", f"unknown exporter '{name}' (expected one of {', '.join(sorted(registered))})")
+    found = registered[name].load()
+    if not isinstance(found, Exporter) or found.name != name:
+        raise TypeError(f"entry point {registered[name].value} is not the Exporter named {name!r}")
+    return require(found)
+
+
+def require(found: Exporter) -> Exporter:
+    """``found`` if every module it needs imports; else a one-line error saying what to install."""
+    missing = [m for m in found.requires if importlib.util.find_spec(m) is None]
+    if missing:
+        raise InputError(None, found.name, f"the {found.name} exporter needs {', '.join(missing)}: "
+                                           f"pip install 'popup[{found.extra}]'")
+    return found
+
+
+def exporters_with(capability: str) -> list[Exporter]:
+    """The installed exporters that have ``capability`` (one of :data:`CAPABILITIES`), sorted by name."""
+    if capability not in CAPABILITIES:
+        raise ValueError(f"unknown capability {capability!r}; expected one of {CAPABILITIES}")
+    found = []
+    for name in exporter_names():
+        try:
+            e = exporter(name)
+        except InputError:  # its extra is not installed: it has no capability here
+            continue
+        if getattr(e, capability) is not None:
+            found.append(e)
+    return found
 
 
 def export_scene(scene_path: str | Path, out: str | Path, names: list[str], force: bool = False,
@@ -48,20 +150,32 @@ def export_scene(scene_path: str | Path, out: str | Path, names: list[str], forc
         raise InputError(None, "--to", "expected at least one exporter name")
     if len(set(names)) != len(names):
         raise InputError(None, "--to", f"an exporter is named twice in '{','.join(names)}'")
-    modules = {name: exporter(name) for name in names}
+    chosen = {name: exporter(name) for name in names}
     scene = load_scene(scene_path)
-    options: dict[str, Any] = {"usd": {"usd_format": usd_format}}
+    given = {"usd_format": usd_format}
     written = []
     out = Path(out)
     with output_folder(out, force=force) as tmp:
         shutil.copyfile(scene_path, tmp / "scene.json")
-        for name, module in modules.items():
+        for name, e in chosen.items():
             folder = tmp / name
             folder.mkdir()
-            main = Path(module.export(scene, folder, **options.get(name, {})))
+            main = Path(e.export(scene, folder, **{k: v for k, v in given.items() if k in e.options}))
             write_json(folder / MARKER, {"exporter": name, "main": main.name, "scene": "../scene.json"})
             written.append((name, out / name / main.relative_to(folder)))
     return written
+
+
+def folder_exporter(folder: Path) -> Exporter:
+    """The exporter that wrote the export ``folder`` (its marker, else the folder's name)."""
+    marker = folder / MARKER
+    doc = read_json(marker) if marker.exists() else {"exporter": folder.name}
+    name = doc.get("exporter") if isinstance(doc, dict) else None
+    if name not in exporter_names():
+        where = (marker, "exporter") if marker.exists() else (folder, "")
+        raise InputError(*where, f"not an export folder of an installed exporter "
+                                 f"(expected one of {', '.join(exporter_names())}, found {name!r})")
+    return exporter(str(name))
 
 
 def replay_export(folder: str | Path, mode: str | None = None) -> list[str]:
@@ -69,12 +183,7 @@ def replay_export(folder: str | Path, mode: str | None = None) -> list[str]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "", "export folder not found")
-    marker = folder / MARKER
-    name = read_json(marker)["exporter"] if marker.exists() else folder.name
-    module = exporter(name) if name in exporter_names() else None
-    if module is None:
-        raise InputError(folder, MARKER, "not an export folder (no popup_export.json and no exporter of that name)")
-    if not hasattr(module, "replay"):
-        raise InputError(folder, "", f"the {name} export has no replay")
-    options = {} if mode is None else {"mode": mode}
-    return list(module.replay(folder, **options))
+    e = folder_exporter(folder)
+    if e.replay is None:
+        raise InputError(folder, "", f"the {e.name} export has no replay")
+    return list(e.replay(folder, **({} if mode is None else {"mode": mode})))

@@ -14,7 +14,7 @@ Camera frame
     (square pixels, no skew, no distortion); ``f`` in pixels may be unknown and
     estimated.  A KITTI ``P2`` matrix is ``K [I | t]`` with ``t`` the offset of
     camera 2 from the rectified reference camera 0: KITTI labels are in camera
-    0 coordinates, so :func:`read_kitti_calib` returns ``t`` and states in this
+    0 coordinates, so :func:`popup.kitti.read_kitti_calib` returns ``t`` and states in this
     frame are ``location + t``.
 
 Vehicle state
@@ -35,7 +35,6 @@ World frame (scenes and exporters)
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -172,60 +171,6 @@ def entry_edges(corners_px: NDArray, entry: int) -> NDArray[np.float64]:
     return corners_px[..., EDGES[entry], :]
 
 
-# --- KITTI calibration -----------------------------------------------------
-
-# KITTI image sizes by focal length: the tracking benchmark's four recording days.
-_KITTI_IMAGE_SIZE = {721.5377: (1242, 375), 707.0493: (1224, 370), 718.3351: (1238, 374), 718.856: (1241, 376)}
-
-
-class KittiCalib(NamedTuple):
-    """Camera 2 of a KITTI calibration file.
-
-    ``P2`` is the 3x4 projection from rectified camera-0 coordinates;
-    ``t_cam2`` [m] the position of rectified camera 0's origin in camera 2
-    (add it to a KITTI ``location`` to get the camera-frame state);
-    ``camera`` the pinhole with the image size of the recording day.
-    """
-
-    P2: NDArray[np.float64]
-    t_cam2: NDArray[np.float64]
-    camera: Camera
-
-
-def kitti_calib_from_P2(P2: NDArray, image_size: tuple[int, int] | None = None) -> KittiCalib:
-    """Split ``P2 = K [I | t]`` into the pinhole and ``t`` [m]."""
-    P2 = np.asarray(P2, dtype=float).reshape(3, 4)
-    K = P2[:, :3]
-    t = np.linalg.solve(K, P2[:, 3])
-    f = float(K[0, 0])
-    if image_size is None:
-        image_size = min(_KITTI_IMAGE_SIZE.items(), key=lambda kv: abs(kv[0] - f))[1]
-    camera = Camera(f=f, cx=float(K[0, 2]), cy=float(K[1, 2]), width=image_size[0], height=image_size[1])
-    return KittiCalib(P2=P2, t_cam2=t, camera=camera)
-
-
-def read_kitti_calib(path: str | Path, image_size: tuple[int, int] | None = None) -> KittiCalib:
-    """Read ``P2`` from a KITTI tracking (``P2:``) or object (``P2:``) calib file."""
-    from .errors import InputError
-
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(path, "", f"cannot read calibration: {exc.strerror}") from None
-    for line in text.splitlines():
-        key, _, values = line.partition(":")
-        if key.strip() == "P2":
-            try:
-                numbers = [float(v) for v in values.split()]
-            except ValueError:
-                raise InputError(path, "P2", "expected 12 numbers") from None
-            if len(numbers) != 12:
-                raise InputError(path, "P2", f"expected 12 numbers, found {len(numbers)}")
-            return kitti_calib_from_P2(np.array(numbers), image_size)
-    raise InputError(path, "P2", "no P2 line in the calibration file")
-
-
 # --- world frame ------------------------------------------------------------
 
 def world_from_camera_rotation(pitch: float = 0.0, roll: float = 0.0) -> NDArray[np.float64]:
@@ -298,3 +243,41 @@ def paper_angular_diff(yaw_true: NDArray | float, yaw_est: NDArray | float) -> N
     """The paper's AngularDiff, ``|(theta_g - theta_e) mod pi/2|`` [rad], for comparison only."""
     out = np.abs(np.mod(np.asarray(yaw_true, dtype=float) - np.asarray(yaw_est, dtype=float), np.pi / 2))
     return out if out.ndim else float(out)
+
+
+# --- rigid transforms ---------------------------------------------------------
+
+def rotation_zyx(roll: NDArray, pitch: NDArray, yaw: NDArray) -> NDArray[np.float64]:
+    """Rotations ``Rz(yaw) Ry(pitch) Rx(roll)``, shape ``(n, 3, 3)``."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def homogeneous(rotation: NDArray, translation: NDArray) -> NDArray[np.float64]:
+    """4x4 transforms ``(..., 4, 4)`` from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
+    out = np.zeros(rotation.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
+    """World box corners ``(..., 8, 3)`` of poses ``(..., 4)``, in the KITTI devkit's corner order.
+
+    Corners 0-3 are the bottom face, 4-7 the top; 0, 1, 5, 4 the front
+    (0 front-left, 1 front-right seen from behind the vehicle).
+    """
+    pose = np.asarray(pose, dtype=float)
+    length, width, height = dims
+    along = 0.5 * length * np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=float)
+    left = 0.5 * width * np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)
+    up = height * np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=float)
+    c, s = np.cos(pose[..., 3])[..., None], np.sin(pose[..., 3])[..., None]
+    return np.stack([pose[..., :1] + c * along - s * left,
+                     pose[..., 1:2] + s * along + c * left,
+                     pose[..., 2:3] + up + 0 * c], axis=-1)

@@ -8,6 +8,7 @@ offset from ``P2`` so the states are in Popup's camera frame
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import NamedTuple
 
@@ -15,10 +16,58 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .geometry import Dimensions, KittiCalib, read_kitti_calib
+from .geometry import Camera, Dimensions, homogeneous, rotation_zyx
+from .poses import EgoPoses
 from .tracks import OK, Track, Tracks
 
-__all__ = ["KittiLabels", "read_labels", "read_oxts", "read_kitti_calib", "sequence_paths", "truth_tracks"]
+# KITTI image sizes by focal length: the tracking benchmark's four recording days.
+_KITTI_IMAGE_SIZE = {721.5377: (1242, 375), 707.0493: (1224, 370), 718.3351: (1238, 374), 718.856: (1241, 376)}
+
+
+class KittiCalib(NamedTuple):
+    """Camera 2 of a KITTI calibration file.
+
+    ``P2`` is the 3x4 projection from rectified camera-0 coordinates;
+    ``t_cam2`` [m] the position of rectified camera 0's origin in camera 2
+    (add it to a KITTI ``location`` to get the camera-frame state);
+    ``camera`` the pinhole with the image size of the recording day.
+    """
+
+    P2: NDArray[np.float64]
+    t_cam2: NDArray[np.float64]
+    camera: Camera
+
+
+def kitti_calib_from_P2(P2: NDArray, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Split ``P2 = K [I | t]`` into the pinhole and ``t`` [m]."""
+    P2 = np.asarray(P2, dtype=float).reshape(3, 4)
+    K = P2[:, :3]
+    t = np.linalg.solve(K, P2[:, 3])
+    f = float(K[0, 0])
+    if image_size is None:
+        image_size = min(_KITTI_IMAGE_SIZE.items(), key=lambda kv: abs(kv[0] - f))[1]
+    camera = Camera(f=f, cx=float(K[0, 2]), cy=float(K[1, 2]), width=image_size[0], height=image_size[1])
+    return KittiCalib(P2=P2, t_cam2=t, camera=camera)
+
+
+def read_kitti_calib(path: str | Path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Read ``P2`` from a KITTI tracking (``P2:``) or object (``P2:``) calib file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(path, "", f"cannot read calibration: {exc.strerror}") from None
+    for line in text.splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() == "P2":
+            try:
+                numbers = [float(v) for v in values.split()]
+            except ValueError:
+                raise InputError(path, "P2", "expected 12 numbers") from None
+            if len(numbers) != 12:
+                raise InputError(path, "P2", f"expected 12 numbers, found {len(numbers)}")
+            return kitti_calib_from_P2(np.array(numbers), image_size)
+    raise InputError(path, "P2", "no P2 line in the calibration file")
 
 
 class KittiLabels(NamedTuple):
@@ -132,3 +181,55 @@ def truth_tracks(labels: KittiLabels, calib: KittiCalib, track_ids: list[int], f
         out.append(Track(f"kitti-{tid}", dims, frames_arr.copy(), (frames_arr - frames_arr[0]) / fps, states,
                          np.full_like(states, np.nan), tuple(status), np.zeros(len(frames_arr), dtype=np.int64)))
     return Tracks("kitti-ground-truth", {}, calib.camera, tuple(out), format="popup.truth/1")
+
+
+# --- oxts: camera-2 poses ----------------------------------------------------
+
+def _calib_rows(path: Path) -> dict[str, NDArray[np.float64]]:
+    rows = {}
+    for line in path.read_text().splitlines():
+        parts = line.replace(":", " ").split()
+        if parts:
+            try:
+                rows[parts[0]] = np.array([float(v) for v in parts[1:]])
+            except ValueError:
+                raise InputError(path, parts[0], "expected numbers") from None
+    return rows
+
+
+def camera_from_imu(calib_path: Path) -> NDArray[np.float64]:
+    """4x4 transform from the KITTI IMU frame to camera 2 (``t_cam2 · R_rect · Tr_velo_cam · Tr_imu_velo``)."""
+    rows = _calib_rows(calib_path)
+    need = {"R_rect": 9, "Tr_velo_cam": 12, "Tr_imu_velo": 12}
+    for key, size in need.items():
+        alt = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo"}[key]
+        values = rows.get(key, rows.get(alt))
+        if values is None or len(values) != size:
+            raise InputError(calib_path, key, f"expected {size} numbers")
+        rows[key] = values
+    rect = np.eye(4)
+    rect[:3, :3] = rows["R_rect"].reshape(3, 3)
+    velo = np.vstack([rows["Tr_velo_cam"].reshape(3, 4), [0, 0, 0, 1]])
+    imu = np.vstack([rows["Tr_imu_velo"].reshape(3, 4), [0, 0, 0, 1]])
+    shift = np.eye(4)
+    shift[:3, 3] = read_kitti_calib(calib_path).t_cam2
+    return shift @ rect @ velo @ imu
+
+
+def read_oxts_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
+    """Camera-2 poses from a KITTI oxts file (one row per frame), as the devkit's ``convertOxtsToPose``.
+
+    The calibration defaults to ``../calib/<same name>`` (the tracking
+    benchmark's layout).
+    """
+    path = Path(path)
+    calib_path = Path(calib_path) if calib_path else path.parent.parent / "calib" / path.name
+    if not calib_path.exists():
+        raise InputError(calib_path, "", "no KITTI calibration beside the oxts poses (give --calib)")
+    oxts = read_oxts(path)
+    lat, lon, alt = oxts[:, 0], oxts[:, 1], oxts[:, 2]
+    earth = 6378137.0
+    scale = math.cos(math.radians(lat[0]))
+    t = np.stack([scale * np.radians(lon) * earth, scale * earth * np.log(np.tan(np.radians(90 + lat) / 2)), alt], -1)
+    world_from_imu = homogeneous(rotation_zyx(oxts[:, 3], oxts[:, 4], oxts[:, 5]), t - t[0])
+    return EgoPoses(np.arange(len(oxts)), world_from_imu @ np.linalg.inv(camera_from_imu(calib_path)), path)

@@ -67,10 +67,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from .annotations import _Doc, check_format
 from .errors import InputError
 from .files import read_json, write_json
 from .geometry import ENTRIES, Camera, Dimensions
+from .jsondoc import JsonDoc, check_format, image_size
 
 FORMAT = "popup.scene/1"
 CAR, EGO = "car", "ego"
@@ -145,8 +145,6 @@ class ActorPoses(NamedTuple):
     pose: NDArray[np.float64]
 
 
-# --- helpers over the types ------------------------------------------------------
-
 def camera_at(track: CameraTrack, scene_times: NDArray, t: NDArray) -> tuple[NDArray, NDArray]:
     """World-from-camera rotations ``(m, 3, 3)`` and centres ``(m, 3)`` at times ``t`` (slerp, linear)."""
     if len(track.position) != len(scene_times):
@@ -162,91 +160,6 @@ def source_frames(scene: Scene) -> tuple[NDArray[np.int64], NDArray[np.float64]]
     """Every whole source-video frame the scene spans, and its scene time [s]."""
     frames = np.arange(int(np.ceil(scene.frames[0] - 1e-6)), int(np.floor(scene.frames[-1] + 1e-6)) + 1)
     return frames, np.interp(frames, scene.frames, scene.times)
-
-
-def box_corners_world(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
-    """World box corners ``(..., 8, 3)`` of poses ``(..., 4)``, in the KITTI devkit's corner order.
-
-    Corners 0-3 are the bottom face, 4-7 the top; 0, 1, 5, 4 the front
-    (0 front-left, 1 front-right seen from behind the vehicle).
-    """
-    pose = np.asarray(pose, dtype=float)
-    length, width, height = dims
-    along = 0.5 * length * np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=float)
-    left = 0.5 * width * np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)
-    up = height * np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=float)
-    c, s = np.cos(pose[..., 3])[..., None], np.sin(pose[..., 3])[..., None]
-    return np.stack([pose[..., :1] + c * along - s * left,
-                     pose[..., 1:2] + s * along + c * left,
-                     pose[..., 2:3] + up + 0 * c], axis=-1)
-
-
-def footprints(actor: Actor) -> NDArray[np.float64]:
-    """Ground-plane box outlines ``(n, 4, 2)`` [m], counter-clockwise, one per scene time."""
-    return box_corners_world(actor.pose, actor.dimensions)[:, [0, 3, 2, 1], :2]
-
-
-def _overlap(a: NDArray, b: NDArray) -> NDArray[np.float64] | None:
-    """Intersection polygon of two convex counter-clockwise polygons (Sutherland-Hodgman), or None."""
-    poly = [tuple(p) for p in a]
-    for i in range(len(b)):
-        e0, e1 = b[i], b[(i + 1) % len(b)]
-        ex, ey = e1 - e0
-        inside = lambda p: ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]) >= 0  # noqa: E731
-        out = []
-        for j in range(len(poly)):
-            p, q = np.array(poly[j]), np.array(poly[(j + 1) % len(poly)])
-            pin, qin = inside(p), inside(q)
-            if pin:
-                out.append(tuple(p))
-            if pin != qin:
-                d = q - p
-                den = ex * d[1] - ey * d[0]
-                t = (ex * (e0[1] - p[1]) - ey * (e0[0] - p[0])) / den
-                out.append(tuple(p + t * d))
-        poly = out
-        if not poly:
-            return None
-    return np.array(poly) if len(poly) >= 3 else None
-
-
-def _area_centroid(poly: NDArray) -> tuple[float, NDArray[np.float64]]:
-    x, y = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    area = 0.5 * cross.sum()
-    if abs(area) < 1e-12:
-        return 0.0, poly.mean(axis=0)
-    return float(area), np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
-
-
-def scene_collisions(actors: tuple[Actor, ...] | list[Actor], times: NDArray) -> tuple[Collision, ...]:
-    """First oriented-box overlap (ground footprints) of each actor pair, sorted by time.
-
-    Two boxes touch when their footprints intersect with positive area at a
-    scene time where both are present; the position is the centroid of the
-    intersection.
-    """
-    found = []
-    prints = [footprints(a) for a in actors]
-    for i in range(len(actors)):
-        for j in range(i + 1, len(actors)):
-            both = np.flatnonzero(actors[i].present & actors[j].present)
-            if not len(both):
-                continue
-            pi, pj = prints[i][both], prints[j][both]
-            # Cheap pre-check on the centre distance against the sum of half diagonals.
-            reach = 0.5 * (np.hypot(*actors[i].dimensions[:2]) + np.hypot(*actors[j].dimensions[:2]))
-            near = np.linalg.norm(pi.mean(axis=1) - pj.mean(axis=1), axis=1) <= reach
-            for m in np.flatnonzero(near):
-                poly = _overlap(pi[m], pj[m])
-                if poly is None:
-                    continue
-                area, centroid = _area_centroid(poly)
-                if area > 1e-6:
-                    found.append(Collision(float(times[both[m]]), (actors[i].id, actors[j].id), centroid))
-                    break
-    return tuple(sorted(found, key=lambda c: (c.time, c.actors)))
 
 
 # --- JSON ---------------------------------------------------------------------------
@@ -301,7 +214,7 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
     return path
 
 
-def _column(d: _Doc, n: int, present: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+def _column(d: JsonDoc, n: int, present: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
     """A list of ``n`` numbers; null is allowed (NaN) where ``present`` is false, or anywhere if None."""
     items = d.items()
     if len(items) != n:
@@ -316,7 +229,7 @@ def _column(d: _Doc, n: int, present: NDArray[np.bool_] | None = None) -> NDArra
     return out
 
 
-def _rows(d: _Doc, n: int, width: int) -> NDArray[np.float64]:
+def _rows(d: JsonDoc, n: int, width: int) -> NDArray[np.float64]:
     rows = d.items()
     if len(rows) != n:
         raise d.fail(f"expected {n} rows (one per scene time), found {len(rows)}")
@@ -334,7 +247,7 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
     if not isinstance(doc, dict):
         raise InputError(source, "$", "expected a JSON object")
     check_format(doc, source, "popup.scene")
-    root = _Doc(source, doc)
+    root = JsonDoc(source, doc)
     rate = root["rate"].number(positive=True)
     n = len(root["times"].items())
     if n == 0:
@@ -347,11 +260,7 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
     frames = _column(root["frames"], n)
 
     c = root["camera"]
-    size = c["image_size"].items()
-    if len(size) != 2:
-        raise c["image_size"].fail("expected [width, height]")
-    intr = Camera(c["f"].number(positive=True), c["cx"].number(), c["cy"].number(), size[0].integer(),
-                  size[1].integer())
+    intr = Camera(c["f"].number(positive=True), c["cx"].number(), c["cy"].number(), *image_size(c["image_size"]))
     position = _rows(c["position"], n, 3)
     rot_rows = c["rotation"].items()
     if len(rot_rows) != n:
@@ -425,17 +334,3 @@ def load_scene(path: str | Path) -> Scene:
     """Read and validate a ``popup.scene/1`` file."""
     path = Path(path)
     return parse_scene(read_json(path), path)
-
-
-def build_scene(tracks: Any, **kwargs: Any) -> Scene:
-    """Tracks (camera frame) to a world-frame scene; see :func:`popup.scene_builder.build_scene`."""
-    from .scene_builder import build_scene as _build
-
-    return _build(tracks, **kwargs)
-
-
-def build_scene_cli(tracks_path: Path, out: Path, **kwargs: Any) -> Path:
-    """``popup scene``: read tracks, build the scene and write it; see :mod:`popup.scene_builder`."""
-    from .scene_builder import build_scene_cli as _cli
-
-    return _cli(tracks_path, out, **kwargs)

@@ -14,10 +14,10 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .annotations import _Doc, check_format
 from .errors import InputError
 from .files import read_json, write_json
 from .geometry import ENTRIES, Camera, Dimensions
+from .jsondoc import JsonDoc, check_format, image_size
 
 STATE_FIELDS = ("x", "y", "z", "yaw", "f")
 """Columns of :attr:`Track.states`: bottom centre [m], yaw [rad], focal length [px]."""
@@ -101,14 +101,11 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
     if not isinstance(doc, dict):
         raise InputError(source, "$", "expected a JSON object")
     check_format(doc, source, family)
-    root = _Doc(source, doc)
+    root = JsonDoc(source, doc)
     c = root["camera"]
-    size = c["image_size"].items()
-    if len(size) != 2:
-        raise c["image_size"].fail("expected [width, height]")
     f = c.get("f")
     camera = Camera(f.number(positive=True) if f else math.nan, c["cx"].number(), c["cy"].number(),
-                    size[0].integer(), size[1].integer())
+                    *image_size(c["image_size"]))
     tracks = []
     for td in root["tracks"].items():
         d = td["dimensions"]

@@ -43,7 +43,6 @@ import io
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
 from typing import NamedTuple
 
 import cv2
@@ -53,16 +52,16 @@ from tqdm import tqdm
 
 from .annotations import Annotations, load_annotations
 from .errors import InputError
-from .export import MARKER, exporter, exporter_names
-from .files import output_folder, read_json, write_text
-from .geometry import Camera, Dimensions, project_cuboid, project_points
-from .scene import ActorPoses, CameraTrack, Scene, box_corners_world, camera_at, load_scene, source_frames
+from .export import MARKER, Exporter, folder_exporter
+from .files import output_folder, write_text
+from .geometry import Camera, Dimensions, box_corners_world, project_cuboid, project_points
+from .scene import ActorPoses, CameraTrack, Scene, camera_at, load_scene, source_frames
 from .tracks import Tracks, load_tracks
 
 MIN_DEPTH = 0.5
 """A box with a corner nearer than this in front of the camera is not compared [m]."""
-MUJOCO_ALPHA = 0.5
-"""Weight of the MuJoCo render in the blend over the source frame."""
+RENDER_ALPHA = 0.5
+"""Weight of a simulator's render in the blend over the source frame."""
 SCENE = "scene"
 """Row name of the scene-against-tracks check."""
 
@@ -279,31 +278,23 @@ def check_scene_against_tracks(scene: Scene, tracks: Tracks) -> ExporterCheck:
     return ExporterCheck(SCENE, tuple(rows), (), None, time.perf_counter() - start)
 
 
-def export_folders(export_dir: Path) -> list[tuple[str, Path, ModuleType]]:
-    """The exporter folders of an export output: (exporter name, folder, module), sorted by name."""
-    installed = exporter_names()
-    found = []
-    for marker in sorted(export_dir.glob(f"*/{MARKER}")):
-        doc = read_json(marker)
-        name = doc.get("exporter") if isinstance(doc, dict) else None
-        if name not in installed:
-            raise InputError(marker, "exporter", f"expected one of {', '.join(installed)}, found {name!r}")
-        found.append((name, marker.parent, exporter(name)))
+def export_folders(export_dir: Path) -> list[tuple[str, Path, Exporter]]:
+    """The exporter folders of an export output: (exporter name, folder, exporter), sorted by name."""
+    found = [(e.name, marker.parent, e) for marker in sorted(export_dir.glob(f"*/{MARKER}"))
+             for e in [folder_exporter(marker.parent)]]
     if not found:
         raise InputError(export_dir, "", f"no exporter folders (*/{MARKER}): expected the output of popup export")
     return found
 
 
-def read_back(module: ModuleType, folder: Path) -> tuple[dict[str, ActorPoses], CameraTrack | None]:
+def read_back(e: Exporter, folder: Path) -> tuple[dict[str, ActorPoses], CameraTrack | None]:
     """An exporter's own read-back of its folder, and its camera where it exports one."""
-    poses = module.read_back(folder)
-    camera = module.camera_read_back(folder) if hasattr(module, "camera_read_back") else None
-    return poses, camera
+    return e.read_back(folder), (e.camera_read_back(folder) if e.camera_read_back is not None else None)
 
 
 def find_tracks(scene: Scene, scene_path: Path) -> Path | None:
     """The tracks file named by ``scene.source['tracks']`` (as given, or beside the scene or its export)."""
-    from .overlay import resolve_path
+    from .render.frames import resolve_path
 
     name = scene.source.get("tracks")
     return resolve_path(name, [scene_path.parent, scene_path.parent.parent]) if isinstance(name, str) else None
@@ -370,36 +361,39 @@ def _per_frame_csv(verification: Verification) -> str:
     return buf.getvalue()
 
 
-def render_mujoco(scene: Scene, folder: Path, frames: NDArray, out: Path, ann: Annotations | None) -> list[str]:
-    """MuJoCo's offscreen render of ``frames`` through the exported camera, blended over the source frames."""
-    from .overlay import PNG_PARAMS, TRACK_COLOURS, draw_box, draw_text, frame_image, read_frame
+def render_blend(scene: Scene, e: Exporter, folder: Path, frames: NDArray, out: Path,
+                 ann: Annotations | None) -> list[str]:
+    """An exporter's offscreen render of ``frames`` through its exported camera, blended over the source frames."""
+    from .render.frames import frame_image, read_frame
+    from .render.style import PNG_PARAMS, TRACK_COLOURS, draw_box, draw_text
 
-    module = exporter("mujoco")
+    assert e.render_frames is not None
     start = time.perf_counter()
-    images = module.render_frames(folder, frames)
+    images = e.render_frames(folder, frames)
     cam = scene.camera.camera
     ref = reference(scene)
     row_of = {int(f): j for j, f in enumerate(ref.frames)}
     out.mkdir()
     cars = [a for a in scene.actors if a.kind != "ego"]
-    for frame, rgb in tqdm(images.items(), desc="mujoco blend", unit="frame", file=sys.stderr, leave=False):
+    for frame, rgb in tqdm(images.items(), desc=f"{e.name} blend", unit="frame", file=sys.stderr, leave=False):
         source = read_frame(frame_image(ann, frame) if ann is not None else None, (cam.width, cam.height))
-        img = cv2.addWeighted(rgb[:, :, ::-1], MUJOCO_ALPHA, source, 1.0 - MUJOCO_ALPHA, 0.0)
+        img = cv2.addWeighted(rgb[:, :, ::-1], RENDER_ALPHA, source, 1.0 - RENDER_ALPHA, 0.0)
         j = row_of.get(frame)
         for i, a in enumerate(cars):
             if j is not None and ref.in_view[a.id][j]:
                 draw_box(img, ref.pixels[a.id][j], TRACK_COLOURS[i % len(TRACK_COLOURS)], 1)
-        draw_text(img, f"frame {frame}: MuJoCo through the exported camera, blended; wireframes: the scene",
+        draw_text(img, f"frame {frame}: {e.label} through the exported camera, blended; "
+                       "wireframes: the scene",
                   (8, 18), (255, 255, 255), 0.5)
         cv2.imwrite(str(out / f"{frame:06d}.png"), img, PNG_PARAMS)
     where = "the source frames" if ann is not None else "a grey canvas (source frames not found)"
-    return [f"mujoco: rendered {len(images)} frames over {where} in {time.perf_counter() - start:.1f} s "
+    return [f"{e.name}: rendered {len(images)} frames over {where} in {time.perf_counter() - start:.1f} s "
             f"-> {out.name}/"]
 
 
 def source_annotations(scene: Scene, scene_path: Path, annotations: Path | None) -> Annotations | None:
     """The annotations whose frames the scene came from: as given, else found through the scene's tracks."""
-    from .overlay import find_annotations
+    from .render.frames import find_annotations
 
     if annotations is None:
         tracks_path = find_tracks(scene, scene_path)
@@ -411,7 +405,7 @@ def source_annotations(scene: Scene, scene_path: Path, annotations: Path | None)
 def verify_cli(export_dir: Path, out: Path, threshold_px: float = 2.0, annotations: Path | None = None,
                force: bool = False) -> tuple[bool, list[str]]:
     """``popup verify``: verify, render MuJoCo over the video, write the report folder; (ok, summary lines)."""
-    from .birdseye import plot_birdseye
+    from .render.birdseye import plot_birdseye
 
     start = time.perf_counter()
     if Path(out).exists() and not force:
@@ -421,13 +415,15 @@ def verify_cli(export_dir: Path, out: Path, threshold_px: float = 2.0, annotatio
     ok = verification.ok
     with output_folder(Path(out), force=force) as tmp:
         extra = []
-        if "mujoco" in folders:
+        renderers = [(name, folder, e) for name, folder in folders.items()
+                     for e in [folder_exporter(folder)] if e.render_frames is not None]
+        for name, folder, e in renderers[:1]:
             try:
-                extra = render_mujoco(scene, folders["mujoco"], np.array(verification.frames), tmp / "mujoco", ann)
+                extra = render_blend(scene, e, folder, np.array(verification.frames), tmp / name, ann)
             except InputError:
                 raise
             except Exception as exc:  # no GL, a broken model: the picture is missing, so the check fails
-                extra, ok = [f"FAIL mujoco: offscreen render failed: {type(exc).__name__}: {exc}"], False
+                extra, ok = [f"FAIL {name}: offscreen render failed: {type(exc).__name__}: {exc}"], False
         plot_birdseye(scene, tmp / "birdseye.png")
         lines = verification.summary() + extra + [f"wrote {Path(out)} in {time.perf_counter() - start:.1f} s"]
         write_text(tmp / "discrepancy.csv", _csv(verification))

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from popup.annotations import Annotations
-from popup.crowd import CrowdModel, KittiClip, load_clip, simulate_crowd
+from popup.study.clips import KittiClip, load_clip
+from popup.study.crowd import CrowdModel, simulate_crowd
 
 DATA = Path(__file__).parent / "data"
 KITTI = DATA / "kitti"

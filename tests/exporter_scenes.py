@@ -96,8 +96,8 @@ def crossing_scene(moving_camera: bool = False, rate: float = 10.0, n: int = 41)
 @functools.cache
 def kitti_scene() -> Scene:
     """The scene builder's world-frame scene of KITTI tracking 0001 (ground-truth tracks, oxts ego poses)."""
-    from popup.scene import build_scene
-    from popup.scene_builder import read_ego_poses
+    from popup.scene_builder import build_scene
+    from popup.scene_builder.placement import read_ego_poses
     from popup.tracks import load_tracks
 
     tracks = load_tracks(SAMPLE / "truth.json", family="popup.truth")

@@ -200,8 +200,8 @@ def test_worker_flow(chrome, tmp_path):
 
 def test_end_to_end_kitti_reconstruction(chrome, tmp_path):
     from popup.annotations import parse_annotations
+    from popup.estimators.reconstruct import reconstruct
     from popup.geometry import orientation_error
-    from popup.reconstruct import reconstruct
 
     server, tokens, db = start_job(tmp_path, 1, DATA / "image_02" / "0001")
     try:

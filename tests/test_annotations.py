@@ -7,8 +7,8 @@ import re
 
 import numpy as np
 import pytest
-
 from conftest import perfect_annotations
+
 from popup.annotations import Skip, annotations_to_json, load_annotations, parse_annotations, save_annotations
 from popup.cli import main
 from popup.errors import InputError

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from popup.annotations import annotations_to_json, parse_annotations
-from popup.crowd import CrowdModel, simulate_crowd
 from popup.geometry import EDGES, Camera, Dimensions, project_cuboid
+from popup.study.crowd import CrowdModel, simulate_crowd
 from popup.tracks import OK, Track, Tracks
 
 CAMERA = Camera(f=721.5377, cx=609.5593, cy=172.854, width=1242, height=375)

@@ -10,7 +10,7 @@ import pytest
 from popup.cli import main
 from popup.demo import FORMAT, RECIPES, run_demo
 from popup.errors import InputError
-from popup.synthetic import COLLISION_TIME
+from popup.samples.synthetic_crash import COLLISION_TIME
 
 EXPORTERS = ("sumo", "mujoco", "usd", "openscenario", "highway", "kitti")
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from popup.cli import main
-from popup.crowd import load_clip, simulate_kitti_sequence
 from popup.errors import InputError
-from popup.evaluate import compare, evaluate, iqr_keep, parse_conditions
+from popup.study.clips import load_clip, simulate_kitti_sequence
+from popup.study.evaluate import evaluate, parse_conditions
+from popup.study.stats import compare, iqr_keep
 from popup.tracks import load_tracks
 
 KITTI = Path(__file__).parent / "data" / "kitti"

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from exporter_scenes import assert_poses_match, crossing_scene, kitti_scene
 
-highway_exporter = pytest.importorskip("exporters.highway")
+highway_exporter = pytest.importorskip("popup_exporters.highway")
 
 
 @pytest.fixture(scope="module", params=["crossing", "kitti-0001"])

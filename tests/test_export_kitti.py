@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scene_cases import HEIGHT, PITCH, tracks_from_world
 
-from exporters import kitti
 from popup.errors import InputError
-from popup.geometry import Dimensions, project_cuboid, read_kitti_calib
-from popup.kitti import read_labels
+from popup.geometry import Dimensions, project_cuboid
+from popup.kitti import read_kitti_calib, read_labels
 from popup.scene_builder import build_scene
+from popup_exporters import kitti
 
 KEY_TIMES = np.arange(0.0, 4.01, 0.5)
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from exporter_scenes import assert_poses_match, crossing_scene, kitti_scene
+
 from popup.geometry import project_points
 
-mujoco_exporter = pytest.importorskip("exporters.mujoco")
+mujoco_exporter = pytest.importorskip("popup_exporters.mujoco")
 
 
 @pytest.fixture(scope="module", params=["static-camera", "moving-camera", "kitti-0001"])

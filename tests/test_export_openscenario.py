@@ -12,7 +12,7 @@ from popup.scene_builder import build_scene
 
 scenariogeneration = pytest.importorskip("scenariogeneration")
 xmlschema = pytest.importorskip("xmlschema")
-from exporters import openscenario  # noqa: E402
+from popup_exporters import openscenario  # noqa: E402
 
 SCHEMAS = os.path.join(os.path.dirname(os.path.dirname(scenariogeneration.__file__)), "schemas")
 KEY_TIMES = np.arange(0.0, 4.01, 0.5)
@@ -68,7 +68,7 @@ def test_a_users_sumo_network_becomes_the_opendrive_road_in_place(export, tmp_pa
     """A .net.xml road is converted without netconvert re-centring it: the road stays under the actors."""
     import xml.etree.ElementTree as ET
 
-    from exporters import sumo
+    from popup_exporters import sumo
 
     scene, _, _ = export
     sumo.export(scene, tmp_path / "sumo")

@@ -18,7 +18,7 @@ from popup.scene import Road, save_scene
 from popup.scene_builder import build_scene
 
 pytest.importorskip("libsumo")
-from exporters import sumo  # noqa: E402
+from popup_exporters import sumo  # noqa: E402
 
 KEY_TIMES = np.arange(0.0, 4.01, 0.5)
 
@@ -108,7 +108,7 @@ def test_user_opendrive_road(scene, tmp_path):
     odr.adjust_roads_and_lanes()
     path = tmp_path / "road.xodr"
     odr.write_xml(str(path))
-    from popup.scene_builder import road_from_file
+    from popup.scene_builder.roads import road_from_file
 
     user = road_from_file(path)
     assert (user.lanes_left, user.lanes_right, user.lane_width) == (1, 2, 3.5)

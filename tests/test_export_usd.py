@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from exporter_scenes import assert_poses_match, crossing_scene, kitti_scene
+
 from popup.geometry import project_points
 
-usd_exporter = pytest.importorskip("exporters.usd")
+usd_exporter = pytest.importorskip("popup_exporters.usd")
 
 
 @pytest.fixture(scope="module", params=[("usda", "static-camera"), ("usdc", "moving-camera"),

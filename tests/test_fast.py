@@ -7,12 +7,12 @@ import pytest
 
 pytest.importorskip("numba")
 
-from popup.crowd import CrowdModel, simulate_crowd  # noqa: E402
-from popup.fast import line_residuals_numba, robust_frame_loglik_numba  # noqa: E402
+from popup.estimators.fast import line_residuals_numba, robust_frame_loglik_numba  # noqa: E402
+from popup.estimators.likelihood import line_residuals, robust_frame_loglik  # noqa: E402
+from popup.estimators.pf import PFConfig  # noqa: E402
+from popup.estimators.reconstruct import reconstruct  # noqa: E402
 from popup.geometry import Camera, Dimensions  # noqa: E402
-from popup.likelihood import line_residuals, robust_frame_loglik  # noqa: E402
-from popup.pf import PFConfig  # noqa: E402
-from popup.reconstruct import reconstruct  # noqa: E402
+from popup.study.crowd import CrowdModel, simulate_crowd  # noqa: E402
 from popup.tracks import OK, Track, Tracks  # noqa: E402
 
 DIMS = Dimensions(4.2, 1.7, 1.5)

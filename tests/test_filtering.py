@@ -1,8 +1,8 @@
 """The two outlier filters drop the planted bad work and keep the good."""
 
 import numpy as np
-
 from conftest import perfect_annotations
+
 from popup.annotations import DimensionLine, Submission
 from popup.filtering import filter_outliers
 

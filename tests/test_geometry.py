@@ -2,12 +2,23 @@
 
 import numpy as np
 import pytest
-
 from conftest import KITTI
-from popup.geometry import (EDGE_FACES, EDGES, Dimensions, cuboid_corners, orientation_error, paper_angular_diff,
-                            project_cuboid, read_kitti_calib, visible_faces, world_from_camera_rotation, wrap_angle,
-                            yaw_camera_from_world, yaw_world_from_camera)
-from popup.kitti import read_labels
+
+from popup.geometry import (
+    EDGE_FACES,
+    EDGES,
+    Dimensions,
+    cuboid_corners,
+    orientation_error,
+    paper_angular_diff,
+    project_cuboid,
+    visible_faces,
+    world_from_camera_rotation,
+    wrap_angle,
+    yaw_camera_from_world,
+    yaw_world_from_camera,
+)
+from popup.kitti import read_kitti_calib, read_labels
 
 
 def test_projected_kitti_boxes_match_their_2d_labels():

@@ -1,10 +1,12 @@
 """The likelihood's building blocks: matching, invariances, the robust mixture, resampling."""
 
 import numpy as np
-
 from conftest import KITTI
-from popup.geometry import EDGES, Dimensions, project_cuboid, read_kitti_calib
-from popup.likelihood import effective_sample_size, line_residuals, robust_loglik, systematic_resample
+
+from popup.estimators.likelihood import line_residuals, robust_loglik
+from popup.estimators.resampling import effective_sample_size, systematic_resample
+from popup.geometry import EDGES, Dimensions, project_cuboid
+from popup.kitti import read_kitti_calib
 
 DIMS = Dimensions(4.2, 1.7, 1.5)
 CAM = read_kitti_calib(KITTI / "calib" / "0000.txt").camera

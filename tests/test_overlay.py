@@ -20,8 +20,8 @@ from popup.cli import main
 from popup.errors import InputError
 from popup.filtering import filter_outliers
 from popup.geometry import EDGES, Dimensions, orientation_error, project_cuboid
-from popup.overlay import (DROPPED_COLOUR, ENTRY_COLOURS, TRACK_COLOURS, TRUTH_COLOUR, overlay, overlay_cli,
-                           states_at)
+from popup.render.overlay import overlay, overlay_cli, states_at
+from popup.render.style import DROPPED_COLOUR, ENTRY_COLOURS, TRACK_COLOURS, TRUTH_COLOUR
 from popup.tracks import Track, load_tracks, save_tracks
 
 SAMPLE = Path(__file__).resolve().parents[1] / "scenes" / "kitti-0001"

@@ -14,14 +14,14 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import perfect_annotations, position_errors
+
 from popup.annotations import load_annotations, save_annotations
 from popup.cli import main
+from popup.estimators.paper_pf import PaperPFConfig, window_frames
+from popup.estimators.pf import PFConfig
+from popup.estimators.reconstruct import reconstruct
 from popup.geometry import orientation_error
-from popup.paper_pf import PaperPFConfig, window_frames
-from popup.pf import PFConfig
-from popup.reconstruct import reconstruct
 
 FAST_PF = PFConfig(particles=4000, search_particles=3000)
 

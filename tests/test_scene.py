@@ -13,10 +13,11 @@ import pytest
 from scene_cases import HEIGHT, PITCH, first_contact_time, tracks_from_world, truth
 
 from popup.errors import InputError
-from popup.kitti import read_labels, read_oxts, truth_tracks
-from popup.geometry import read_kitti_calib
+from popup.kitti import read_kitti_calib, read_labels, read_oxts, truth_tracks
+from popup.poses import read_pose_csv
 from popup.scene import load_scene, parse_scene, save_scene, scene_to_json
-from popup.scene_builder import build_scene, read_ego_poses, read_pose_csv
+from popup.scene_builder import build_scene
+from popup.scene_builder.placement import read_ego_poses
 from popup.tracks import save_tracks
 
 KITTI = Path(__file__).parent / "data" / "kitti_0001"
@@ -82,7 +83,7 @@ def test_generated_road_covers_every_path(static_scene):
     d /= np.linalg.norm(d)
     normal = np.array([-d[1], d[0]])
     for a in static_scene.actors:
-        from popup.scene import footprints
+        from popup.scene_builder.collisions import footprints
 
         lateral = (footprints(a) - road.centerline[0]) @ normal
         along = (footprints(a) - road.centerline[0]) @ d

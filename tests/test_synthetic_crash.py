@@ -16,11 +16,11 @@ import cv2
 import numpy as np
 import pytest
 
-from popup import synthetic
 from popup.annotations import load_annotations
+from popup.estimators.reconstruct import reconstruct
 from popup.export import export_scene, replay_export
 from popup.geometry import project_points
-from popup.reconstruct import reconstruct
+from popup.samples import synthetic_crash as synthetic
 from popup.scene import load_scene, save_scene
 from popup.scene_builder import build_scene
 from popup.tracks import load_tracks
@@ -111,7 +111,7 @@ def test_reconstruction_is_accurate(reconstructed, truth):
 
 
 def test_collision_found_by_the_scene_sumo_and_mujoco(reconstructed):
-    from exporters import mujoco, sumo
+    from popup_exporters import mujoco, sumo
 
     _, scene, export = reconstructed
     assert scene.collisions, "the scene's own analysis found no collision"

@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from exporter_scenes import SAMPLE, crossing_scene, kitti_scene
+
 from popup.cli import main
 from popup.errors import InputError
 from popup.export import MARKER, export_scene, exporter_names
@@ -65,7 +65,7 @@ def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
     source = cv2.imread(str(SAMPLE / "frames" / "000030.png"))
     assert blend.shape == source.shape == (375, 1242, 3)
     # Below the text and away from the boxes the picture is half render, half video.
-    from exporters.mujoco import render_frames
+    from popup_exporters.mujoco import render_frames
 
     render = render_frames(kitti_export / "mujoco", [30])[30][:, :, ::-1].astype(float)
     patch = np.s_[300:370, 900:1200]
@@ -106,7 +106,7 @@ def test_scene_is_checked_against_its_tracks(tmp_path):
 
 
 def test_sumo_with_the_yaw_sign_flipped_is_caught(tmp_path, monkeypatch):
-    import exporters.sumo as sumo
+    import popup_exporters.sumo as sumo
 
     monkeypatch.setattr(sumo, "sumo_angle", lambda yaw: np.mod(90.0 + np.degrees(yaw), 360.0))
     export = _export(tmp_path, crossing_scene(), ["sumo", "usd"])
@@ -125,7 +125,7 @@ def test_sumo_with_the_yaw_sign_flipped_is_caught(tmp_path, monkeypatch):
 
 
 def test_sumo_with_the_front_bumper_forgotten_is_caught(tmp_path, monkeypatch):
-    import exporters.sumo as sumo
+    import popup_exporters.sumo as sumo
 
     monkeypatch.setattr(sumo, "_front", lambda actor: actor.pose[:, :2].copy())
     export = _export(tmp_path, crossing_scene(), ["sumo"])

@@ -40,23 +40,34 @@ carry only their dimensions.  All randomness comes from one seed.
 
 from __future__ import annotations
 
-import shutil
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .annotations import (Annotations, CameraSpec, DimensionLine, Frame, Skip, Submission, Target, Video,
-                          save_annotations)
-from .errors import InputError
-from .files import write_text
-from .geometry import (EDGE_FACES, EDGES, ENTRIES, Camera, Dimensions, cuboid_corners, project_cuboid, project_points,
-                       read_kitti_calib, visible_faces)
-from .kitti import KittiLabels, read_labels, sequence_paths, truth_tracks
-from .scene_builder import read_oxts_poses
-from .tracks import Tracks, save_tracks
+from ..annotations import (
+    Annotations,
+    CameraSpec,
+    DimensionLine,
+    Frame,
+    Skip,
+    Submission,
+    Target,
+    Video,
+)
+from ..geometry import (
+    EDGE_FACES,
+    EDGES,
+    ENTRIES,
+    Dimensions,
+    cuboid_corners,
+    project_cuboid,
+    project_points,
+    visible_faces,
+)
+from ..tracks import Tracks
 
 KITTI_FPS = 10.0
 """Frame rate of KITTI tracking videos [Hz]."""
@@ -322,273 +333,3 @@ def _decide_skips(p: NDArray, model: CrowdModel, rng: np.random.Generator) -> ND
     chosen = np.zeros(len(p), dtype=bool)
     chosen[np.argsort(-keys)[:k]] = True
     return chosen | forced
-
-
-# --- KITTI clips: target selection and simulated annotations -----------------
-
-SAMPLED_FRAMES = 10
-SAMPLE_STEP = 5
-"""The paper's protocol on KITTI: 10 frames at 2 fps, i.e. every 5th frame of the 10 Hz video."""
-TARGET_KINDS = ("Car", "Van")
-DISTRACTOR_KINDS = ("Car", "Van", "Truck")
-MIN_TRAVEL_M = 3.0
-"""A target is *moving* when its bottom centre travels more than this in the world over the sampled span [m]."""
-
-
-class TargetChoice(NamedTuple):
-    """The target selected in one clip (``track_id`` None when the clip is excluded) and why.
-
-    ``excluded`` lists every other Car/Van track with the reason it was not chosen.
-    """
-
-    sequence: str
-    track_id: int | None
-    frames: tuple[int, ...]
-    reason: str
-    excluded: tuple[tuple[int, str], ...]
-
-
-class KittiClip(NamedTuple):
-    """Everything the simulator needs about one clip, read once."""
-
-    sequence: str
-    camera: Camera
-    choice: TargetChoice
-    truth: Tracks | None
-    visibility: dict[tuple[str, int], Visibility]
-    distractors: dict[int, tuple[Distractor, ...]]
-    frame_images: dict[int, Path]
-
-
-def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
-    """The paper's target rule, made deterministic.
-
-    Candidates are Car/Van tracks labelled in all 10 frames ``s, s+5, ..., s+45``
-    for some start ``s`` (the earliest such ``s`` is used) that are *moving*:
-    their bottom centre travels more than :data:`MIN_TRAVEL_M` in the world
-    between the first and last sampled frame (ego motion removed with the oxts
-    poses).  Of the candidates, the one with the tallest median 2D box over its
-    sampled frames (the most visible vehicle) is chosen; ties go to the lowest id.
-    """
-    span = SAMPLE_STEP * (SAMPLED_FRAMES - 1)
-    candidates, excluded = [], []
-    kinds = np.isin(labels.kind, TARGET_KINDS)
-    for tid in np.unique(labels.track_id[kinds]):
-        rows = labels.select(kinds & (labels.track_id == tid))
-        labelled = set(rows.frame.tolist())
-        starts = [s for s in sorted(labelled) if all(s + k * SAMPLE_STEP in labelled for k in range(SAMPLED_FRAMES))]
-        if not starts:
-            excluded.append((int(tid), f"not labelled in {SAMPLED_FRAMES} frames at 2 fps "
-                                       f"(labelled frames {rows.frame.min()}-{rows.frame.max()}, {len(labelled)} in all)"))
-            continue
-        frames = tuple(starts[0] + k * SAMPLE_STEP for k in range(SAMPLED_FRAMES))
-        ends = [int(np.flatnonzero(rows.frame == fr)[0]) for fr in (frames[0], frames[-1])]
-        world = [world_from_cam0[fr] @ np.append(rows.location[k], 1.0) for fr, k in zip((frames[0], frames[-1]), ends)]
-        travel = float(np.linalg.norm(world[1][:3] - world[0][:3]))
-        if travel <= MIN_TRAVEL_M:
-            excluded.append((int(tid), f"not moving ({travel:.1f} m in {span / KITTI_FPS:.1f} s)"))
-            continue
-        sampled = np.isin(rows.frame, frames)
-        height = float(np.median(rows.bbox[sampled, 3] - rows.bbox[sampled, 1]))
-        candidates.append((-height, int(tid), frames, travel))
-    if not candidates:
-        return TargetChoice(sequence, None, (), "no moving Car/Van labelled in 10 frames at 2 fps", tuple(excluded))
-    candidates.sort()
-    neg_h, tid, frames, travel = candidates[0]
-    for h, other, _, _ in candidates[1:]:
-        excluded.append((other, f"moving, but smaller (median box {-h:.0f} px vs {-neg_h:.0f} px)"))
-    reason = (f"{labels.kind[labels.track_id == tid][0]}, moves {travel:.1f} m, median box height {-neg_h:.0f} px, "
-              f"frames {frames[0]}-{frames[-1]}")
-    return TargetChoice(sequence, tid, frames, reason, tuple(sorted(excluded)))
-
-
-def _check_sequence(kitti_root: str | Path, sequence: str):
-    root = Path(kitti_root)
-    if not root.is_dir():
-        raise InputError(root, "--kitti", "no such KITTI tracking folder")
-    try:
-        seq = f"{int(sequence):04d}"
-    except ValueError:
-        raise InputError(None, "--sequence", f"expected a sequence number like 0004, found '{sequence}'") from None
-    paths = sequence_paths(root, seq)
-    for p in (paths.labels, paths.calib, paths.oxts):
-        if not p.is_file():
-            raise InputError(p, "--sequence", f"sequence {seq} not found (missing {p.parent.name}/{p.name})")
-    return seq, paths
-
-
-def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None = None,
-              frames: list[int] | None = None) -> KittiClip:
-    """Read one KITTI clip, select its target (or use ``track_ids`` at ``frames``) and gather
-    the truth, KITTI visibility, distractor vehicles and frame images."""
-    seq, paths = _check_sequence(kitti_root, sequence)
-    labels = read_labels(paths.labels)
-    calib = read_kitti_calib(paths.calib)
-    cam2_from_cam0 = np.eye(4)
-    cam2_from_cam0[:3, 3] = calib.t_cam2
-    poses = read_oxts_poses(paths.oxts, paths.calib).world_from_camera @ cam2_from_cam0  # world from camera 0
-    choice = select_target(labels, poses, seq)
-    if track_ids is None:
-        track_ids = [] if choice.track_id is None else [choice.track_id]
-        frames = list(choice.frames)
-    if not track_ids:
-        return KittiClip(seq, calib.camera, choice, None, {}, {}, {})
-    truth = truth_tracks(labels, calib, track_ids, frames, fps=KITTI_FPS)
-    visibility, distractors, images = {}, {}, {}
-    for fr in frames:
-        here = labels.select(labels.frame == fr)
-        for tid, trunc, occ in zip(here.track_id, here.truncated, here.occluded):
-            if tid in track_ids:
-                visibility[(f"kitti-{tid}", fr)] = Visibility(float(trunc), int(occ))
-        others = np.isin(here.kind, DISTRACTOR_KINDS) & ~np.isin(here.track_id, track_ids)
-        found = []
-        for k in np.flatnonzero(others):
-            state = np.append(here.location[k] + calib.t_cam2, here.rotation_y[k])
-            dims = Dimensions(*here.dimensions[k])
-            if np.all(cuboid_corners(*state, dims)[:, 2] > 0.5):
-                found.append(Distractor(state, dims))
-        distractors[fr] = tuple(found)
-        image = paths.images / f"{fr:06d}.png"
-        if image.is_file():
-            images[fr] = image
-    return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images)
-
-
-def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:
-    """Simulated crowd work on a loaded clip (its target must have been found)."""
-    if clip.truth is None:
-        raise InputError(None, f"sequence {clip.sequence}", f"no target: {clip.choice.reason}")
-    cam = clip.truth.camera
-    return simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
-                                 frame_images=clip.frame_images, visibility=clip.visibility,
-                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}")
-
-
-def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Path, *, seed: int = 0,
-                            self_filter: float | None = None) -> list[Path]:
-    """``popup simulate-crowd``: write simulated ``annotations`` to ``out`` and ``truth.json`` beside it.
-
-    ``self_filter`` forces that fraction of entries self-filtered (the
-    missing-annotation study).  Returns the paths written.
-    """
-    if self_filter is not None and not 0.0 <= self_filter < 1.0:
-        raise InputError(None, "--self-filter", f"expected a fraction in [0, 1), found {self_filter}")
-    clip = load_clip(kitti_root, sequence)
-    sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), seed)
-    out = Path(out)
-    truth_path = out.parent / "truth.json"
-    save_annotations(sim.annotations, out)
-    save_tracks(clip.truth, truth_path)
-    return [out, truth_path]
-
-
-# --- realised crowd statistics against the paper's --------------------------
-
-PAPER_STATISTICS = {"sets_dropped_pct": 7.0, "entries_self_filtered_pct": 7.0, "lines_dropped_pct": 13.0,
-                    "height_error_after_px": 9.8, "height_error_reduction_pct": 20.0}
-"""The crowd figures the paper reports (Results of filtering; Figure 7)."""
-
-
-class CrowdStatistics(NamedTuple):
-    """Realised crowd figures, defined as the paper counts them.
-
-    Sets dropped by step 1 out of all sets; self-filtered entries out of the
-    entries of the sets that survived step 1; lines dropped by step 2 out of
-    the lines that reached it; height-line errors [px] of every height line
-    drawn (including those drawn after "I cannot draw") and of the lines left
-    after both filters and self-filtering.
-    """
-
-    sets: int
-    sets_dropped: int
-    entries: int
-    entries_self_filtered: int
-    lines: int
-    lines_dropped: int
-    height_error_before: NDArray[np.float64]
-    height_error_after: NDArray[np.float64]
-
-    def figures(self) -> dict[str, float]:
-        before, after = float(np.mean(self.height_error_before)), float(np.mean(self.height_error_after))
-        return {"sets_dropped_pct": 100.0 * self.sets_dropped / self.sets,
-                "entries_self_filtered_pct": 100.0 * self.entries_self_filtered / self.entries,
-                "lines_dropped_pct": 100.0 * self.lines_dropped / self.lines,
-                "height_error_after_px": after, "height_error_reduction_pct": 100.0 * (1.0 - after / before)}
-
-
-def height_line_errors(submissions: tuple[Submission, ...] | list[Submission], truth: Tracks) -> NDArray[np.float64]:
-    """Error [px] of every height line: the mean distance of its two endpoints to the nearest of
-    the target's four projected true height edges (either orientation), as the paper measured
-    height lines against the projected true height."""
-    cam = truth.camera
-    by_target = truth.by_target()
-    out = []
-    for s in submissions:
-        track = by_target[s.target]
-        i = int(np.flatnonzero(track.frames == s.frame)[0])
-        edges = project_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy)[EDGES[2]]
-        for ln in s.lines:
-            if ln.entry == 2:
-                d = np.linalg.norm(edges - ln.points, axis=-1).mean(-1)
-                d_rev = np.linalg.norm(edges - ln.points[::-1], axis=-1).mean(-1)
-                out.append(min(d.min(), d_rev.min()))
-    return np.array(out)
-
-
-def crowd_statistics(simulations: list[tuple[CrowdSimulation, Tracks]]) -> CrowdStatistics:
-    """Run the outlier filter on each simulated clip and pool the paper's crowd figures."""
-    from .filtering import filter_outliers
-
-    totals = np.zeros(6, dtype=np.int64)
-    before, after = [], []
-    for sim, truth in simulations:
-        clean, report = filter_outliers(sim.annotations)
-        kept = {(d.frame, d.target, d.worker) for d in report.dropped_sets}
-        survivors = [s for s in sim.annotations.submissions if (s.frame, s.target, s.worker) not in kept]
-        totals += [report.sets_total, len(report.dropped_sets), 3 * len(survivors),
-                   sum(len({sk.entry for sk in s.skips}) for s in survivors),
-                   report.lines_total - report.lines_in_dropped_sets, len(report.dropped_lines)]
-        before.append(height_line_errors(sim.annotations.submissions + sim.withheld, truth))
-        after.append(height_line_errors(clean.submissions, truth))
-    return CrowdStatistics(*map(int, totals), np.concatenate(before), np.concatenate(after))
-
-
-def statistics_table(stats: CrowdStatistics) -> str:
-    """Markdown table of the realised crowd figures beside the paper's."""
-    names = {"sets_dropped_pct": "sets dropped by step 1 [%]",
-             "entries_self_filtered_pct": "entries self-filtered [%]",
-             "lines_dropped_pct": "lines dropped by step 2 [%]",
-             "height_error_after_px": "mean height-line error after filtering [px]",
-             "height_error_reduction_pct": "height-line error reduction by filtering [%]"}
-    rows = [f"| {names[k]} | {v:.1f} | {PAPER_STATISTICS[k]:.1f} |" for k, v in stats.figures().items()]
-    return "\n".join(["| figure | simulated | paper |", "|---|---:|---:|", *rows])
-
-
-# --- the sample scene (scenes/kitti-0001) -------------------------------------
-
-SAMPLE_SEQUENCE, SAMPLE_TRACKS, SAMPLE_LAST_FRAME = "0001", [4, 5, 6], 30
-
-
-def make_sample_scene(kitti_root: str | Path, out: str | Path, seed: int = 0) -> Path:
-    """Build ``scenes/kitti-0001``: frames 0-30 of KITTI tracking 0001, calib, oxts rows,
-    the truth of tracks 4, 5, 6 at every frame, and simulated annotations of the frames
-    0, 5, ..., 30 (2 fps).  Returns the annotations path."""
-    out = Path(out)
-    seq, paths = _check_sequence(kitti_root, SAMPLE_SEQUENCE)
-    all_frames = list(range(SAMPLE_LAST_FRAME + 1))
-    sampled = all_frames[::SAMPLE_STEP]
-    (out / "frames").mkdir(parents=True, exist_ok=True)
-    for fr in all_frames:
-        src = paths.images / f"{fr:06d}.png"
-        if not src.is_file():
-            raise InputError(src, "", "sample-scene frame missing")
-        shutil.copyfile(src, out / "frames" / src.name)
-    shutil.copyfile(paths.calib, out / "calib.txt")
-    oxts_rows = paths.oxts.read_text().splitlines()[: SAMPLE_LAST_FRAME + 1]
-    write_text(out / "oxts.txt", "\n".join(oxts_rows) + "\n")
-    save_tracks(load_clip(kitti_root, seq, SAMPLE_TRACKS, all_frames).truth, out / "truth.json")
-    clip = load_clip(kitti_root, seq, SAMPLE_TRACKS, sampled)
-    clip = clip._replace(frame_images={fr: out / "frames" / f"{fr:06d}.png" for fr in sampled})
-    sim = simulate_clip(clip, CrowdModel.paper(), seed)
-    save_annotations(sim.annotations, out / "annotations.json")
-    return out / "annotations.json"

@@ -32,9 +32,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .baseline import BOUNDS
-from .geometry import Dimensions
-from .likelihood import FrameLines, Kernels, paper_err, systematic_resample
+from ..geometry import Dimensions
+from .engine import Kernels
+from .likelihood import paper_err
+from .observations import BOUNDS, FrameLines, check_config
+from .resampling import normalised_weights, systematic_resample
 
 
 class PaperPFConfig(NamedTuple):
@@ -44,6 +46,10 @@ class PaperPFConfig(NamedTuple):
     noise: tuple[float, float, float, float, float] = (0.25, 0.05, 0.5, 0.025, 5.0)
     """Move noise per step: x, y, z [m], theta [rad], f [px].  Chosen on the tuning clips 0000-0010
     from (0.25, 0.5, 1, 2) x (0.5, 0.1, 1, 0.05, 10): 0.5x gave the lowest position error."""
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming the first field out of its range."""
+        check_config(self, {"particles": 1, "window": 1}, positive=("sigma_px",))
 
 
 class Estimate(NamedTuple):
@@ -95,6 +101,5 @@ def estimate_frame(obs: list[FrameLines], t: int, dims: Dimensions, f: float | N
         p[3] = np.mod(p[3], np.pi)
         r2, dlen = kernels.residuals(p[0], p[1], p[2], p[3], p[4], dims, cx, cy, step.points, step.entries)
         log_w = np.log(paper_err(r2, dlen, config.sigma_px) + 1e-300)
-    w = np.exp(log_w - log_w.max())
-    w /= w.sum()
+    w = normalised_weights(log_w)
     return Estimate(p[:, np.argmax(w)].copy(), _weighted_std(p, w), used, True)

@@ -24,8 +24,8 @@ direction, z up):
 
 The frames are that truth scene rendered through the camera by the MuJoCo
 exporter (its model with the crossing road's surface added) at the frames
-sampled at 2 fps; the crowd simulator (:func:`popup.crowd.simulate_crowd`,
-:meth:`~popup.crowd.CrowdModel.paper`, seed 0) annotates them; both cars are
+sampled at 2 fps; the crowd simulator (:func:`popup.study.crowd.simulate_crowd`,
+:meth:`~popup.study.crowd.CrowdModel.paper`, seed 0) annotates them; both cars are
 targets, fully visible (no occlusion labels), with no other vehicle to
 mistake them for.
 
@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import math
 import tempfile
-import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import NamedTuple
 
@@ -57,13 +56,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .annotations import CameraSpec, save_annotations
-from .crowd import CrowdModel, simulate_crowd
-from .export import exporter
-from .files import output_folder, write_text
-from .geometry import Camera, Dimensions, project_cuboid, world_from_camera_rotation, yaw_camera_from_world
-from .scene import CAR, Actor, CameraTrack, Road, Scene, save_scene, scene_collisions
-from .tracks import OK, Track, Tracks, save_tracks
+from ..annotations import CameraSpec, save_annotations
+from ..errors import InputError
+from ..export import exporters_with
+from ..files import output_folder, write_text
+from ..geometry import Camera, Dimensions, project_cuboid, world_from_camera_rotation, yaw_camera_from_world
+from ..scene import CAR, Actor, CameraTrack, Road, Scene, save_scene
+from ..scene_builder.collisions import scene_collisions
+from ..study.crowd import CrowdModel, simulate_crowd
+from ..tracks import OK, Track, Tracks, save_tracks
 
 NAME = "synthetic-crash"
 CAMERA = Camera(f=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
@@ -200,7 +201,7 @@ def truth_scene() -> Scene:
     centre, rotation = camera_pose()
     n = len(times)
     camera = CameraTrack(CAMERA, np.tile(centre, (n, 1)), np.tile(rotation, (n, 1, 1)))
-    source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.synthetic", "fps": FPS,
+    source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.samples.synthetic_crash", "fps": FPS,
               "camera": "static", "camera_height": CAMERA_HEIGHT, "pitch": CAMERA_PITCH, "roll": 0.0,
               "first_contact": round(first_contact(plans, motions), 6)}
     return Scene(FPS, times, frames.astype(float), camera, actors, roads()[0], scene_collisions(actors, times), source)
@@ -218,38 +219,20 @@ def truth_tracks(scene: Scene, frames: NDArray | None = None) -> Tracks:
         states[:, 4] = CAMERA.f
         tracks.append(Track(a.id, a.dimensions, scene.frames[k].astype(np.int64), scene.times[k], states,
                             np.full_like(states, np.nan), (OK,) * len(k), np.zeros(len(k), dtype=np.int64)))
-    return Tracks("synthetic-ground-truth", {"generator": "popup.synthetic"}, CAMERA, tuple(tracks),
+    return Tracks("synthetic-ground-truth", {"generator": "popup.samples.synthetic_crash"}, CAMERA, tuple(tracks),
                   format="popup.truth/1")
 
 
-def _graft_crossing_road(model: Path, crossing: Path) -> None:
-    """Copy the road geoms of the MJCF ``crossing`` into ``model``, 1 mm lower (no z-fighting at the junction)."""
-    tree = ET.parse(model)
-    world = tree.getroot().find("worldbody")
-    ground = [g for g in world if g.get("name") == "ground"][0]
-    at = list(world).index(ground) + 1
-    for geom in ET.parse(crossing).getroot().find("worldbody"):
-        name = geom.get("name", "")
-        if name.startswith("road/"):
-            x, y, z = (float(v) for v in geom.get("pos").split())
-            geom.set("name", "crossing/" + name.removeprefix("road/"))
-            geom.set("pos", f"{x:.9g} {y:.9g} {z - 0.001:.9g}")
-            world.insert(at, geom)
-            at += 1
-    tree.write(model)
-
-
 def render_video(scene: Scene, frames: NDArray, work: Path) -> dict[int, NDArray[np.uint8]]:
-    """RGB images ``(H, W, 3)`` of ``frames`` rendered by the MuJoCo exporter, with the crossing road added
-    and the empty background painted :data:`SKY`."""
-    mujoco = exporter("mujoco")
-    model_dir, crossing_dir = work / "model", work / "crossing"
-    model_dir.mkdir()
-    crossing_dir.mkdir()
-    model = mujoco.export(scene, model_dir)
-    crossing = mujoco.export(scene._replace(road=roads()[1]), crossing_dir)
-    _graft_crossing_road(model, crossing)
-    images = mujoco.render_frames(model_dir, frames)
+    """RGB images ``(H, W, 3)`` of ``frames`` rendered by the first exporter that renders frames (MuJoCo),
+    with the crossing road added and the empty background painted :data:`SKY`."""
+    found = exporters_with("render_frames")
+    if not found:
+        raise InputError(None, "render_frames", "no installed exporter renders frames: pip install 'popup[mujoco]'")
+    renderer = found[0]
+    assert renderer.render_frames is not None
+    renderer.export(scene, work, extra_roads=(roads()[1],))
+    images = renderer.render_frames(work, frames)
     for rgb in images.values():
         rgb[~rgb.any(axis=-1)] = SKY
     return images
@@ -276,7 +259,7 @@ def readme(scene: Scene, truth: Tracks) -> str:
         f"{dist[p.id][0]:.0f} → {dist[p.id][-1]:.0f} |" for p in plans)
     return f"""# Sample scene: a synthetic two-car crash at a junction (static traffic camera)
 
-Synthetic data with a known ground truth, made by `popup/synthetic.py` (seeded, reproducible):
+Synthetic data with a known ground truth, made by `popup/samples/synthetic_crash.py` (seeded, reproducible):
 
 ```
 popup sample-scene {NAME} --out scenes/{NAME} --force
@@ -290,7 +273,7 @@ step t = {c.time:.2f} s.
 |---|---|
 | `frames/000000.png` … `{LAST_FRAME:06d}.png` | the {LAST_FRAME // SAMPLE_STEP + 1} annotated frames ({sampled}: every {SAMPLE_STEP}th frame of a {FPS:g} fps video, i.e. 2 fps as in the paper): the truth scene rendered offscreen through the traffic camera by the MuJoCo exporter (`exporters/mujoco.py`, car meshes; the crossing road's surface added to its model, the empty background above the horizon painted sky blue) |
 | `truth.json` | ground truth (`popup.truth/1`, camera frame: bottom centre, `rotation_y`) of `car-1` and `car-2` at every video frame 0-{LAST_FRAME} |
-| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is given (`camera.f`), as it is known for a calibrated traffic camera |
+| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.study.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is given (`camera.f`), as it is known for a calibrated traffic camera |
 | `scene.json` | the ground truth as a world-frame scene (`popup.scene/1`, 10 Hz, road: `car-1`'s), with its collision analysis |
 
 ## The camera

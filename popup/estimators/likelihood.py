@@ -14,43 +14,20 @@ length and that edge's.  Both likelihoods are built from these two numbers:
   Gaussian otherwise, so one gross line cannot dominate.
 
 :func:`line_residuals` is the numpy reference (chunked so temporaries stay in
-cache); :mod:`popup.fast` holds the optional numba kernel tested against it.
+cache); :mod:`popup.estimators.fast` holds the optional numba kernel tested against it;
+:mod:`popup.estimators.engine` picks one.
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
-
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import EDGE_FACES, EDGES, Dimensions, project_cuboid, visible_faces
+from ..geometry import EDGE_FACES, EDGES, Dimensions, project_cuboid, visible_faces
 
 CHUNK = 4096
 BEHIND_CAMERA_PX = 1e5
 """Stand-in pixel coordinate for corners at or behind the camera plane."""
-
-
-class FrameLines(NamedTuple):
-    """The lines kept for one target in one frame.
-
-    ``points (M, 2, 2)`` [px], ``entries (M,)`` index ENTRIES, ``sets (M,)``
-    numbers the annotation set (worker) each line came from.
-    """
-
-    frame: int
-    time: float
-    points: NDArray[np.float64]
-    entries: NDArray[np.int64]
-    sets: NDArray[np.int64]
-
-    def subset(self, mask: NDArray[np.bool_]) -> FrameLines:
-        return self._replace(points=self.points[mask], entries=self.entries[mask], sets=self.sets[mask])
-
-    @property
-    def present(self) -> NDArray[np.bool_]:
-        """Which entries (length, width, height) have at least one line."""
-        return np.array([np.any(self.entries == e) for e in range(3)])
 
 
 def line_residuals(
@@ -102,28 +79,6 @@ def line_residuals(
     return r2, dlen
 
 
-class Kernels(NamedTuple):
-    """The hot-path functions of one engine: :func:`line_residuals` and :func:`robust_frame_loglik`."""
-
-    residuals: Callable[..., tuple[NDArray[np.float64], NDArray[np.float64] | None]]
-    robust: Callable[..., NDArray[np.float64]]
-
-
-def kernels(engine: str = "auto") -> Kernels:
-    """The numpy reference, the numba kernels (``fast`` extra), or numba when installed (auto)."""
-    if engine == "numpy":
-        return Kernels(line_residuals, robust_frame_loglik)
-    try:
-        from .fast import line_residuals_numba, robust_frame_loglik_numba
-    except ImportError:
-        if engine == "numba":
-            from .errors import InputError
-
-            raise InputError(None, "--engine", "numba is not installed (pip install 'popup[fast]')") from None
-        return Kernels(line_residuals, robust_frame_loglik)
-    return Kernels(line_residuals_numba, robust_frame_loglik_numba)
-
-
 def paper_err(r2: NDArray, dlen: NDArray, sigma: float = 22.0) -> NDArray[np.float64]:
     """The paper's per-hypothesis score: sum over lines of two N(0, sigma) densities, shape ``(N,)``."""
     norm = 1.0 / (sigma * np.sqrt(2.0 * np.pi))
@@ -157,18 +112,3 @@ def robust_frame_loglik(
     """The robust log-likelihood of a frame's lines for N hypotheses, shape ``(N,)`` (numpy reference)."""
     r2, _ = line_residuals(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, lengths=False)
     return robust_loglik(r2, sigma, eps, sigma_out)
-
-
-def systematic_resample(log_w: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:
-    """Systematic resampling indices from log-weights (CDF in float64, end guarded)."""
-    w = np.exp(log_w - np.max(log_w))
-    cdf = np.cumsum(w)
-    cdf /= cdf[-1]
-    n = len(w)
-    u = (rng.random() + np.arange(n)) / n
-    return np.minimum(np.searchsorted(cdf, u, side="right"), n - 1)
-
-
-def effective_sample_size(log_w: NDArray) -> float:
-    w = np.exp(log_w - np.max(log_w))
-    return float(w.sum() ** 2 / (w**2).sum())

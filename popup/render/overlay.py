@@ -16,11 +16,11 @@ one output folder (built under a temporary name, then moved into place):
     All written frames as H.264 (yuv420p, even height) that plays in a browser.
 ``reprojection.csv``
     Per kept annotation line: the RMS endpoint distance [px] to the projected
-    box edge it matches (:func:`popup.likelihood.line_residuals`: the best of
+    box edge it matches (:func:`popup.estimators.likelihood.line_residuals`: the best of
     the entry's four parallel edges, either orientation) and the length
     difference [px].
 ``birdseye.png``
-    The scene's bird's-eye plot (:mod:`popup.birdseye`) when a scene is known.
+    The scene's bird's-eye plot (:mod:`popup.render.birdseye`) when a scene is known.
 
 Interpolated frames take each track's state from a monotone cubic (PCHIP)
 through its ``ok`` states: position and focal length directly, yaw unwrapped
@@ -34,9 +34,9 @@ import csv
 import io
 import sys
 import time
-from pathlib import Path
 from collections.abc import Iterable, Iterator
-from typing import Any, NamedTuple
+from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -44,36 +44,38 @@ from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 from tqdm import tqdm
 
-from .annotations import Annotations, load_annotations
-from .errors import InputError
-from .files import output_folder, read_json, write_text
-from .filtering import FilterReport, filter_outliers
-from .geometry import EDGES, ENTRIES, FRONT_FACE, Camera, Dimensions, cuboid_corners, project_points
-from .likelihood import line_residuals
-from .tracks import Track, Tracks, load_tracks
+from ..annotations import Annotations, load_annotations
+from ..errors import InputError
+from ..estimators.likelihood import line_residuals
+from ..files import output_folder, write_text
+from ..filtering import FilterReport, filter_outliers
+from ..geometry import ENTRIES, Camera, Dimensions, cuboid_corners, project_points
+from ..scene import Scene, load_scene
+from ..tracks import Track, Tracks, load_tracks
+from .birdseye import plot_birdseye
+from .frames import find_annotations, frame_image, read_frame
+from .style import (
+    DROPPED_COLOUR,
+    ENTRY_COLOURS,
+    FONT,
+    LABEL_SCALE,
+    PNG_PARAMS,
+    SHIFT,
+    TRACK_COLOURS,
+    TRUTH_COLOUR,
+    draw_box,
+    draw_dashed,
+    draw_text,
+    fixed_point,
+)
 
-# Colours are BGR (OpenCV).
-TRACK_COLOURS = ((0, 230, 255), (255, 0, 255), (60, 60, 255), (255, 255, 0), (180, 105, 255), (0, 255, 150))
-"""Track colours in target order: yellow, magenta, red, cyan, pink, spring green."""
-TRUTH_COLOUR = (255, 255, 255)
-ENTRY_COLOURS = ((255, 140, 0), (0, 200, 0), (0, 128, 255))
-"""Annotation line colours by entry: length azure, width green, height orange."""
-DROPPED_COLOUR = (150, 150, 150)
-CANVAS_GREY = 64
-"""Background grey level of a frame whose image is not at hand."""
 MIN_DEPTH = 0.1
 """A box with a corner nearer than this in front of the camera is not drawn [m]."""
-FONT = cv2.FONT_HERSHEY_SIMPLEX
-SHIFT = 4
-"""Sub-pixel bits for OpenCV drawing (coordinates scaled by 2**SHIFT)."""
-LABEL_SCALE = 0.45
 LEGEND_WIDTH = 170
 CROP_TICK = 8.0
 """Length of a crop box's corner ticks [px]."""
 VIDEO_QUALITY = 7
 """imageio-ffmpeg quality 0-10; 7 is x264 CRF 15, which keeps 1 px lines sharp."""
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-"""Fast lossless PNGs: zlib level 1 with run-length matching (smaller and twice as fast as the default)."""
 
 
 class LineResidual(NamedTuple):
@@ -110,65 +112,6 @@ class OverlayResult(NamedTuple):
                    f"in {self.seconds:.1f} s")
         return out
 
-
-# --- finding the inputs ---------------------------------------------------------------
-
-def find_annotations(tracks_path: Path, tracks: Tracks, source: dict[str, Any] | None = None) -> Path | None:
-    """The annotations behind a tracks file: ``annotations.json`` beside it, else the file named by the
-    tracks' ``params.annotations``, else by a scene's ``source.annotations`` (``source`` or the
-    ``scene.json`` beside the tracks); relative names resolve from the working folder, then the tracks' folder.
-    """
-    folder = Path(tracks_path).parent
-    if (folder / "annotations.json").exists():
-        return folder / "annotations.json"
-    if source is None and (folder / "scene.json").exists():
-        doc = read_json(folder / "scene.json")
-        source = doc.get("source") if isinstance(doc, dict) else None
-    for named in (tracks.params.get("annotations"), (source or {}).get("annotations")):
-        found = resolve_path(named, [folder]) if isinstance(named, str) else None
-        if found is not None:
-            return found
-    return None
-
-
-def resolve_path(name: str, folders: list[Path]) -> Path | None:
-    """``name`` as given (absolute or from the working folder), else relative to each of ``folders``."""
-    for cand in [Path(name)] + [f / name for f in folders]:
-        if cand.exists():
-            return cand
-    return None
-
-
-def frame_image(ann: Annotations, index: int) -> Path | None:
-    """The image of video frame ``index``: the annotated frame's, else the sibling named like them.
-
-    Annotated frames named by zero-padded index (``frames/000005.png``) give
-    the pattern for frames between them; None when there is no such file.
-    """
-    by_index = ann.frame_by_index()
-    if index in by_index and by_index[index].image is not None:
-        return by_index[index].image
-    for fr in ann.video.frames:
-        if fr.image is not None and fr.image.stem.isdigit() and int(fr.image.stem) == fr.index:
-            cand = fr.image.with_name(f"{index:0{len(fr.image.stem)}d}{fr.image.suffix}")
-            return cand if cand.exists() else None
-    return None
-
-
-def read_frame(path: Path | None, size: tuple[int, int]) -> NDArray[np.uint8]:
-    """The BGR image at ``path``, or a grey canvas of ``size`` (W, H) when there is none."""
-    if path is not None:
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(path, "", "cannot read the frame image")
-        if (img.shape[1], img.shape[0]) != tuple(size):
-            raise InputError(path, "", f"image is {img.shape[1]}x{img.shape[0]} px, the annotations say "
-                             f"video.image_size {size[0]}x{size[1]}")
-        return img
-    return np.full((size[1], size[0], 3), CANVAS_GREY, np.uint8)
-
-
-# --- states ----------------------------------------------------------------------------
 
 def states_at(track: Track, frames: NDArray) -> NDArray[np.float64]:
     """The track's states ``(m, 5)`` at video frame indices ``frames``; NaN outside its ``ok`` span.
@@ -209,49 +152,6 @@ def box_pixels(state: NDArray, dims: Dimensions, camera: Camera) -> NDArray[np.f
     if corners[:, 2].min() < MIN_DEPTH:
         return None
     return project_points(corners, f, camera.cx, camera.cy)
-
-
-# --- drawing ---------------------------------------------------------------------------
-
-def _pt(p: NDArray) -> tuple[int, int]:
-    return int(round(p[0] * (1 << SHIFT))), int(round(p[1] * (1 << SHIFT)))
-
-
-def draw_box(img: NDArray, corners: NDArray, colour: tuple[int, int, int], thickness: int = 2,
-             front: bool = True) -> None:
-    """A wireframe of projected corners ``(8, 2)``; the front face gets its two diagonals."""
-    for a, b in EDGES.reshape(-1, 2):
-        cv2.line(img, _pt(corners[a]), _pt(corners[b]), colour, thickness, cv2.LINE_AA, SHIFT)
-    if front:
-        f = FRONT_FACE
-        for a, b in ((f[0], f[2]), (f[1], f[3])):
-            cv2.line(img, _pt(corners[a]), _pt(corners[b]), colour, max(thickness - 1, 1), cv2.LINE_AA, SHIFT)
-
-
-def draw_dashed(img: NDArray, p: NDArray, q: NDArray, colour: tuple[int, int, int], dash: float = 6.0,
-                gap: float = 4.0, thickness: int = 1) -> None:
-    """A dashed segment from ``p`` to ``q`` [px]."""
-    p, q = np.asarray(p, float), np.asarray(q, float)
-    length = float(np.hypot(*(q - p)))
-    starts = np.arange(0.0, max(length, 1e-9), dash + gap)
-    for s in starts:
-        e = min(s + dash, length)
-        cv2.line(img, _pt(p + (q - p) * s / max(length, 1e-9)), _pt(p + (q - p) * e / max(length, 1e-9)),
-                 colour, thickness, cv2.LINE_AA, SHIFT)
-
-
-def draw_text(img: NDArray, text: str, org: tuple[int, int], colour: tuple[int, int, int],
-              scale: float = LABEL_SCALE) -> None:
-    """Text with a dark outline, readable on any background.
-
-    The outline is the same text shifted by one pixel each way (OpenCV 5's
-    font changes its advance with the stroke thickness, so a thick copy does
-    not line up).
-    """
-    x, y = org
-    for dx, dy in ((-1, -1), (-1, 1), (1, -1), (1, 1), (0, -1), (0, 1), (-1, 0), (1, 0)):
-        cv2.putText(img, text, (x + dx, y + dy), FONT, scale, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, text, org, FONT, scale, colour, 1, cv2.LINE_AA)
 
 
 def draw_legend(img: NDArray, has_truth: bool) -> None:
@@ -296,7 +196,7 @@ def draw_crop(img: NDArray, crop: NDArray, colour: tuple[int, int, int], dashed:
     for c, towards in zip(corners, (corners[[1, 3]], corners[[0, 2]], corners[[3, 1]], corners[[2, 0]])):
         for t in towards:
             d = t - c
-            cv2.line(img, _pt(c), _pt(c + tick * d / max(np.hypot(*d), 1e-9)), colour, 1, cv2.LINE_AA, SHIFT)
+            cv2.line(img, fixed_point(c), fixed_point(c + tick * d / max(np.hypot(*d), 1e-9)), colour, 1, cv2.LINE_AA, SHIFT)
 
 
 def _place_label(taken: list[tuple[int, int, int, int]], x: int, y: int, w: int, h: int,
@@ -339,7 +239,7 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
             if set_dropped or (s.frame, s.target, s.worker, k) in drops.lines:
                 draw_dashed(img, ln.points[0], ln.points[1], DROPPED_COLOUR)
             else:
-                cv2.line(img, _pt(ln.points[0]), _pt(ln.points[1]), ENTRY_COLOURS[ln.entry], 1, cv2.LINE_AA, SHIFT)
+                cv2.line(img, fixed_point(ln.points[0]), fixed_point(ln.points[1]), ENTRY_COLOURS[ln.entry], 1, cv2.LINE_AA, SHIFT)
     taken = [(0, 0, 620, 24), (img.shape[1] - LEGEND_WIDTH - 8, 0, img.shape[1], 120)]
     for text, corners, colour in sorted(labels, key=lambda item: item[1][:, 1].min()):
         (w, h), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
@@ -424,7 +324,7 @@ def write_video(path: Path, images: Iterable[NDArray], size: tuple[int, int], fp
 
 
 def overlay(tracks: Tracks, ann: Annotations, out: Path, *, truth: Tracks | None = None, interpolate: bool = False,
-            scene: Any = None, force: bool = False, progress: bool = True) -> OverlayResult:
+            scene: Scene | None = None, force: bool = False, progress: bool = True) -> OverlayResult:
     """Write the overlay folder ``out`` (see the module docstring)."""
     start = time.perf_counter()
     known = {t.id for t in ann.targets}
@@ -459,8 +359,6 @@ def overlay(tracks: Tracks, ann: Annotations, out: Path, *, truth: Tracks | None
                     PNG_PARAMS)
         write_text(tmp / "reprojection.csv", _csv(residuals, time_of))
         if scene is not None:
-            from .birdseye import plot_birdseye
-
             plot_birdseye(scene, tmp / "birdseye.png")
     return OverlayResult(Path(out), tuple(frames), tuple(residuals), time.perf_counter() - start)
 
@@ -486,8 +384,6 @@ def overlay_cli(tracks_path: Path, out: Path, annotations: Path | None = None, t
     truth_tracks = load_tracks(truth, family="popup.truth") if truth is not None else None
     if scene is None and (tracks_path.parent / "scene.json").exists():
         scene = tracks_path.parent / "scene.json"
-    from .scene import load_scene
-
     the_scene = load_scene(scene) if scene is not None else None
     result = overlay(tracks, ann, Path(out), truth=truth_tracks, interpolate=interpolate, scene=the_scene,
                      force=force)

@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .overlay import TRACK_COLOURS
-from .scene import EGO, Scene, footprints
+from ..scene import EGO, Scene
+from ..scene_builder.collisions import footprints
+from .style import TRACK_COLOURS
 
 EGO_COLOUR = "#4060ff"
 BOX_EVERY = 1.0

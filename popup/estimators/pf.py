@@ -51,9 +51,12 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .baseline import BOUNDS
-from .geometry import Dimensions
-from .likelihood import FrameLines, Kernels, effective_sample_size, paper_err, systematic_resample
+from ..errors import InputError
+from ..geometry import Dimensions
+from .engine import Kernels
+from .likelihood import paper_err
+from .observations import BOUNDS, FrameLines, check_config
+from .resampling import effective_sample_size, normalised_weights, systematic_resample
 
 
 class PFConfig(NamedTuple):
@@ -99,6 +102,15 @@ class PFConfig(NamedTuple):
     uniform_fraction: float = 0.05
     min_speed: float = 1.5
     """[m/s] below this yaw is not resolved from motion."""
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming the first field out of its range."""
+        check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1},
+                     positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma"))
+        if self.motion not in ("cv", "random-walk"):
+            raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
+        if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
+            raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
 
 
 # Rows of a particle cloud: position [m], velocity [m/s] in the camera frame, yaw [rad].
@@ -198,6 +210,97 @@ def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
     return (d2 < 9.0) & (dyaw < np.radians(30.0))
 
 
+class Cloud(NamedTuple):
+    """A weighted particle cloud: states ``(7, n)`` (rows :data:`X` .. :data:`YAW`), focal lengths ``(n,)`` [px],
+    log-weights ``(n,)``."""
+
+    p: NDArray[np.float64]
+    fs: NDArray[np.float64]
+    log_w: NDArray[np.float64]
+
+
+class Summary(NamedTuple):
+    """One frame of a forward pass: the best particle, the mode's linear mean/cov, axial yaw, f's mean/std."""
+
+    best: NDArray[np.float64]  # (8,)
+    mean: NDArray[np.float64]  # (LINEAR,)
+    cov: NDArray[np.float64]  # (LINEAR, LINEAR)
+    yaw: float
+    yaw_var: float
+    f_stats: NDArray[np.float64]  # (2,)
+
+
+def roughened_resample(cloud: Cloud, rng: np.random.Generator) -> Cloud:
+    """Systematic resampling, then Gaussian roughening of the pose (not the velocities); weights reset."""
+    p, fs, log_w = cloud
+    n = len(log_w)
+    w = normalised_weights(log_w)
+    idx = systematic_resample(log_w, rng)
+    # Roughen the pose only (Silverman's factor for 4 dimensions): jittering the
+    # velocities too would keep them from ever being learnt.
+    h = (4.0 / (n * 6)) ** (1.0 / 8)
+    std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
+    std[[VX, VY, VZ]] = 0.0
+    p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
+    p[YAW] = np.mod(p[YAW], np.pi)
+    return Cloud(p, fs[idx], np.zeros(n))
+
+
+def predict(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, float] | None,
+            rng: np.random.Generator) -> Cloud:
+    """Move every particle ``dt`` [s] by the motion model; ``f_walk`` (bounds [px]) when f is in the state."""
+    p, fs, log_w = cloud
+    n = len(log_w)
+    F, Q = transition(dt, config)
+    L = np.linalg.cholesky(Q + 1e-12 * np.eye(LINEAR))
+    p[:LINEAR] = F @ p[:LINEAR] + L @ rng.standard_normal((LINEAR, n))
+    p[YAW] = np.mod(p[YAW] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
+    if f_walk is not None:
+        fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), *f_walk)
+    return Cloud(p, fs, log_w)
+
+
+def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, cy: float, config: PFConfig,
+                    kernels: Kernels, rng: np.random.Generator) -> Cloud:
+    """Weight by the frame's lines in the largest powers that keep half the particles effective,
+    resampling and roughening between the stages (adaptive tempering)."""
+    n = len(cloud.log_w)
+    done = 0.0
+    for stage in range(config.temper):
+        if stage:
+            cloud = roughened_resample(cloud, rng)
+        ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels)
+        phi = 1.0 - done
+        if stage < config.temper - 1 and effective_sample_size(cloud.log_w + phi * ll) < n / 2:
+            lo_phi, hi_phi = 0.0, phi
+            for _ in range(12):
+                mid = 0.5 * (lo_phi + hi_phi)
+                lo_phi, hi_phi = (mid, hi_phi) if effective_sample_size(cloud.log_w + mid * ll) >= n / 2 \
+                    else (lo_phi, mid)
+            phi = max(lo_phi, 1e-3)
+        cloud = cloud._replace(log_w=cloud.log_w + phi * ll)
+        done += phi
+        if done >= 1.0 - 1e-9:
+            break
+    return cloud
+
+
+def summarise(cloud: Cloud) -> Summary:
+    """The frame's summary of the mode that holds the best particle: the cloud can keep a second
+    mode (another depth, the mirrored yaw) and its plain mean would fall between."""
+    p, fs, log_w = cloud
+    w = normalised_weights(log_w)
+    i = int(np.argmax(w))
+    wl = w * _near(p, i)
+    wl /= wl.sum()
+    mean = p[:LINEAR] @ wl
+    d = p[:LINEAR] - mean[:, None]
+    c2 = np.sum(wl * np.exp(2j * p[YAW]))
+    return Summary(np.array([*p[:, i], fs[i]]), mean, (d * wl) @ d.T, float(np.mod(0.5 * np.angle(c2), np.pi)),
+                   max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8),  # axial variance
+                   np.array([fs @ w, np.sqrt(max(((fs - fs @ w) ** 2) @ w, 0.0))]))
+
+
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
             kernels: Kernels, keep: int = 0) -> ForwardPass:
@@ -213,8 +316,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
     clouds = []
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
-    p = _initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng)
-    log_w = np.zeros(n)
+    cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng), fs, np.zeros(n))
     mean = np.zeros((K, LINEAR))
     cov = np.zeros((K, LINEAR, LINEAR))
     yaw = np.zeros(K)
@@ -226,75 +328,23 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     cov[:first] = 1e6 * np.eye(LINEAR)
     yaw_var[:first] = 1e3
 
-    def resample() -> None:
-        nonlocal p, fs, log_w
-        w = np.exp(log_w - log_w.max())
-        w /= w.sum()
-        idx = systematic_resample(log_w, rng)
-        # Roughen the pose only (Silverman's factor for 4 dimensions): jittering the
-        # velocities too would keep them from ever being learnt.
-        h = (4.0 / (n * 6)) ** (1.0 / 8)
-        std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
-        std[[VX, VY, VZ]] = 0.0
-        p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
-        p[YAW] = np.mod(p[YAW], np.pi)
-        fs = fs[idx]
-        log_w = np.zeros(n)
-
     for k in range(first, K):
         if k > first:
-            dt = max(obs[k].time - obs[k - 1].time, 1e-3)
-            F, Q = transition(dt, config)
-            L = np.linalg.cholesky(Q + 1e-12 * np.eye(LINEAR))
-            p[:LINEAR] = F @ p[:LINEAR] + L @ rng.standard_normal((LINEAR, n))
-            p[YAW] = np.mod(p[YAW] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
-            if in_state:
-                fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), lo[4], hi[4])
+            cloud = predict(cloud, max(obs[k].time - obs[k - 1].time, 1e-3), config,
+                            (lo[4], hi[4]) if in_state else None, rng)
         if len(obs[k].entries):
-            # Adaptive tempering: take the frame's likelihood in the largest powers that
-            # keep half the particles effective, resampling and roughening between them.
-            done = 0.0
-            for stage in range(config.temper):
-                if stage:
-                    resample()
-                ll = _frame_loglik(p, fs, obs[k], dims, cx, cy, config, kernels)
-                phi = 1.0 - done
-                if stage < config.temper - 1 and effective_sample_size(log_w + phi * ll) < n / 2:
-                    lo_phi, hi_phi = 0.0, phi
-                    for _ in range(12):
-                        mid = 0.5 * (lo_phi + hi_phi)
-                        lo_phi, hi_phi = (mid, hi_phi) if effective_sample_size(log_w + mid * ll) >= n / 2 \
-                            else (lo_phi, mid)
-                    phi = max(lo_phi, 1e-3)
-                log_w = log_w + phi * ll
-                done += phi
-                if done >= 1.0 - 1e-9:
-                    break
+            cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng)
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
-                resample()
-                _draw_velocities(p, config, rng)
-        w = np.exp(log_w - log_w.max())
-        w /= w.sum()
-        i = int(np.argmax(w))
-        best[k] = [*p[:, i], fs[i]]
-        # Summarise the mode that holds the best particle: the cloud can keep a second
-        # mode (another depth, the mirrored yaw) and its plain mean would fall between.
-        wl = w * _near(p, i)
-        wl /= wl.sum()
-        mean[k] = p[:LINEAR] @ wl
-        d = p[:LINEAR] - mean[k][:, None]
-        cov[k] = (d * wl) @ d.T
-        c2 = np.sum(wl * np.exp(2j * p[YAW]))
-        yaw[k] = np.mod(0.5 * np.angle(c2), np.pi)
-        yaw_var[k] = max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8)  # axial variance
+                cloud = roughened_resample(cloud, rng)
+                _draw_velocities(cloud.p, config, rng)
+        best[k], mean[k], cov[k], yaw[k], yaw_var[k], f_stats[k] = summarise(cloud)
         if keep and len(obs[k].entries):
-            draw = systematic_resample(log_w, rng)[:: max(n // keep, 1)]
-            clouds.append(p[:, draw].copy())
-        f_stats[k] = [fs @ w, np.sqrt(max(((fs - fs @ w) ** 2) @ w, 0.0))]
-        if effective_sample_size(log_w) < n / 2 and k < K - 1:
-            resample()
+            draw = systematic_resample(cloud.log_w, rng)[:: max(n // keep, 1)]
+            clouds.append(cloud.p[:, draw].copy())
+        if effective_sample_size(cloud.log_w) < n / 2 and k < K - 1:
+            cloud = roughened_resample(cloud, rng)
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
     return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds))

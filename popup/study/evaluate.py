@@ -27,21 +27,22 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import ranksums
 from tqdm import tqdm
 
-from .annotations import Annotations
-from .crowd import CrowdModel, crowd_statistics, load_clip, simulate_clip, statistics_table
-from .errors import InputError
-from .files import output_folder, write_json, write_text
-from .geometry import orientation_error, paper_angular_diff
-from .pf import PFConfig
-from .reconstruct import reconstruct
-from .tracks import Tracks
+from ..annotations import Annotations
+from ..errors import InputError
+from ..estimators.pf import PFConfig
+from ..estimators.reconstruct import reconstruct
+from ..files import output_folder, write_json, write_text
+from ..geometry import orientation_error, paper_angular_diff
+from ..tracks import Tracks
+from .clips import load_clip, simulate_clip
+from .crowd import CrowdModel
+from .stats import Run, compare, crowd_statistics, pooled, statistics_table, summarise
 
 TUNING = tuple(f"{s:04d}" for s in range(0, 11))
 HELD_OUT = tuple(f"{s:04d}" for s in range(11, 21))
@@ -65,25 +66,6 @@ QUICK_CLIPS = 2
 COMPARISONS = (("paper-pf:w1", "baseline"), ("paper-pf:w3", "paper-pf:w1"), ("paper-pf:w3", "baseline"),
                ("pf", "baseline"), ("pf", "paper-pf:w3"))
 """The paper's Evaluations 1-3, then ours."""
-
-
-class Run(NamedTuple):
-    """One condition on one clip: per-frame errors (NaN where no estimate)."""
-
-    sequence: str
-    condition: str
-    self_filter: float | None
-    frames: NDArray[np.int64]
-    distance: NDArray[np.float64]  # true distance to the camera [m]
-    position: NDArray[np.float64]  # [m]
-    orientation: NDArray[np.float64]  # modulo pi [rad]
-    angular_diff: NDArray[np.float64]  # the paper's formula [rad]
-    f_error: float  # [px]
-    seconds: float
-
-    @property
-    def coverage(self) -> float:
-        return float(np.mean(np.isfinite(self.position)))
 
 
 def parse_conditions(names: list[str] | None, quick: bool) -> tuple[str, ...]:
@@ -130,42 +112,6 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
 
 def _run_job(job: tuple) -> Run:
     return run_condition(*job)
-
-
-def iqr_keep(values: NDArray) -> NDArray[np.bool_]:
-    """The paper's outlier drop: keep finite values within 1.5 x IQR of the quartiles."""
-    finite = np.isfinite(values)
-    if finite.sum() < 4:
-        return finite
-    q1, q3 = np.percentile(values[finite], [25, 75])
-    lo, hi = q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1)
-    return finite & (values >= lo) & (values <= hi)
-
-
-def pooled(runs: list[Run], condition: str, sequences: tuple[str, ...], self_filter: float | None,
-           field: str) -> NDArray[np.float64]:
-    """All per-frame values of ``field`` for a condition over the given clips (NaN kept)."""
-    parts = [getattr(r, field) for r in runs
-             if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter]
-    return np.concatenate(parts) if parts else np.array([])
-
-
-def summarise(values: NDArray, drop: bool) -> dict[str, float]:
-    v = values[iqr_keep(values)] if drop else values[np.isfinite(values)]
-    if len(v) == 0:
-        return {"n": 0, "mean": float("nan"), "median": float("nan")}
-    return {"n": int(len(v)), "mean": float(np.mean(v)), "median": float(np.median(v))}
-
-
-def compare(a: NDArray, b: NDArray, drop: bool) -> dict[str, float]:
-    """Wilcoxon rank-sum p of ``a`` vs ``b`` and ``a``'s relative reduction of mean and median [%]."""
-    a = a[iqr_keep(a)] if drop else a[np.isfinite(a)]
-    b = b[iqr_keep(b)] if drop else b[np.isfinite(b)]
-    if len(a) < 2 or len(b) < 2:
-        return {"p": float("nan"), "mean_reduction_pct": float("nan"), "median_reduction_pct": float("nan")}
-    return {"p": float(ranksums(a, b).pvalue),
-            "mean_reduction_pct": float(100 * (1 - np.mean(a) / np.mean(b))),
-            "median_reduction_pct": float(100 * (1 - np.median(a) / np.median(b)))}
 
 
 def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[str, tuple[str, ...]],
@@ -269,7 +215,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
                   "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2)}
                  for r in runs],
     }
-    from .study_figures import draw_figures
+    from .figures import draw_figures
 
     with output_folder(out, force) as tmp:
         write_json(tmp / "results.json", _clean(results))

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .crowd import CrowdStatistics  # noqa: E402
+from .stats import CrowdStatistics  # noqa: E402
 
 
 def _boxes(ax, data: list[np.ndarray], labels: list[str], ylabel: str) -> None:
@@ -29,7 +29,7 @@ def _boxes(ax, data: list[np.ndarray], labels: list[str], ylabel: str) -> None:
 def draw_figures(out: Path, runs: list, conditions: tuple[str, ...], stats: CrowdStatistics,
                  missing_conditions: tuple[str, ...], levels: list) -> dict[str, str]:
     """Write the study's figures into ``out``; returns {caption: file name}."""
-    from .evaluate import iqr_keep, pooled
+    from .stats import iqr_keep, pooled
 
     seqs = tuple(sorted({r.sequence for r in runs}))
     figures = {}

@@ -20,11 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from .geometry import EDGES, Dimensions, project_cuboid
-from .likelihood import BEHIND_CAMERA_PX, FrameLines
-
-BOUNDS = ((-30.0, 30.0), (-4.0, 4.0), (1.0, 140.0), (0.0, np.pi), (500.0, 1000.0))
-"""The paper's bounds: x, y, z [m], yaw [rad], f [px]."""
+from ..geometry import EDGES, Dimensions, project_cuboid
+from .likelihood import BEHIND_CAMERA_PX
+from .observations import BOUNDS, FrameLines, check_config
 
 
 class BaselineConfig(NamedTuple):
@@ -35,6 +33,10 @@ class BaselineConfig(NamedTuple):
     random_starts: int = 64
     restarts: int = 5
     """Candidate starts (best by cost) from which L-BFGS-B runs."""
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming the first field out of its range."""
+        check_config(self, {"yaw_starts": 1, "random_starts": 0, "restarts": 1}, positive=())
 
 
 class BaselineFit(NamedTuple):

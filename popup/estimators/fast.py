@@ -23,7 +23,7 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from .geometry import EDGE_FACES, EDGES, Dimensions  # noqa: E402
+from ..geometry import EDGE_FACES, EDGES, Dimensions  # noqa: E402
 from .likelihood import BEHIND_CAMERA_PX, robust_terms  # noqa: E402
 
 BLOCK = 256

@@ -1,0 +1,205 @@
+"""Annotations in, 3D tracks out: the outlier filter followed by one estimator.
+
+:func:`reconstruct` is the entry point behind ``popup reconstruct``.  Every
+target gets a state for every frame of the video: ``ok`` or
+``underdetermined``, never dropped.  All targets share one camera, so when
+``f`` is unknown the ``pf`` method estimates it once from all of them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from ..annotations import Annotations, Target
+from ..errors import InputError
+from ..files import write_json
+from ..filtering import FilterReport, filter_outliers
+from ..geometry import Camera
+from ..tracks import OK, UNDERDETERMINED, Track, Tracks, save_tracks
+from .baseline import BaselineConfig, fit_frame
+from .engine import Kernels, kernels
+from .observations import FrameLines, frame_lines
+from .paper_pf import PaperPFConfig, estimate_frame
+from .pf import PFConfig, estimate_target, focal_search
+
+
+class Reconstruction(NamedTuple):
+    tracks: Tracks
+    filtering: FilterReport
+
+    def summary(self) -> list[str]:
+        c = self.filtering
+        out = [f"outlier filter: dropped {len(c.dropped_sets)} of {c.sets_total} annotation sets, "
+               f"{len(c.dropped_lines)} of {c.lines_total} lines"]
+        for t in self.tracks.tracks:
+            n_ok = sum(s == OK for s in t.status)
+            out.append(f"{t.target}: {n_ok} of {len(t.status)} frames estimated"
+                       + ("" if n_ok == len(t.status) else f", {len(t.status) - n_ok} underdetermined"))
+        out.append(f"focal length: {self.tracks.camera.f:.1f} px")
+        return out
+
+
+def save_reconstruction(result: Reconstruction, annotations: Path, out: Path) -> tuple[Path, Path]:
+    """Write ``out/tracks.json`` (naming its annotations, relative to it) and ``out/filtering.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    params = {**result.tracks.params, "annotations": os.path.relpath(Path(annotations).resolve(), out.resolve())}
+    save_tracks(result.tracks._replace(params=params), out / "tracks.json")
+    write_json(out / "filtering.json", result.filtering.to_json())
+    return out / "tracks.json", out / "filtering.json"
+
+
+def _progress(total: int, enabled: bool, desc: str) -> tqdm:
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, leave=False)
+
+
+class Problem(NamedTuple):
+    """What every estimator is given: the targets with their lines by frame, and the shared camera."""
+
+    observations: list[tuple[Target, list[FrameLines]]]
+    f: float | None  # known focal length [px], or None to estimate it
+    cx: float
+    cy: float
+    seed: int
+    kernels: Kernels
+    progress: bool
+
+
+class Estimates(NamedTuple):
+    """Per target: states ``(n, 5)``, std ``(n, 5)``, ok ``(n,)``; the shared focal length and its std [px]."""
+
+    per_target: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    f: float | None
+    f_std: float
+
+
+def _baseline(problem: Problem, cfg: BaselineConfig) -> Estimates:
+    n_frames = len(problem.observations[0][1]) if problem.observations else 0
+    out = []
+    with _progress(len(problem.observations) * n_frames, problem.progress, "baseline") as bar:
+        for i, (target, obs) in enumerate(problem.observations):
+            rng = np.random.default_rng([problem.seed, i])
+            fits = []
+            for o in obs:
+                fits.append(fit_frame(o, target.dimensions, problem.f, problem.cx, problem.cy, cfg, rng))
+                bar.update()
+            out.append((np.array([ft.state for ft in fits]).reshape(-1, 5), np.full((len(obs), 5), np.nan),
+                        np.array([ft.ok for ft in fits], dtype=bool)))
+    return Estimates(out, problem.f, 0.0 if problem.f is not None else np.nan)
+
+
+def _paper_pf(problem: Problem, cfg: PaperPFConfig) -> Estimates:
+    n_frames = len(problem.observations[0][1]) if problem.observations else 0
+    out = []
+    with _progress(len(problem.observations) * n_frames, problem.progress, f"paper-pf w{cfg.window}") as bar:
+        for i, (target, obs) in enumerate(problem.observations):
+            rng = np.random.default_rng([problem.seed, i])
+            rows = []
+            for t in range(n_frames):
+                rows.append(estimate_frame(obs, t, target.dimensions, problem.f, problem.cx, problem.cy, cfg, rng,
+                                           problem.kernels))
+                bar.update()
+            out.append((np.array([r.state for r in rows]).reshape(-1, 5),
+                        np.array([r.std for r in rows]).reshape(-1, 5), np.array([r.ok for r in rows], dtype=bool)))
+    return Estimates(out, problem.f, 0.0 if problem.f is not None else np.nan)
+
+
+def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
+    f_use, f_std = problem.f, (0.0 if problem.f is not None else np.nan)
+    if problem.f is None and cfg.shared_focal:
+        usable = [(obs, t.dimensions) for t, obs in problem.observations if any(len(o.entries) for o in obs)]
+        if usable:
+            with _progress(len(usable), problem.progress, "pf focal length") as bar:
+                f_use, f_std, _, _ = focal_search(usable, problem.cx, problem.cy, cfg, problem.seed, problem.kernels)
+                bar.update(len(usable))
+    n_frames = len(problem.observations[0][1]) if problem.observations else 0
+    out = []
+    with _progress(len(problem.observations) * n_frames, problem.progress, "pf") as bar:
+        for i, (target, obs) in enumerate(problem.observations):
+            rng = np.random.default_rng([problem.seed, i])
+            est = estimate_target(obs, target.dimensions, f_use, problem.cx, problem.cy, cfg, rng, problem.kernels,
+                                  f_std)
+            out.append((est.states, est.std, est.ok))
+            bar.update(n_frames)
+    return Estimates(out, f_use, f_std)
+
+
+class Estimator(NamedTuple):
+    """One ``--method``: its configuration type and the function that runs it."""
+
+    config: type
+    run: Callable[[Problem, Any], Estimates]
+
+
+ESTIMATORS: dict[str, Estimator] = {
+    "pf": Estimator(PFConfig, _pf),
+    "paper-pf": Estimator(PaperPFConfig, _paper_pf),
+    "baseline": Estimator(BaselineConfig, _baseline),
+}
+"""The estimators by ``--method`` name; the command line takes its choices from here."""
+METHODS = tuple(ESTIMATORS)
+
+
+def method_config(method: str, options: Any = None, *, window: int | None = None,
+                  particles: int | None = None) -> Any:
+    """The configuration of ``method``: ``options`` (of the method's config type) or the default,
+    with ``particles`` and ``window`` (paper-pf) applied when given, validated."""
+    if method not in ESTIMATORS:
+        raise InputError(None, "--method", f"expected one of {', '.join(METHODS)}, found '{method}'")
+    kind = ESTIMATORS[method].config
+    if options is not None and not isinstance(options, kind):
+        raise TypeError(f"options for {method} must be a {kind.__name__}, not {type(options).__name__}")
+    cfg = options if options is not None else kind()
+    if particles is not None:
+        if "particles" not in cfg._fields:
+            raise InputError(None, "--particles", f"{method} has no particles")
+        cfg = cfg._replace(particles=particles)
+    if window is not None and "window" in cfg._fields:
+        cfg = cfg._replace(window=window)
+    cfg.validate()
+    return cfg
+
+
+def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = None, particles: int | None = None,
+                seed: int = 0, engine: str = "auto", progress: bool = True,
+                options: PFConfig | PaperPFConfig | BaselineConfig | None = None) -> Reconstruction:
+    """Filter outliers and estimate every target's per-frame state with ``method``.
+
+    ``options`` (of the method's config type) overrides its configuration (the evaluation's ablations);
+    ``particles`` and ``window`` (paper-pf), when given, override its fields.
+    """
+    cfg = method_config(method, options, window=window, particles=particles)
+    clean, report = filter_outliers(ann)
+    W, H = ann.video.image_size
+    problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
+                      ann.camera.cy, seed, kernels(engine), progress)
+    est = ESTIMATORS[method].run(problem, cfg)
+    params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
+
+    tracks = []
+    frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
+    times = np.array([fr.time for fr in ann.video.frames])
+    for (target, obs), (states, std, ok) in zip(problem.observations, est.per_target):
+        states = np.where(ok[:, None], states, np.nan)
+        tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(ok[:, None], std, np.nan),
+                            tuple(OK if k else UNDERDETERMINED for k in ok),
+                            np.array([len(o.entries) for o in obs], dtype=np.int64)))
+    f_shared = est.f
+    if f_shared is None:
+        # Per-frame estimates of f (baseline, paper-pf, pf without a shared f): report their median.
+        fs = np.concatenate([states[ok, 4] for states, _, ok in est.per_target]) if est.per_target else np.array([])
+        f_shared = float(np.median(fs)) if len(fs) else np.nan
+    camera = Camera(float(f_shared), ann.camera.cx, ann.camera.cy, W, H)
+    return Reconstruction(Tracks(method, params, camera, tuple(tracks)), report)
+
+
+def _params(method: str, cfg: Any) -> dict[str, Any]:
+    """The configuration written into ``tracks.json``'s ``params``."""
+    if method == "paper-pf":
+        return {"particles": cfg.particles, "window": cfg.window, "sigma_px": cfg.sigma_px}
+    return dict(cfg._asdict())

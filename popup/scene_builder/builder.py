@@ -1,0 +1,208 @@
+"""The scene builder: camera-frame tracks to a world-frame :class:`~popup.scene.Scene`.
+
+:func:`build_scene` is the entry point.  It
+
+1. sets the scene clock (``rate`` [Hz] over the span of the usable states);
+2. places the camera in the world frame of :mod:`popup.geometry` (origin on
+   the ground under the camera at the first frame, +x its forward direction
+   on the ground, z up), :mod:`popup.scene_builder.placement`:
+
+   - *static camera* (a traffic camera): at ``camera_height`` [m] above the
+     ground with the given ``pitch`` / ``roll`` [rad], or with the attitude
+     that puts the bottom faces of all tracked boxes on one ground plane
+     (least squares, with a weak pull towards a level camera so that a
+     degenerate layout stays level);
+   - *moving camera*: from per-frame ego poses, a KITTI ``oxts`` file (chained
+     through the sequence's ``calib`` file to camera 2) or a pose CSV
+     (:mod:`popup.poses`); the ego vehicle then becomes an actor;
+
+3. turns each track into an :class:`~popup.scene.Actor`
+   (:mod:`popup.scene_builder.actors`): the annotated states are moved to
+   the world, the front/back ambiguity of dimension lines is resolved from
+   the direction of travel, and position and unwrapped yaw are resampled to
+   the scene rate with monotone cubic (PCHIP) interpolation, which is
+   continuous in velocity and never overshoots between frames; speed (along
+   the heading) and yaw rate are its derivatives, and the world-frame
+   uncertainty is interpolated linearly between annotated frames;
+
+4. lays a road (:mod:`popup.scene_builder.roads`: a straight, flat road whose
+   lanes cover every actor's path, or the user's SUMO network / OpenDRIVE
+   file) and runs the scene's own collision analysis
+   (:func:`popup.scene_builder.collisions.scene_collisions`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InputError
+from ..geometry import Camera, homogeneous, world_from_camera_rotation
+from ..poses import EgoPoses
+from ..scene import Actor, CameraTrack, Road, Scene, save_scene
+from ..tracks import Track, Tracks, load_tracks
+from .actors import ego_actor, track_actor
+from .collisions import scene_collisions
+from .placement import estimate_attitude, interpolate_poses, level_frame, ok_states, read_ego_poses
+from .roads import generated_road, road_from_file
+
+KITTI_CAMERA_HEIGHT = 1.65
+"""Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
+
+
+class Clock(NamedTuple):
+    """Scene times [s] and the matching fractional source frames; the tracks' (time, frame) keys."""
+
+    times: NDArray[np.float64]
+    frames: NDArray[np.float64]
+    key_times: NDArray[np.float64]
+    key_frames: NDArray[np.float64]
+
+
+class Placement(NamedTuple):
+    """The camera in the world: its pose at every scene time, a pose lookup for track times, the ego."""
+
+    world_from_camera: NDArray[np.float64]  # (n, 4, 4) at the scene times
+    at_times: Any  # (t (m,)) -> (m, 4, 4)
+    ego: Actor | None
+    info: dict[str, Any]
+
+
+def scene_clock(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, NDArray]], rate: float) -> Clock:
+    """Scene times at ``rate`` [Hz] over the usable states' span, and the source frame at each."""
+    t_all = np.concatenate([k[1] for k in usable])
+    t0, t1 = float(t_all.min()), float(t_all.max())
+    steps = int(math.floor((t1 - t0) * rate + 1e-6)) + 1
+    times = t0 + np.arange(steps) / rate
+    frame_of: dict[float, float] = {}
+    for tr in tracks.tracks:
+        for t, f in zip(tr.times, tr.frames):
+            frame_of.setdefault(float(t), float(f))
+    ft = np.array(sorted(frame_of))
+    ff = np.array([frame_of[t] for t in ft])
+    frames = np.interp(times, ft, ff) if len(ft) > 1 else np.full(steps, ff[0])
+    return Clock(times, frames, ft, ff)
+
+
+def static_placement(tracks: Tracks, clock: Clock, camera_height: float, pitch: float | None,
+                     roll: float | None) -> Placement:
+    """A fixed camera ``camera_height`` [m] above the ground; pitch/roll [rad] given or fitted to the boxes."""
+    ground = "given"
+    if pitch is None or roll is None:
+        est_pitch, est_roll = estimate_attitude(tracks, camera_height)
+        ground = "estimated"
+        pitch = est_pitch if pitch is None else pitch
+        roll = est_roll if roll is None else roll
+    pose = homogeneous(world_from_camera_rotation(pitch, roll), np.array([0.0, 0.0, camera_height]))
+    info = {"camera": "static", "camera_height": camera_height, "pitch": pitch, "roll": roll, "attitude": ground}
+    return Placement(np.repeat(pose[None], len(clock.times), axis=0),
+                     lambda t_key: np.repeat(pose[None], len(t_key), axis=0), None, info)
+
+
+def moving_placement(poses: EgoPoses, clock: Clock, camera_height: float | None) -> Placement:
+    """A camera moving with the ego vehicle, from its per-frame poses, levelled at the first scene time."""
+    height = KITTI_CAMERA_HEIGHT if camera_height is None else camera_height
+    interpolate_poses(poses, np.concatenate([clock.frames, clock.key_frames]))  # raises when poses fall short
+    level = level_frame(interpolate_poses(poses, clock.frames[:1])[0], height)
+    at_scene = level @ interpolate_poses(poses, clock.frames)
+
+    def at_times(t_key: NDArray) -> NDArray:
+        return level @ interpolate_poses(poses, np.interp(t_key, clock.key_times, clock.key_frames))
+
+    info = {"camera": "moving", "ego_poses": str(poses.path), "camera_height": height}
+    return Placement(at_scene, at_times, ego_actor(at_scene, clock.times, height), info)
+
+
+def _check_arguments(rate: float, camera_height: float | None, ego_poses: object) -> None:
+    if not math.isfinite(rate) or rate <= 0:
+        raise InputError(None, "--rate", f"expected a positive rate [Hz], found {rate}")
+    if camera_height is not None and (not math.isfinite(camera_height) or camera_height <= 0):
+        raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {camera_height}")
+    if ego_poses is None and camera_height is None:
+        raise InputError(None, "--camera-height", "a static camera needs its height above the ground")
+
+
+def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: float | None = None,
+                roll: float | None = None, ego_poses: EgoPoses | Path | None = None, rate: float = 10.0,
+                road: Road | Path | None = None, source: dict[str, Any] | None = None,
+                tracks_path: Path | None = None) -> Scene:
+    """A world-frame scene from camera-frame tracks.
+
+    Parameters
+    ----------
+    camera_height : float, optional
+        Camera height above the ground [m]; required for a static camera,
+        for a moving one it defaults to :data:`KITTI_CAMERA_HEIGHT`.
+    pitch, roll : float, optional
+        Static camera attitude [rad] (pitch positive looking down, as in
+        :func:`popup.geometry.world_from_camera_rotation`); estimated from the
+        tracks' bottom faces when not given.
+    ego_poses : EgoPoses or path, optional
+        Per-frame camera poses (a moving camera); see :func:`read_ego_poses`.
+    rate : float
+        Scene rate [Hz].
+    road : Road or path, optional
+        A SUMO ``.net.xml`` or OpenDRIVE ``.xodr``; default a generated road.
+    """
+    _check_arguments(rate, camera_height, ego_poses)
+    usable = [k for k in ((tr, *ok_states(tr)) for tr in tracks.tracks) if len(k[1])]
+    if not usable:
+        raise InputError(tracks_path, "tracks", "no usable states: every state is underdetermined")
+    clock = scene_clock(tracks, usable, rate)
+    f_est = tracks.camera.f
+    if not math.isfinite(f_est):
+        f_est = float(np.nanmedian(np.concatenate([k[2][:, 4] for k in usable])))
+    intrinsics = Camera(float(f_est), tracks.camera.cx, tracks.camera.cy, tracks.camera.width, tracks.camera.height)
+
+    if ego_poses is None:
+        assert camera_height is not None  # _check_arguments
+        place = static_placement(tracks, clock, camera_height, pitch, roll)
+    else:
+        poses = ego_poses if isinstance(ego_poses, EgoPoses) else read_ego_poses(Path(ego_poses))
+        place = moving_placement(poses, clock, camera_height)
+
+    cars = [a for a in (track_actor(tr, place.at_times(t_key), np.arange(len(t_key)), clock.times)
+                        for tr, t_key, _, _ in usable) if a is not None]
+    actors: list[Actor] = cars + ([place.ego] if place.ego is not None else [])
+
+    if road is None:
+        the_road = generated_road(actors)
+    elif isinstance(road, Road):
+        the_road = road
+    else:
+        the_road = road_from_file(Path(road))
+
+    src = {"tracks": None if tracks_path is None else str(tracks_path), "method": tracks.method,
+           "params": tracks.params, "fps": _fps(clock.key_times, clock.key_frames), **place.info, **(source or {})}
+    cam = place.world_from_camera
+    return Scene(float(rate), clock.times, clock.frames, CameraTrack(intrinsics, cam[:, :3, 3], cam[:, :3, :3]),
+                 tuple(actors), the_road, scene_collisions(actors, clock.times), src)
+
+
+def _fps(times: NDArray, frames: NDArray) -> float | None:
+    if len(times) < 2 or times[-1] <= times[0]:
+        return None
+    return round(float((frames[-1] - frames[0]) / (times[-1] - times[0])), 6)
+
+
+def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None = None,
+                    ego_poses: Path | None = None, pitch_deg: float | None = None, roll_deg: float | None = None,
+                    rate: float = 10.0, road: Path | None = None, calib: Path | None = None) -> Path:
+    """``popup scene``: read tracks, build the scene, write ``out`` atomically; angles in degrees."""
+    tracks = load_tracks(tracks_path)
+    for name, value in (("--pitch", pitch_deg), ("--roll", roll_deg)):
+        if value is not None and (not math.isfinite(value) or abs(value) >= 90):
+            raise InputError(None, name, f"expected an angle in (-90, 90) degrees, found {value}")
+    poses = read_ego_poses(ego_poses, calib) if ego_poses is not None else None
+    scene = build_scene(tracks, camera_height=camera_height,
+                        pitch=None if pitch_deg is None else math.radians(pitch_deg),
+                        roll=None if roll_deg is None else math.radians(roll_deg),
+                        ego_poses=poses, rate=rate, road=road,
+                        # Recorded relative to the scene file, so the pair can move together.
+                        tracks_path=Path(os.path.relpath(Path(tracks_path).resolve(), Path(out).resolve().parent)))
+    return save_scene(scene, out)

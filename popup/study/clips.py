@@ -1,0 +1,183 @@
+"""KITTI clips for the study: the paper's target rule, the clip's truth, and its simulated crowd.
+
+The paper's protocol on KITTI: 10 frames at 2 fps (every 5th frame of the 10 Hz
+video) with one moving Car or Van per clip; :func:`select_target` makes the
+paper's choice deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..annotations import (
+    save_annotations,
+)
+from ..errors import InputError
+from ..geometry import (
+    Camera,
+    Dimensions,
+    cuboid_corners,
+)
+from ..kitti import KittiLabels, read_kitti_calib, read_labels, read_oxts_poses, sequence_paths, truth_tracks
+from ..tracks import Tracks, save_tracks
+from .crowd import KITTI_FPS, CrowdModel, CrowdSimulation, Distractor, Visibility, simulate_crowd_detail
+
+SAMPLED_FRAMES = 10
+SAMPLE_STEP = 5
+"""The paper's protocol on KITTI: 10 frames at 2 fps, i.e. every 5th frame of the 10 Hz video."""
+TARGET_KINDS = ("Car", "Van")
+DISTRACTOR_KINDS = ("Car", "Van", "Truck")
+MIN_TRAVEL_M = 3.0
+"""A target is *moving* when its bottom centre travels more than this in the world over the sampled span [m]."""
+
+
+class TargetChoice(NamedTuple):
+    """The target selected in one clip (``track_id`` None when the clip is excluded) and why.
+
+    ``excluded`` lists every other Car/Van track with the reason it was not chosen.
+    """
+
+    sequence: str
+    track_id: int | None
+    frames: tuple[int, ...]
+    reason: str
+    excluded: tuple[tuple[int, str], ...]
+
+
+class KittiClip(NamedTuple):
+    """Everything the simulator needs about one clip, read once."""
+
+    sequence: str
+    camera: Camera
+    choice: TargetChoice
+    truth: Tracks | None
+    visibility: dict[tuple[str, int], Visibility]
+    distractors: dict[int, tuple[Distractor, ...]]
+    frame_images: dict[int, Path]
+
+
+def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
+    """The paper's target rule, made deterministic.
+
+    Candidates are Car/Van tracks labelled in all 10 frames ``s, s+5, ..., s+45``
+    for some start ``s`` (the earliest such ``s`` is used) that are *moving*:
+    their bottom centre travels more than :data:`MIN_TRAVEL_M` in the world
+    between the first and last sampled frame (ego motion removed with the oxts
+    poses).  Of the candidates, the one with the tallest median 2D box over its
+    sampled frames (the most visible vehicle) is chosen; ties go to the lowest id.
+    """
+    span = SAMPLE_STEP * (SAMPLED_FRAMES - 1)
+    candidates, excluded = [], []
+    kinds = np.isin(labels.kind, TARGET_KINDS)
+    for tid in np.unique(labels.track_id[kinds]):
+        rows = labels.select(kinds & (labels.track_id == tid))
+        labelled = set(rows.frame.tolist())
+        starts = [s for s in sorted(labelled) if all(s + k * SAMPLE_STEP in labelled for k in range(SAMPLED_FRAMES))]
+        if not starts:
+            excluded.append((int(tid), f"not labelled in {SAMPLED_FRAMES} frames at 2 fps "
+                                       f"(labelled frames {rows.frame.min()}-{rows.frame.max()}, {len(labelled)} in all)"))
+            continue
+        frames = tuple(starts[0] + k * SAMPLE_STEP for k in range(SAMPLED_FRAMES))
+        ends = [int(np.flatnonzero(rows.frame == fr)[0]) for fr in (frames[0], frames[-1])]
+        world = [world_from_cam0[fr] @ np.append(rows.location[k], 1.0) for fr, k in zip((frames[0], frames[-1]), ends)]
+        travel = float(np.linalg.norm(world[1][:3] - world[0][:3]))
+        if travel <= MIN_TRAVEL_M:
+            excluded.append((int(tid), f"not moving ({travel:.1f} m in {span / KITTI_FPS:.1f} s)"))
+            continue
+        sampled = np.isin(rows.frame, frames)
+        height = float(np.median(rows.bbox[sampled, 3] - rows.bbox[sampled, 1]))
+        candidates.append((-height, int(tid), frames, travel))
+    if not candidates:
+        return TargetChoice(sequence, None, (), "no moving Car/Van labelled in 10 frames at 2 fps", tuple(excluded))
+    candidates.sort()
+    neg_h, tid, frames, travel = candidates[0]
+    for h, other, _, _ in candidates[1:]:
+        excluded.append((other, f"moving, but smaller (median box {-h:.0f} px vs {-neg_h:.0f} px)"))
+    reason = (f"{labels.kind[labels.track_id == tid][0]}, moves {travel:.1f} m, median box height {-neg_h:.0f} px, "
+              f"frames {frames[0]}-{frames[-1]}")
+    return TargetChoice(sequence, tid, frames, reason, tuple(sorted(excluded)))
+
+
+def check_sequence(kitti_root: str | Path, sequence: str):
+    root = Path(kitti_root)
+    if not root.is_dir():
+        raise InputError(root, "--kitti", "no such KITTI tracking folder")
+    try:
+        seq = f"{int(sequence):04d}"
+    except ValueError:
+        raise InputError(None, "--sequence", f"expected a sequence number like 0004, found '{sequence}'") from None
+    paths = sequence_paths(root, seq)
+    for p in (paths.labels, paths.calib, paths.oxts):
+        if not p.is_file():
+            raise InputError(p, "--sequence", f"sequence {seq} not found (missing {p.parent.name}/{p.name})")
+    return seq, paths
+
+
+def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None = None,
+              frames: list[int] | None = None) -> KittiClip:
+    """Read one KITTI clip, select its target (or use ``track_ids`` at ``frames``) and gather
+    the truth, KITTI visibility, distractor vehicles and frame images."""
+    seq, paths = check_sequence(kitti_root, sequence)
+    labels = read_labels(paths.labels)
+    calib = read_kitti_calib(paths.calib)
+    cam2_from_cam0 = np.eye(4)
+    cam2_from_cam0[:3, 3] = calib.t_cam2
+    poses = read_oxts_poses(paths.oxts, paths.calib).world_from_camera @ cam2_from_cam0  # world from camera 0
+    choice = select_target(labels, poses, seq)
+    if track_ids is None:
+        track_ids = [] if choice.track_id is None else [choice.track_id]
+        frames = list(choice.frames)
+    if not track_ids:
+        return KittiClip(seq, calib.camera, choice, None, {}, {}, {})
+    truth = truth_tracks(labels, calib, track_ids, frames, fps=KITTI_FPS)
+    visibility, distractors, images = {}, {}, {}
+    for fr in frames:
+        here = labels.select(labels.frame == fr)
+        for tid, trunc, occ in zip(here.track_id, here.truncated, here.occluded):
+            if tid in track_ids:
+                visibility[(f"kitti-{tid}", fr)] = Visibility(float(trunc), int(occ))
+        others = np.isin(here.kind, DISTRACTOR_KINDS) & ~np.isin(here.track_id, track_ids)
+        found = []
+        for k in np.flatnonzero(others):
+            state = np.append(here.location[k] + calib.t_cam2, here.rotation_y[k])
+            dims = Dimensions(*here.dimensions[k])
+            if np.all(cuboid_corners(*state, dims)[:, 2] > 0.5):
+                found.append(Distractor(state, dims))
+        distractors[fr] = tuple(found)
+        image = paths.images / f"{fr:06d}.png"
+        if image.is_file():
+            images[fr] = image
+    return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images)
+
+
+def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:
+    """Simulated crowd work on a loaded clip (its target must have been found)."""
+    if clip.truth is None:
+        raise InputError(None, f"sequence {clip.sequence}", f"no target: {clip.choice.reason}")
+    cam = clip.truth.camera
+    return simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
+                                 frame_images=clip.frame_images, visibility=clip.visibility,
+                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}")
+
+
+def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Path, *, seed: int = 0,
+                            self_filter: float | None = None) -> list[Path]:
+    """``popup simulate-crowd``: write simulated ``annotations`` to ``out`` and ``truth.json`` beside it.
+
+    ``self_filter`` forces that fraction of entries self-filtered (the
+    missing-annotation study).  Returns the paths written.
+    """
+    if self_filter is not None and not 0.0 <= self_filter < 1.0:
+        raise InputError(None, "--self-filter", f"expected a fraction in [0, 1), found {self_filter}")
+    clip = load_clip(kitti_root, sequence)
+    sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), seed)
+    out = Path(out)
+    truth_path = out.parent / "truth.json"
+    save_annotations(sim.annotations, out)
+    save_tracks(clip.truth, truth_path)
+    return [out, truth_path]
