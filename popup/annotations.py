@@ -7,6 +7,7 @@ the file and the JSON path.  Coordinates are source-image pixels.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -17,17 +18,23 @@ from .errors import InputError
 from .files import read_json, write_json
 from .geometry import ENTRIES, Dimensions
 from .jsondoc import JsonDoc, check_format, image_size
+from .lens import Distortion, parse_distortion
 
 FORMAT = "popup.annotations/1"
 
 
 class DimensionLine(NamedTuple):
-    """One drawn line: ``entry`` indexes ENTRIES, ``points`` is ``(2, 2)`` [px]."""
+    """One drawn line: ``entry`` indexes ENTRIES, ``points`` is ``(2, 2)`` [px].
+
+    ``closer_end`` (0, 1 or None) is the worker's answer to "is this end closer to the camera";
+    ``front_end`` (length lines only; 0, 1 or None) to "which end is the front of the vehicle".
+    """
 
     entry: int
     points: NDArray[np.float64]
     closer_end: int | None = None
     seconds: float | None = None
+    front_end: int | None = None
 
 
 class Skip(NamedTuple):
@@ -41,7 +48,8 @@ class Skip(NamedTuple):
 class Submission(NamedTuple):
     """One worker's annotation set for one target in one frame.
 
-    ``crop`` is ``[x0, y0, x1, y1]`` [px] or None when no box was drawn.
+    ``crop`` is ``[x0, y0, x1, y1]`` [px] or None when no box was drawn; ``visible`` False when the
+    worker said the target is not in this frame (then there is no crop and there are no lines).
     """
 
     worker: str
@@ -50,6 +58,7 @@ class Submission(NamedTuple):
     crop: NDArray[np.float64] | None
     lines: tuple[DimensionLine, ...]
     skips: tuple[Skip, ...] = ()
+    visible: bool = True
 
 
 class Frame(NamedTuple):
@@ -68,11 +77,18 @@ class Video(NamedTuple):
 
 
 class CameraSpec(NamedTuple):
-    """Known intrinsics: ``f`` [px] or None to estimate it; principal point [px]."""
+    """What is known of the camera: ``f`` [px] or None to estimate it; principal point [px]; and, when known,
+    its attitude over the ground (``pitch`` [rad, positive looking down], ``roll`` [rad]), its ``height``
+    above the ground [m], whether it ``moving`` (None: not said), and its lens ``distortion``."""
 
     f: float | None
     cx: float
     cy: float
+    pitch: float | None = None
+    roll: float | None = None
+    height: float | None = None
+    moving: bool | None = None
+    distortion: Distortion | None = None
 
 
 class Target(NamedTuple):
@@ -93,107 +109,147 @@ class Annotations(NamedTuple):
         return {fr.index: fr for fr in self.video.frames}
 
 
+def _parse_video(v: JsonDoc, base: Path) -> Video:
+    width, height = image_size(v["image_size"])
+    frames = []
+    seen: set[int] = set()
+    for fd in v["frames"].items():
+        index = fd["index"].integer()
+        if index in seen:
+            raise fd["index"].fail(f"duplicate frame index {index}")
+        seen.add(index)
+        image = fd.get("image")
+        frames.append(Frame(index, fd["time"].number(), base / image.str() if image else None))
+    if not frames:
+        raise v["frames"].fail("expected at least one frame")
+    frames.sort(key=lambda fr: fr.index)
+    return Video(v["id"].str(), v["fps"].number(positive=True), (width, height), tuple(frames))
+
+
+def _parse_camera(c: JsonDoc, size: tuple[int, int]) -> CameraSpec:
+    f, cx, cy = c.get("f"), c.get("cx"), c.get("cy")
+    pitch, roll, height, moving, lens = (c.get(k) for k in ("pitch", "roll", "height", "moving", "distortion"))
+    angles = []
+    for d in (pitch, roll):
+        a = d.number() if d else None
+        if a is not None and not abs(a) < math.pi / 2:
+            raise d.fail(f"expected an angle in (-90, 90) degrees, in radians, found {a}")  # type: ignore[union-attr]
+        angles.append(a)
+    if moving is not None and not isinstance(moving.value, bool):
+        raise moving.fail("expected true, false or null")
+    return CameraSpec(
+        f.number(positive=True) if f else None,
+        cx.number() if cx else size[0] / 2.0,
+        cy.number() if cy else size[1] / 2.0,
+        angles[0], angles[1],
+        height.number(positive=True) if height else None,
+        bool(moving.value) if moving is not None else None,
+        parse_distortion(lens.value, c.file, lens.path) if lens is not None else None,
+    )
+
+
+def _parse_targets(td_list: JsonDoc) -> tuple[Target, ...]:
+    targets: list[Target] = []
+    for td in td_list.items():
+        tid = td["id"].str()
+        if any(t.id == tid for t in targets):
+            raise td["id"].fail(f"duplicate target id '{tid}'")
+        d = td["dimensions"]
+        targets.append(Target(tid, Dimensions(*(d[k].number(positive=True) for k in ENTRIES))))
+    if not targets:
+        raise td_list.fail("expected at least one target")
+    return tuple(targets)
+
+
+def _parse_crop(cd: JsonDoc, size: tuple[int, int]) -> NDArray[np.float64]:
+    box = cd.items()
+    if len(box) != 4:
+        raise cd.fail("expected [x0, y0, x1, y1]")
+    crop = np.array([b.number() for b in box])
+    if not (crop[0] < crop[2] and crop[1] < crop[3]):
+        raise cd.fail("expected x0 < x1 and y0 < y1")
+    if crop[0] < 0 or crop[1] < 0 or crop[2] > size[0] or crop[3] > size[1]:
+        raise cd.fail(f"crop box outside the {size[0]}x{size[1]} image")
+    return crop
+
+
+def _end(d: JsonDoc | None) -> int | None:
+    """An answer naming one end of a line: 0, 1 or null."""
+    if d is None:
+        return None
+    end = d.integer()
+    if end not in (0, 1):
+        raise d.fail("expected 0, 1 or null")
+    return end
+
+
+def _parse_line(ld: JsonDoc, size: tuple[int, int]) -> DimensionLine | Skip:
+    name = ld["entry"].str()
+    if name not in ENTRIES:
+        raise ld["entry"].fail(f"unknown entry '{name}' (expected length, width or height)")
+    entry = ENTRIES.index(name)
+    sec = ld.get("seconds")
+    seconds = sec.number(nonnegative=True) if sec else None
+    skipped = ld.get("skipped")
+    if skipped is not None and skipped.value is True:
+        reason = ld.get("reason")
+        return Skip(entry, reason.str() if reason else "other", seconds)
+    pts = ld["points"].items()
+    if len(pts) != 2:
+        raise ld["points"].fail("expected two endpoints [[x0, y0], [x1, y1]]")
+    points = np.array([p.point() for p in pts])
+    if np.any(points < 0) or np.any(points[:, 0] > size[0]) or np.any(points[:, 1] > size[1]):
+        raise ld["points"].fail(f"endpoint outside the {size[0]}x{size[1]} image")
+    if np.hypot(*(points[1] - points[0])) < 1e-6:
+        raise ld["points"].fail("zero-length line")
+    front = ld.get("front_end")
+    if front is not None and entry != 0:
+        raise front.fail("only a length line has a front end")
+    return DimensionLine(entry, points, _end(ld.get("closer_end")), seconds, _end(front))
+
+
+def _parse_submission(sd: JsonDoc, frames: set[int], targets: set[str], size: tuple[int, int]) -> Submission:
+    worker = sd["worker"].str()
+    frame = sd["frame"].integer()
+    if frame not in frames:
+        raise sd["frame"].fail(f"unknown frame {frame}")
+    target = sd["target"].str()
+    if target not in targets:
+        raise sd["target"].fail(f"unknown target '{target}'")
+    vd = sd.get("visible")
+    if vd is not None and not isinstance(vd.value, bool):
+        raise vd.fail("expected true or false")
+    visible = vd is None or bool(vd.value)
+    cd = sd.get("crop")
+    crop = _parse_crop(cd, size) if cd is not None else None
+    parsed = [_parse_line(ld, size) for ld in sd["lines"].items()]
+    lines = tuple(x for x in parsed if isinstance(x, DimensionLine))
+    if not visible and (lines or crop is not None):
+        raise sd.fail("a target marked not visible has no crop and no lines")
+    return Submission(worker, frame, target, crop, lines, tuple(x for x in parsed if isinstance(x, Skip)), visible)
+
+
 def parse_annotations(doc: Any, source: Path | None = None) -> Annotations:
     """Validate a parsed ``popup.annotations/1`` document."""
     if not isinstance(doc, dict):
         raise InputError(source, "$", "expected a JSON object")
     check_format(doc, source, "popup.annotations")
     root = JsonDoc(source, doc)
-    base = source.parent if source is not None else Path(".")
-
-    v = root["video"]
-    width, height = image_size(v["image_size"])
-    frames = []
-    seen_frames: set[int] = set()
-    for fd in v["frames"].items():
-        index = fd["index"].integer()
-        if index in seen_frames:
-            raise fd["index"].fail(f"duplicate frame index {index}")
-        seen_frames.add(index)
-        image = fd.get("image")
-        frames.append(Frame(index, fd["time"].number(), base / image.str() if image else None))
-    if not frames:
-        raise v["frames"].fail("expected at least one frame")
-    frames.sort(key=lambda fr: fr.index)
-    video = Video(v["id"].str(), v["fps"].number(positive=True), (width, height), tuple(frames))
-
-    c = root["camera"]
-    f = c.get("f")
-    cx, cy = c.get("cx"), c.get("cy")
-    camera = CameraSpec(
-        f.number(positive=True) if f else None,
-        cx.number() if cx else width / 2.0,
-        cy.number() if cy else height / 2.0,
-    )
-
-    targets = []
-    for td in root["targets"].items():
-        tid = td["id"].str()
-        if any(t.id == tid for t in targets):
-            raise td["id"].fail(f"duplicate target id '{tid}'")
-        d = td["dimensions"]
-        dims = Dimensions(*(d[k].number(positive=True) for k in ENTRIES))
-        targets.append(Target(tid, dims))
-    if not targets:
-        raise root["targets"].fail("expected at least one target")
-    target_ids = {t.id for t in targets}
-
+    video = _parse_video(root["video"], source.parent if source is not None else Path("."))
+    camera = _parse_camera(root["camera"], video.image_size)
+    targets = _parse_targets(root["targets"])
+    frames, ids = {fr.index for fr in video.frames}, {t.id for t in targets}
     submissions = []
     seen: set[tuple[str, int, str]] = set()
     for sd in root["submissions"].items():
-        worker = sd["worker"].str()
-        frame = sd["frame"].integer()
-        if frame not in seen_frames:
-            raise sd["frame"].fail(f"unknown frame {frame}")
-        target = sd["target"].str()
-        if target not in target_ids:
-            raise sd["target"].fail(f"unknown target '{target}'")
-        key = (worker, frame, target)
+        sub = _parse_submission(sd, frames, ids, video.image_size)
+        key = (sub.worker, sub.frame, sub.target)
         if key in seen:
-            raise sd.fail(f"duplicate submission by worker '{worker}' for frame {frame}, target '{target}'")
+            raise sd.fail(f"duplicate submission by worker '{sub.worker}' for frame {sub.frame}, "
+                          f"target '{sub.target}'")
         seen.add(key)
-        crop = None
-        cd = sd.get("crop")
-        if cd is not None:
-            box = cd.items()
-            if len(box) != 4:
-                raise cd.fail("expected [x0, y0, x1, y1]")
-            crop = np.array([b.number() for b in box])
-            if not (crop[0] < crop[2] and crop[1] < crop[3]):
-                raise cd.fail("expected x0 < x1 and y0 < y1")
-            if crop[0] < 0 or crop[1] < 0 or crop[2] > width or crop[3] > height:
-                raise cd.fail(f"crop box outside the {width}x{height} image")
-        lines, skips = [], []
-        for ld in sd["lines"].items():
-            name = ld["entry"].str()
-            if name not in ENTRIES:
-                raise ld["entry"].fail(f"unknown entry '{name}' (expected length, width or height)")
-            entry = ENTRIES.index(name)
-            sec = ld.get("seconds")
-            seconds = sec.number(nonnegative=True) if sec else None
-            skipped = ld.get("skipped")
-            if skipped is not None and skipped.value is True:
-                reason = ld.get("reason")
-                skips.append(Skip(entry, reason.str() if reason else "other", seconds))
-                continue
-            pts = ld["points"].items()
-            if len(pts) != 2:
-                raise ld["points"].fail("expected two endpoints [[x0, y0], [x1, y1]]")
-            points = np.array([p.point() for p in pts])
-            if np.any(points < 0) or np.any(points[:, 0] > width) or np.any(points[:, 1] > height):
-                raise ld["points"].fail(f"endpoint outside the {width}x{height} image")
-            if np.hypot(*(points[1] - points[0])) < 1e-6:
-                raise ld["points"].fail("zero-length line")
-            ce = ld.get("closer_end")
-            closer = None
-            if ce is not None:
-                closer = ce.integer()
-                if closer not in (0, 1):
-                    raise ce.fail("expected 0, 1 or null")
-            lines.append(DimensionLine(entry, points, closer, seconds))
-        submissions.append(Submission(worker, frame, target, crop, tuple(lines), tuple(skips)))
-
-    return Annotations(video, camera, tuple(targets), tuple(submissions), source)
+        submissions.append(sub)
+    return Annotations(video, camera, targets, tuple(submissions), source)
 
 
 def load_annotations(path: str | Path) -> Annotations:
@@ -219,6 +275,8 @@ def annotations_to_json(ann: Annotations, relative_to: Path | None = None) -> di
                                "closer_end": ln.closer_end}
         if ln.seconds is not None:
             out["seconds"] = round(ln.seconds, 3)
+        if ln.front_end is not None:
+            out["front_end"] = ln.front_end
         return out
 
     def skip_json(sk: Skip) -> dict[str, Any]:
@@ -235,7 +293,7 @@ def annotations_to_json(ann: Annotations, relative_to: Path | None = None) -> di
             "image_size": list(ann.video.image_size),
             "frames": [{"index": fr.index, "time": round(fr.time, 6), **image_ref(fr.image)} for fr in ann.video.frames],
         },
-        "camera": {"f": ann.camera.f, "cx": ann.camera.cx, "cy": ann.camera.cy},
+        "camera": camera_json(ann.camera),
         "targets": [{"id": t.id, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions)))} for t in ann.targets],
         "submissions": [
             {
@@ -244,10 +302,22 @@ def annotations_to_json(ann: Annotations, relative_to: Path | None = None) -> di
                 "target": s.target,
                 "crop": None if s.crop is None else np.round(s.crop, 3).tolist(),
                 "lines": [line_json(ln) for ln in s.lines] + [skip_json(sk) for sk in s.skips],
+                **({} if s.visible else {"visible": False}),
             }
             for s in ann.submissions
         ],
     }
+
+
+def camera_json(camera: CameraSpec) -> dict[str, Any]:
+    """The ``camera`` block: f, cx, cy, and each optional field only where it is known."""
+    out: dict[str, Any] = {"f": camera.f, "cx": camera.cx, "cy": camera.cy}
+    for key in ("pitch", "roll", "height", "moving"):
+        if getattr(camera, key) is not None:
+            out[key] = getattr(camera, key)
+    if camera.distortion is not None:
+        out["distortion"] = camera.distortion.to_json()
+    return out
 
 
 def save_annotations(ann: Annotations, path: str | Path) -> None:

@@ -242,12 +242,7 @@ def _rows(d: JsonDoc, n: int, width: int) -> NDArray[np.float64]:
     return out
 
 
-def parse_scene(doc: Any, source: Path | None = None) -> Scene:
-    """Validate a parsed ``popup.scene/1`` document; a relative road file resolves against the file's folder."""
-    if not isinstance(doc, dict):
-        raise InputError(source, "$", "expected a JSON object")
-    check_format(doc, source, "popup.scene")
-    root = JsonDoc(source, doc)
+def _parse_clock(root: JsonDoc) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
     rate = root["rate"].number(positive=True)
     n = len(root["times"].items())
     if n == 0:
@@ -257,9 +252,10 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
         raise root["times"].fail("expected numbers")
     if n > 1 and not np.allclose(np.diff(times), 1.0 / rate, atol=1e-5):
         raise root["times"].fail(f"expected times spaced 1/rate = {1.0 / rate:g} s apart")
-    frames = _column(root["frames"], n)
+    return rate, times, _column(root["frames"], n)
 
-    c = root["camera"]
+
+def _parse_camera(c: JsonDoc, n: int) -> CameraTrack:
     intr = Camera(c["f"].number(positive=True), c["cx"].number(), c["cy"].number(), *image_size(c["image_size"]))
     position = _rows(c["position"], n, 3)
     rot_rows = c["rotation"].items()
@@ -269,38 +265,37 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
     bad = np.flatnonzero(~np.all(np.isclose(rotation @ rotation.transpose(0, 2, 1), np.eye(3), atol=1e-5),
                                  axis=(1, 2)) | (np.linalg.det(rotation) < 0))
     if len(bad):
-        raise InputError(source, f"camera.rotation[{bad[0]}]", "expected a rotation matrix")
+        raise InputError(c.file, f"camera.rotation[{bad[0]}]", "expected a rotation matrix")
+    return CameraTrack(intr, position, rotation)
 
-    actors = []
-    for ad in root["actors"].items():
-        aid = ad["id"].str()
-        if any(a.id == aid for a in actors):
-            raise ad["id"].fail(f"duplicate actor id '{aid}'")
-        kind = ad["kind"].str()
-        if kind not in (CAR, EGO):
-            raise ad["kind"].fail(f"expected 'car' or 'ego', found '{kind}'")
-        d = ad["dimensions"]
-        dims = Dimensions(*(d[k].number(positive=True) for k in ENTRIES))
-        pres_items = ad["present"].items()
-        if len(pres_items) != n:
-            raise ad["present"].fail(f"expected {n} booleans (one per scene time), found {len(pres_items)}")
-        if any(not isinstance(v.value, bool) for v in pres_items):
-            raise ad["present"].fail("expected booleans")
-        present = np.array([v.value for v in pres_items], dtype=bool)
-        pose = np.stack([_column(ad[k], n, present) for k in POSE_FIELDS], axis=1)
-        speed = _column(ad["speed"], n, present)
-        yaw_rate = _column(ad["yaw_rate"], n, present)
-        std = np.full((n, 3), np.nan)
-        sd = ad.get("std")
-        if sd is not None:
-            for j, name in enumerate(STD_FIELDS):
-                if sd.get(name) is not None:
-                    std[:, j] = _column(sd[name], n)
-        actors.append(Actor(aid, kind, dims, present, np.where(present[:, None], pose, np.nan),
-                            np.where(present, speed, np.nan), np.where(present, yaw_rate, np.nan),
-                            np.where(present[:, None], std, np.nan)))
 
-    r = root["road"]
+def _parse_actor(ad: JsonDoc, n: int) -> Actor:
+    kind = ad["kind"].str()
+    if kind not in (CAR, EGO):
+        raise ad["kind"].fail(f"expected 'car' or 'ego', found '{kind}'")
+    d = ad["dimensions"]
+    dims = Dimensions(*(d[k].number(positive=True) for k in ENTRIES))
+    pres_items = ad["present"].items()
+    if len(pres_items) != n:
+        raise ad["present"].fail(f"expected {n} booleans (one per scene time), found {len(pres_items)}")
+    if any(not isinstance(v.value, bool) for v in pres_items):
+        raise ad["present"].fail("expected booleans")
+    present = np.array([v.value for v in pres_items], dtype=bool)
+    pose = np.stack([_column(ad[k], n, present) for k in POSE_FIELDS], axis=1)
+    speed = _column(ad["speed"], n, present)
+    yaw_rate = _column(ad["yaw_rate"], n, present)
+    std = np.full((n, 3), np.nan)
+    sd = ad.get("std")
+    if sd is not None:
+        for j, name in enumerate(STD_FIELDS):
+            if sd.get(name) is not None:
+                std[:, j] = _column(sd[name], n)
+    return Actor(ad["id"].str(), kind, dims, present, np.where(present[:, None], pose, np.nan),
+                 np.where(present, speed, np.nan), np.where(present, yaw_rate, np.nan),
+                 np.where(present[:, None], std, np.nan))
+
+
+def _parse_road(r: JsonDoc, source: Path | None) -> Road:
     pts = r["centerline"].items()
     if len(pts) < 2:
         raise r["centerline"].fail("expected at least two points")
@@ -314,20 +309,38 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
     lanes = [r[k].integer() for k in ("lanes_left", "lanes_right")]
     if min(lanes) < 0 or sum(lanes) == 0:
         raise r.fail("expected non-negative lane counts, at least one lane")
-    road = Road(centerline, r["lane_width"].number(positive=True), lanes[0], lanes[1], road_path)
+    return Road(centerline, r["lane_width"].number(positive=True), lanes[0], lanes[1], road_path)
 
-    ids = {a.id for a in actors}
+
+def _parse_collisions(root: JsonDoc, ids: set[str]) -> tuple[Collision, ...]:
     collisions = []
     for cd in root["collisions"].items():
         pair = [v.str() for v in cd["actors"].items()]
         if len(pair) != 2 or not set(pair) <= ids:
             raise cd["actors"].fail("expected two ids of actors in this scene")
         collisions.append(Collision(cd["time"].number(), (pair[0], pair[1]), np.array(cd["position"].point())))
+    return tuple(collisions)
+
+
+def parse_scene(doc: Any, source: Path | None = None) -> Scene:
+    """Validate a parsed ``popup.scene/1`` document; a relative road file resolves against the file's folder."""
+    if not isinstance(doc, dict):
+        raise InputError(source, "$", "expected a JSON object")
+    check_format(doc, source, "popup.scene")
+    root = JsonDoc(source, doc)
+    rate, times, frames = _parse_clock(root)
+    camera = _parse_camera(root["camera"], len(times))
+    actors: list[Actor] = []
+    for ad in root["actors"].items():
+        if any(a.id == ad["id"].str() for a in actors):
+            raise ad["id"].fail(f"duplicate actor id '{ad['id'].str()}'")
+        actors.append(_parse_actor(ad, len(times)))
+    road = _parse_road(root["road"], source)
+    collisions = _parse_collisions(root, {a.id for a in actors})
     src = doc.get("source") or {}
     if not isinstance(src, dict):
         raise root["source"].fail("expected an object")
-    return Scene(rate, times, frames, CameraTrack(intr, position, rotation), tuple(actors), road,
-                 tuple(collisions), src)
+    return Scene(rate, times, frames, camera, tuple(actors), road, collisions, src)
 
 
 def load_scene(path: str | Path) -> Scene:

@@ -43,6 +43,25 @@ def test_the_design_example_reads_and_round_trips(tmp_path):
     assert annotations_to_json(again) == annotations_to_json(ann)
 
 
+def test_the_optional_camera_and_worker_fields_read_and_round_trip(tmp_path):
+    doc = valid_doc()
+    doc["camera"].update(pitch=0.26, roll=-0.01, height=6.5, moving=False,
+                         distortion={"model": "fisheye", "coefficients": [0.05, -0.01, 0.0, 0.001]})
+    doc["submissions"][0]["lines"][0]["front_end"] = 1
+    doc["submissions"].append({"worker": "w02", "frame": 5, "target": "car-1", "visible": False, "lines": []})
+    ann = parse_annotations(doc)
+    cam = ann.camera
+    assert (cam.pitch, cam.roll, cam.height, cam.moving) == (0.26, -0.01, 6.5, False)
+    assert cam.distortion.model == "fisheye" and list(cam.distortion.coefficients) == [0.05, -0.01, 0.0, 0.001]
+    assert ann.submissions[0].lines[0].front_end == 1 and not ann.submissions[1].visible
+    path = tmp_path / "a.json"
+    save_annotations(ann, path)
+    assert annotations_to_json(load_annotations(path)) == annotations_to_json(ann)
+    # A file without the new fields writes none of them (it means what it meant).
+    plain = annotations_to_json(parse_annotations(valid_doc()))
+    assert plain["camera"] == valid_doc()["camera"] and "front_end" not in plain["submissions"][0]["lines"][0]
+
+
 def test_cx_cy_default_to_the_image_centre():
     doc = valid_doc()
     del doc["camera"]["cx"], doc["camera"]["cy"]
@@ -82,6 +101,19 @@ BAD = [
     (("submissions", 0, "target"), "car-9", r"submissions\[0\].target", "unknown target 'car-9'"),
     (("submissions", 0, "lines", 0, "closer_end"), 2, "closer_end", "0, 1 or null"),
     (("video", "fps"), "ten", "video.fps", "expected a number"),
+    # The optional camera pose and lens (issue 10) and the worker's front answer and "not visible" (issue 11).
+    (("camera", "pitch"), math.radians(95), "camera.pitch", r"\(-90, 90\) degrees"),
+    (("camera", "roll"), -math.pi / 2, "camera.roll", r"\(-90, 90\) degrees"),
+    (("camera", "height"), -6.5, "camera.height", "positive"),
+    (("camera", "moving"), "yes", "camera.moving", "true, false or null"),
+    (("camera", "distortion"), {"model": "opencv", "coefficients": [0.1, 0.0]}, "camera.distortion.coefficients",
+     "5 coefficients"),
+    (("camera", "distortion"), {"model": "kannala", "coefficients": [0, 0, 0, 0]}, "camera.distortion.model",
+     "unknown distortion model"),
+    (("submissions", 0, "lines", 0, "front_end"), 3, "front_end", "0, 1 or null"),
+    (("submissions", 0, "lines", 1, "front_end"), 0, r"lines\[1\].front_end", "only a length line"),
+    (("submissions", 0, "visible"), False, r"submissions\[0\]", "not visible has no crop"),
+    (("submissions", 0, "visible"), "no", r"submissions\[0\].visible", "true or false"),
 ]
 
 
