@@ -65,7 +65,7 @@ def count(db: Path | str) -> int:
 
 def test_healthz_and_requester_auth(served):
     server, tokens, _ = served
-    assert httpx.get(server.url + "/healthz").json() == {"ok": True, "schema": 1}
+    assert httpx.get(server.url + "/healthz").json() == {"ok": True, "schema": 2}
     for path in ("/api/jobs", "/api/jobs/j1", "/api/jobs/j1/annotations", "/api/jobs/j1/workers"):
         for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Bearer {tokens['w01']}"},
                         {"Authorization": server.token}):
@@ -167,7 +167,10 @@ def test_idempotent_retry_and_conflict(served):
     assert ann.targets[0].dimensions.length == pytest.approx(4.63)
     # the status the requester page shows
     st = httpx.get(server.url + "/api/jobs/j1", headers={"Authorization": f"Bearer {server.token}"}).json()
-    assert st["done"] == 1 and st["assigned"] == 2 and st["per_worker"]["w01"] == {"assigned": 1, "done": 1}
+    assert st["done"] == 1 and st["assigned"] == 2
+    assert {k: st["per_worker"]["w01"][k] for k in ("assigned", "done", "revoked")} == {"assigned": 1, "done": 1,
+                                                                                        "revoked": False}
+    assert st["per_worker"]["w01"]["last_seen"] > 0
     assert st["time_per_entry"]["length"]["median_s"] == 3.5
     assert st["skips"] == [{"worker": "w01", "frame": 0, "target": "car-1", "entry": "height",
                             "reason": "<script>alert(1)</script>"}]
@@ -235,3 +238,232 @@ def test_vehicle_knowledge_base():
     assert all(VEHICLES[m].label in VEHICLES["sedan"].source for m in sedans)
     np.testing.assert_allclose(VEHICLES["sedan"].dimensions,
                                np.median([VEHICLES[m].dimensions for m in sedans], axis=0), atol=0.005)
+
+
+# --- issue 11/14: pointing at targets, conflicts, rejecting, revoking, closing, links, failed creates -----------
+
+SCENE = Path(__file__).parents[1] / "scenes" / "kitti-0001" / "frames"
+LABELS = Path(__file__).parent / "data" / "kitti_0001" / "label_02" / "0001.txt"
+
+
+def kitti_box(track: int, frame: int) -> list[float]:
+    for line in LABELS.read_text().splitlines():
+        r = line.split()
+        if int(r[0]) == frame and int(r[1]) == track:
+            return [float(v) for v in r[6:10]]
+    raise KeyError((track, frame))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def fresh(request, tmp_path):
+    """A new job on kitti-0001 (7 frames at 2 fps, two targets pointed at on frame 0), one worker doing all."""
+    db = tmp_path / "popup.db" if request.param == "sqlite" else fresh_postgres_database()
+    b4, b6 = (",".join(f"{v:g}" for v in kitti_box(t, 0)) for t in (4, 6))
+    assert main(["job", "create", "--db", str(db), "--frames", str(SCENE), "--every", "5", "--target",
+                 f"kitti-4=car@0:{b4}", "--target", f"kitti-6=car@0:{b6}", "--workers", "2", "--assignment", "all",
+                 "--id", "k", "--store", str(tmp_path / "frames"), "--url", "https://popup.example.org"]) == 0
+    tokens = {w["name"]: w["token"] for w in Database(db).workers("k")}
+    with ServerProcess(db, log=tmp_path / "server.log") as server:
+        yield server, tokens, db
+
+
+def req(server, method, path, **kw):
+    return httpx.request(method, server.url + path, headers={"Authorization": f"Bearer {server.token}"}, **kw)
+
+
+def assignments(server, token):
+    r = httpx.get(f"{server.url}/task/{token}/api/assignments")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_targets_followed_hidden_and_ranged(fresh, capsys):
+    from popup.annotate.following import iou
+
+    server, tokens, db = fresh
+    assert main(["job", "targets", "--db", str(db), "k", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    t4 = next(t for t in rep["targets"] if t["id"] == "kitti-4")
+    assert [f["frame"] for f in t4["frames"]] == [0, 5, 10, 15, 20, 25, 30]
+    ious = [iou(f["box"], kitti_box(4, f["frame"])) for f in t4["frames"]]
+    print("\nkitti-4 hint IoU per sampled frame: " + " ".join(f"{v:.2f}" for v in ious))
+    assert min(ious) >= 0.5 and t4["frames"][0]["state"] == "marked"
+    # the requester says kitti-6 is hidden on frame 20 and leaves after frame 25: never asked there
+    assert req(server, "POST", "/api/jobs/k/targets/kitti-6/hidden", json={"frame": 20, "hidden": True}).status_code == 200
+    r = req(server, "POST", "/api/jobs/k/targets/kitti-6/range", json={"first": None, "last": 25})
+    assert r.status_code == 200
+    frames6 = {f["frame"]: f for f in r.json()["frames"]}
+    assert frames6[20]["box"] is None and frames6[20]["state"] == "hidden"
+    assert frames6[30]["box"] is None and frames6[30]["state"] == "outside"
+    a = assignments(server, tokens["w01"])["assignments"]
+    asked = {(x["index"], x["target"]) for x in a}
+    assert (20, "kitti-6") not in asked and (30, "kitti-6") not in asked and (20, "kitti-4") in asked
+    assert len(a) == 14 - 2 and all(x["hint"] is not None for x in a)
+    st = req(server, "GET", "/api/jobs/k").json()
+    assert st["assigned"] == 2 * 12 and st["not_asked_absent"] == 2 * 2
+    # a submission for a target the requester has marked absent is refused
+    frame20 = next(x["frame"] for x in a if x["index"] == 20)
+    r = httpx.post(f"{server.url}/task/{tokens['w01']}/api/submissions",
+                   json={"id": secrets.token_hex(8), "frame": frame20, "target": "kitti-6", "not_visible": True})
+    assert r.status_code == 409 and "not in this frame" in r.json()["error"]
+    # a correction on frame 30 becomes an anchor; bad boxes are refused
+    assert req(server, "POST", "/api/jobs/k/targets/kitti-4/box", json={"frame": 30, "box": kitti_box(4, 30)}
+               ).json()["frames"][-1]["state"] == "marked"
+    for bad in ([10, 10, 5, 20], [0, 0, 2000, 20], [1, 2, 3]):
+        assert req(server, "POST", "/api/jobs/k/targets/kitti-4/box", json={"frame": 5, "box": bad}).status_code == 422
+    assert req(server, "POST", "/api/jobs/k/targets/kitti-4/box", json={"frame": 7, "box": [1, 1, 50, 50]}
+               ).status_code == 422  # not a sampled frame
+    assert req(server, "POST", "/api/jobs/k/targets/nope/box", json={"frame": 5, "box": None}).status_code == 404
+
+
+def test_not_visible_and_front_end(fresh):
+    server, tokens, db = fresh
+    a = assignments(server, tokens["w01"])["assignments"]
+    url = f"{server.url}/task/{tokens['w01']}/api/submissions"
+    r = httpx.post(url, json={"id": secrets.token_hex(8), "frame": a[0]["frame"], "target": a[0]["target"],
+                              "not_visible": True, "seconds": 1.25})
+    assert r.status_code == 201
+    b = body(a[1]["frame"], target=a[1]["target"])
+    b["lines"][0]["front_end"] = 1
+    assert httpx.post(url, json=b).status_code == 201
+    bad = body(a[2]["frame"], target=a[2]["target"])
+    bad["lines"][1]["front_end"] = 0  # a width line has no front
+    assert httpx.post(url, json=bad).status_code == 422
+    both = {"id": secrets.token_hex(8), "frame": a[2]["frame"], "target": a[2]["target"], "not_visible": True,
+            "crop": [1, 1, 20, 20]}
+    assert httpx.post(url, json=both).status_code == 422
+    doc = req(server, "GET", "/api/jobs/k/annotations").json()
+    ann = parse_annotations(doc)
+    nv = next(s for s in ann.submissions if s.frame == a[0]["index"] and s.target == a[0]["target"])
+    assert nv.crop is None and nv.lines == () and [(k.entry, k.reason) for k in nv.skips] == [
+        (0, "not visible"), (1, "not visible"), (2, "not visible")]
+    assert not any("front_end" in ln for s in doc["submissions"] for ln in s["lines"])
+    stored = req(server, "GET", "/api/jobs/k/submissions").json()["submissions"]
+    assert [s["not_visible"] for s in stored if s["target"] == a[0]["target"] and s["frame"] == a[0]["index"]] == [True]
+    drawn = next(s for s in stored if s["id"] == b["id"])
+    assert drawn["lines"][0]["front_end"] == 1
+
+
+def test_same_id_different_body_is_a_conflict(fresh):
+    server, tokens, db = fresh
+    a = assignments(server, tokens["w01"])["assignments"][0]
+    url = f"{server.url}/task/{tokens['w01']}/api/submissions"
+    b = body(a["frame"], target=a["target"])
+    assert httpx.post(url, json=b).status_code == 201
+    assert httpx.post(url, json=b).status_code == 200  # a retry
+    other = json.loads(json.dumps(b))
+    other["lines"][0]["points"] = [[700, 265], [760, 240]]  # a second tab's different lines, same id
+    r = httpx.post(url, json=other)
+    assert r.status_code == 409 and "different lines" in r.json()["error"]
+    (s,) = [s for s in Database(db).submissions("k") if s["id"] == b["id"]]
+    assert s["body"]["lines"][0]["points"] == [[720, 265], [760, 240]]
+
+
+def test_reject_revoke_close(fresh, tmp_path, capsys):
+    server, tokens, db = fresh
+    a1 = assignments(server, tokens["w01"])["assignments"]
+    a2 = assignments(server, tokens["w02"])["assignments"]
+    ids = []
+    for tok, a in (("w01", a1[0]), ("w02", a2[0]), ("w02", a2[1])):
+        b = body(a["frame"], target=a["target"])
+        assert httpx.post(f"{server.url}/task/{tokens[tok]}/api/submissions", json=b).status_code == 201
+        ids.append(b["id"])
+    # reject one over the API, all of w02's with the CLI
+    r = req(server, "POST", f"/api/submissions/{ids[0]}/reject", json={"reason": "wrong vehicle"})
+    assert r.status_code == 200
+    assert req(server, "POST", "/api/submissions/nosuchsubmission/reject", json={"reason": "x"}).status_code == 404
+    assert main(["job", "reject", "--db", str(db), "k", ids[1], "--reason", "lines off the car"]) == 0
+    r = req(server, "GET", "/api/jobs/k/annotations")
+    assert r.headers["x-popup-left-out"] == "2" and len(r.json()["submissions"]) == 1
+    left = req(server, "GET", "/api/jobs/k/left-out").json()["left_out"]
+    assert {lo["id"]: lo["why"] for lo in left} == {ids[0]: "rejected by the requester: wrong vehicle",
+                                                    ids[1]: "rejected by the requester: lines off the car"}
+    out = tmp_path / "ann.json"
+    capsys.readouterr()
+    assert main(["job", "export", "--db", str(db), "k", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "1 submissions" in text and "left out 2" in text and "wrong vehicle" in text
+    assert len(json.loads(out.read_text())["submissions"]) == 1
+    assert main(["job", "reject", "--db", str(db), "k", "nosuch", "--reason", "x"]) == 2
+    # revoke w02: its page is a page for a person, its API a 410
+    assert main(["job", "revoke", "--db", str(db), "k", "w02"]) == 0
+    page = httpx.get(f"{server.url}/task/{tokens['w02']}")
+    assert page.status_code == 410 and page.headers["content-type"].startswith("text/html")
+    assert "withdrawn" in page.text
+    assert httpx.get(f"{server.url}/task/{tokens['w02']}/api/assignments").status_code == 410
+    b = body(a2[2]["frame"], target=a2[2]["target"])
+    assert httpx.post(f"{server.url}/task/{tokens['w02']}/api/submissions", json=b).status_code == 410
+    # close the job: the rest of w01's work is refused with a clear status
+    assert req(server, "POST", "/api/jobs/k/close").status_code == 200
+    assert assignments(server, tokens["w01"])["closed"] is True
+    b = body(a1[1]["frame"], target=a1[1]["target"])
+    r = httpx.post(f"{server.url}/task/{tokens['w01']}/api/submissions", json=b)
+    assert r.status_code == 410 and "closed" in r.json()["error"]
+    assert req(server, "GET", "/api/jobs/k").json()["closed"] is True
+    assert main(["job", "close", "--db", str(db), "k"]) == 0  # closing twice is fine
+
+
+def test_links_from_the_configured_url_only(fresh, capsys):
+    server, tokens, db = fresh
+    r = httpx.get(server.url + "/api/jobs/k/workers",
+                  headers={"Authorization": f"Bearer {server.token}", "Host": "evil.example.com"})
+    assert r.status_code == 200
+    links = [w["link"] for w in r.json()["workers"]]
+    assert links == [f"https://popup.example.org/task/{tokens[n]}" for n in ("w01", "w02")]
+    capsys.readouterr()
+    assert main(["job", "links", "--db", str(db), "k"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == f"w01: https://popup.example.org/task/{tokens['w01']}"
+    assert main(["job", "links", "--db", str(db), "k", "--url", "http://10.0.0.5:9000/"]) == 0
+    assert capsys.readouterr().out.splitlines()[1] == f"w02: http://10.0.0.5:9000/task/{tokens['w02']}"
+
+
+def test_bad_link_is_a_page_for_a_person(served):
+    server, _, _ = served
+    r = httpx.get(server.url + "/task/nosuchtoken123")
+    assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
+    assert "does not work" in r.text and "{" not in r.text.split("<body>")[1]
+    assert "script-src 'self'" in r.headers["content-security-policy"]
+
+
+def test_external_submit_only_to_a_platform(served):
+    server, tokens, _ = served
+    base = f"{server.url}/task/{tokens['w01']}/api/assignments"
+    r = httpx.get(base, params={"assignmentId": "A1", "turkSubmitTo": "https://workersandbox.mturk.com"})
+    assert r.json()["external_submit"] == "https://workersandbox.mturk.com/mturk/externalSubmit"
+    r = httpx.get(base, params={"assignmentId": "A1", "turkSubmitTo": "https://evil.example.com"})
+    assert r.status_code == 422
+    r = httpx.get(base, params={"assignmentId": "ASSIGNMENT_ID_NOT_AVAILABLE", "hitId": "H1"})
+    assert r.json()["preview"] is True
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("car-1=car@0:1,2,3", "expected ID=MODEL@FRAME"),
+    ("car-1=car@0:50,50,10,60", "expected x0 < x1"),
+    ("car-1=car@0:1000,100,1300,200", "outside the 1242x375 image"),
+    ("car-1=car@40:10,10,50,50", "outside the sampled frames"),
+])
+def test_failed_create_leaves_nothing(tmp_path, capsys, spec, message):
+    db = tmp_path / "new.db"
+    store = tmp_path / "store"
+    assert main(["job", "create", "--db", str(db), "--frames", str(SCENE), "--every", "10", "--target", spec,
+                 "--id", "x", "--store", str(store)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not db.exists() and not Path(str(db) + "-wal").exists() and not (store / "x").exists()
+    assert main(["job", "create", "--db", str(db), "--frames", str(tmp_path / "none"), "--target", "a=car"]) == 2
+    assert not db.exists()
+
+
+def test_stored_invalid_submission_is_named_and_left_out(served):
+    """A row the export's rules refuse (written by an older Popup) no longer blocks the whole job."""
+    server, tokens, db = served
+    d = Database(db)
+    frame = frames_of(server, tokens["w02"])[0]["frame"]
+    bad = {"crop": [10.0, 10.0, 10.0, 20.0], "lines": body(frame)["lines"]}
+    bad["lines"][2] = {"entry": "height", "skipped": True, "reason": "occluded"}
+    d.add_submission("oldbadrow1", tokens["w02"], frame, "car-1", bad)
+    r = req(server, "GET", "/api/jobs/j1/annotations")
+    assert r.status_code == 200 and r.headers["x-popup-left-out"] == "1"
+    assert all(s["worker"] != "w02" for s in r.json()["submissions"])
+    (lo,) = req(server, "GET", "/api/jobs/j1/left-out").json()["left_out"]
+    assert lo["id"] == "oldbadrow1" and "crop" in lo["why"] and "x0 < x1" in lo["why"]

@@ -69,6 +69,8 @@ class Worker:
         return tuple(self.page.evaluate(f"popupTask.toClient('{kind}', {x}, {y})"))
 
     def drag(self, kind: str, a, b) -> None:
+        canvas = {"crop": "#crop-canvas", "preview": "#preview-canvas", "draw": "#draw-canvas"}[kind]
+        self.page.locator(canvas).scroll_into_view_if_needed()  # as a person scrolls to see what they draw on
         m = self.page.mouse
         m.move(*self.at(kind, *a))
         m.down()
@@ -81,28 +83,38 @@ class Worker:
     def answer(self, k: int, value: str) -> None:
         self.page.locator(f"input[name=closer-{k}][value='{value}']").check()
 
+    def front(self, k: int, value: str) -> None:
+        self.page.locator(f"input[name=front-{k}][value='{value}']").check()
 
-def start_job(tmp: Path, workers: int, frames_dir: Path) -> tuple[ServerProcess, dict[str, str], Path]:
+
+def start_job(tmp: Path, workers: int, frames_dir: Path, target: str = "car-1=3.772x1.612x1.405",
+              extra: tuple[str, ...] = ()) -> tuple[ServerProcess, dict[str, str], Path]:
     db = tmp / "popup.db"
-    assert main(["job", "create", "--db", str(db), "--frames", str(frames_dir), "--target", "car-1=3.772x1.612x1.405",
+    assert main(["job", "create", "--db", str(db), "--frames", str(frames_dir), "--target", target,
                  "--workers", str(workers), "--assignment", "all", "--id", "kitti", "--focal", "721.5377",
-                 "--cx", "609.5593", "--cy", "172.854"]) == 0
+                 "--cx", "609.5593", "--cy", "172.854", "--store", str(tmp / "frames")]) == 0
     tokens = {w["name"]: w["token"] for w in Database(db).workers("kitti")}
-    return ServerProcess(db, log=tmp / "server.log").start(), tokens, db
+    return ServerProcess(db, log=tmp / "server.log", extra=extra).start(), tokens, db
+
+
+def requester_get(server: ServerProcess, path: str) -> dict:
+    import httpx
+
+    r = httpx.get(server.url + path, headers={"Authorization": f"Bearer {server.token}"})
+    assert r.status_code == 200, r.text
+    return r.json()
 
 
 def export(server: ServerProcess) -> dict:
-    import httpx
-
-    r = httpx.get(server.url + "/api/jobs/kitti/annotations", headers={"Authorization": f"Bearer {server.token}"})
-    assert r.status_code == 200
-    return r.json()
+    return requester_get(server, "/api/jobs/kitti/annotations")
 
 
 def test_worker_flow(chrome, tmp_path):
     shots = tmp_path / "screenshots"
     shots.mkdir()
-    server, tokens, db = start_job(tmp_path, 1, DATA / "image_02" / "0001")
+    _, bbox0, *_ = truth(0)
+    hint = ",".join(f"{v:.0f}" for v in bbox0)
+    server, tokens, db = start_job(tmp_path, 1, DATA / "image_02" / "0001", target=f"car-1=3.772x1.612x1.405@0:{hint}")
     try:
         page = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
         w = Worker(page, shots)
@@ -112,6 +124,10 @@ def test_worker_flow(chrome, tmp_path):
         w.shot("instructions")
         page.click("#start")
         page.wait_for_selector("#step1:not(.hidden)")
+        # the target is outlined (the requester's box) and the picture zoomed on it
+        assert page.evaluate("popupTask.current().hint") == pytest.approx(list(np.round(bbox0)), abs=0.01)
+        assert page.evaluate("popupTask.view().zoom") >= 2
+        assert "Frame 1 of 2, vehicle 1 of 1" in page.locator("#progress").inner_text()
         corners, bbox, *_ = truth(0)
         crop = [bbox[0] - 4, bbox[1] - 4, bbox[2] + 4, bbox[3] + 4]
         w.crop([crop[0] + 30, crop[1] + 20, crop[2] - 30, crop[3] - 20])  # a first, too small box
@@ -136,9 +152,12 @@ def test_worker_flow(chrome, tmp_path):
         page.wait_for_selector("#modal:not(.hidden)")
         w.drag("draw", length[0][0], length[0][1])
         w.answer(0, "0")
+        assert page.locator("#modal-save").is_disabled()  # the front question is not answered yet
+        w.front(0, "1")
         slip = length[2][1] + np.array([12.0, -9.0])  # second line drawn with a slip at its far end...
         w.drag("draw", length[2][0], slip)
         w.answer(1, "null")
+        w.front(1, "null")
         w.shot("length-drawn")
         w.drag("draw", slip, length[2][1])  # ...and adjusted by dragging that end dot
         w.shot("length-adjusted")
@@ -161,7 +180,7 @@ def test_worker_flow(chrome, tmp_path):
         assert page.locator("#open-height").inner_text() == "Height: cannot draw"
         w.shot("ready-to-submit")
         page.click("#submit")
-        page.wait_for_function("document.querySelector('#task-title').textContent.startsWith('Frame 2 of 2')")
+        page.wait_for_function("document.querySelector('#task-title').textContent.startsWith('Frame 2 of 2, vehicle 1 of 1')")
         page.wait_for_selector("#step1:not(.hidden)")
         w.shot("next-frame")
 
@@ -177,6 +196,9 @@ def test_worker_flow(chrome, tmp_path):
         assert all(ln["seconds"] > 0 for ln in s["lines"])
         skips = [ln for ln in s["lines"] if ln.get("skipped")]
         assert skips == [{"entry": "height", "skipped": True, "reason": reason, "seconds": skips[0]["seconds"]}]
+        assert not any("front_end" in ln for ln in s["lines"])  # not in popup.annotations/1 (yet)
+        stored = requester_get(server, "/api/jobs/kitti/submissions")["submissions"][0]["lines"]
+        assert [ln.get("front_end") for ln in stored if ln["entry"] == "length"] == [1, None]
 
         # The requester sees progress and the reason as text, never as markup.
         req = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
@@ -223,6 +245,8 @@ def test_end_to_end_kitti_reconstruction(chrome, tmp_path):
                     seg = entry_edges(corners, entry)[e]
                     w.drag("draw", seg[0], seg[1])
                     w.answer(k, "null")
+                    if name == "length":
+                        w.front(k, "null")
                 page.click("#modal-save")
             page.click("#submit")
         page.wait_for_selector("#finish:not(.hidden)")

@@ -7,12 +7,28 @@ Routes
 ``GET /`` and ``GET /requester``
     The requester's page (asks for the requester token; ``#token=...`` in the URL fills it in).
 ``/api/...`` (``Authorization: Bearer <requester token>``)
-    ``GET /api/jobs``, ``GET /api/jobs/{id}`` (status), ``GET /api/jobs/{id}/workers`` (links),
-    ``GET /api/jobs/{id}/annotations`` (the ``popup.annotations/1`` document),
-    ``GET /api/frames/{frame id}`` (an image).
+    ``GET /api/jobs``, ``GET /api/jobs/{id}`` (status), ``GET /api/jobs/{id}/workers`` (links, last
+    activity, platform ids, completion codes), ``GET /api/jobs/{id}/annotations`` (the
+    ``popup.annotations/1`` document; header ``X-Popup-Left-Out``: how many submissions it leaves out),
+    ``GET /api/jobs/{id}/left-out`` (which, and why), ``GET /api/jobs/{id}/submissions`` (everything
+    stored: also each length line's ``front_end``, ``not_visible`` and ``rejected``),
+    ``GET /api/jobs/{id}/targets`` (per target and sampled frame: hint box or null, and its state),
+    ``POST .../targets/{target}/box`` ``{"frame": n, "box": [x0, y0, x1, y1] | null}`` (draw or correct
+    a target's box on a frame: the target is followed again), ``POST .../targets/{target}/hidden``
+    ``{"frame": n, "hidden": bool}``, ``POST .../targets/{target}/range`` ``{"first": n|null, "last": n|null}``,
+    ``POST /api/jobs/{id}/workers/{name}/revoke``, ``POST /api/jobs/{id}/close``,
+    ``POST /api/submissions/{id}/reject`` ``{"reason": text}``, ``GET /api/frames/{frame id}`` (an image).
 ``/task/{worker token}``
-    The worker's page; under it ``GET .../api/assignments``, ``GET .../api/frames/{frame id}``
-    (only frames assigned to that worker) and ``POST .../api/submissions``.
+    The worker's page (a page for a person when the link is bad or withdrawn); under it
+    ``GET .../api/assignments`` (only targets present in each frame, with the hint box; takes the crowd
+    platform's ``assignmentId``, ``hitId``, ``workerId``, ``turkSubmitTo``, ``PROLIFIC_PID``), ``GET
+    .../api/frames/{frame id}`` (only frames assigned to that worker) and ``POST .../api/submissions``.
+    A closed job or a withdrawn link answers 410.
+
+A stored length line may carry ``front_end`` (0 or 1: which endpoint is at the vehicle's front, the
+worker's answer; absent: not sure).  ``popup.annotations/1`` has no such field yet, so the export
+leaves it out; "not visible in this frame" is exported as the format allows: no crop and every entry
+skipped with reason ``not visible``.
 
 A rejected request stores nothing and gets a 4xx with ``{"error": message}``
 (:mod:`popup.annotate.validation` says what is accepted).  A submission
@@ -48,6 +64,15 @@ ROUTES = [
     Route("/api/jobs/{job}", h.guarded(h.api_job)),
     Route("/api/jobs/{job}/workers", h.guarded(h.api_workers)),
     Route("/api/jobs/{job}/annotations", h.guarded(h.api_annotations)),
+    Route("/api/jobs/{job}/left-out", h.guarded(h.api_left_out)),
+    Route("/api/jobs/{job}/submissions", h.guarded(h.api_submissions)),
+    Route("/api/jobs/{job}/targets", h.guarded(h.api_targets)),
+    Route("/api/jobs/{job}/targets/{target}/box", h.guarded(h.api_target_box), methods=["POST"]),
+    Route("/api/jobs/{job}/targets/{target}/hidden", h.guarded(h.api_target_hidden), methods=["POST"]),
+    Route("/api/jobs/{job}/targets/{target}/range", h.guarded(h.api_target_range), methods=["POST"]),
+    Route("/api/jobs/{job}/workers/{worker}/revoke", h.guarded(h.api_revoke), methods=["POST"]),
+    Route("/api/jobs/{job}/close", h.guarded(h.api_close), methods=["POST"]),
+    Route("/api/submissions/{submission}/reject", h.guarded(h.api_reject), methods=["POST"]),
     Route("/api/frames/{frame}", h.guarded(h.api_frame)),
     Route("/task/{token}", h.guarded(h.task_page)),
     Route("/task/{token}/api/assignments", h.guarded(h.w_assignments)),
@@ -57,10 +82,19 @@ ROUTES = [
 ]
 
 
-def create_app(db_target: str | Path) -> Starlette:
-    """The app over the database at ``db_target`` (SQLite path or PostgreSQL URL)."""
+def create_app(db_target: str | Path, public_url: str | None = None,
+               submit_origins: tuple[str, ...] = ()) -> Starlette:
+    """The app over the database at ``db_target`` (SQLite path or PostgreSQL URL).
+
+    ``public_url`` is where workers reach it (worker links are built from it,
+    or from the job's ``--url``, never from a request's Host header);
+    ``submit_origins`` are extra crowd-platform origins a task page may post
+    its final submit to (besides MTurk's two).
+    """
     db = open_db(db_target)
     app = Starlette(routes=ROUTES, exception_handlers={HTTPException: _not_found})
     app.state.db = db
     app.state.requester_token = db.requester_token()
+    app.state.public_url = public_url.rstrip("/") if public_url else None
+    app.state.submit_origins = tuple(o.rstrip("/") for o in submit_origins)
     return app

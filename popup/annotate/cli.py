@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import secrets
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -23,6 +24,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--db", default="popup.db", help="SQLite file (default popup.db) or postgresql:// URL")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--public-url", default=None,
+                   help="the address workers reach this server at (worker links are built from it, never from a "
+                        "request's Host header; default: each job's --url)")
+    p.add_argument("--allow-submit-to", action="append", default=[], metavar="ORIGIN",
+                   help="a crowd platform origin (besides MTurk's) a task page may post its final submit to")
     p.set_defaults(run=_run_serve)
 
     job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
@@ -39,9 +45,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="with --video: sampling rate in frames per second (default 2); "
                         "with a folder: the frame rate the images were taken at (default 10)")
     c.add_argument("--every", type=int, default=1, help="with a folder: keep every n-th image (default 1)")
-    c.add_argument("--target", action="append", required=True, metavar="ID=MODEL|ID=LxWxH",
+    c.add_argument("--target", action="append", required=True, metavar="ID=MODEL[@FRAME:x0,y0,x1,y1]",
                    help="a vehicle to annotate, e.g. car-1=toyota-corolla-2019 or car-1=3.9x1.6x1.5 (metres); "
-                        "repeat for several; 'popup job vehicles' lists the known models")
+                        "add @FRAME:x0,y0,x1,y1 (a box in source pixels on source frame FRAME) to point at it: "
+                        "Popup follows the box through the video and shows it to workers; without a box, mark the "
+                        "target on the requester page. Repeat for several; 'popup job vehicles' lists the models")
     c.add_argument("--workers", type=int, default=10, help="number of worker links (default 10)")
     c.add_argument("--assignment", choices=("alternate", "all"), default="alternate",
                    help="alternate (the paper's protocol, default): each worker does every other frame, so each "
@@ -70,8 +78,33 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     ln = jsub.add_parser("links", help="print each worker's task link")
     ln.add_argument("--db", default="popup.db")
     ln.add_argument("job")
-    ln.add_argument("--url", default="http://127.0.0.1:8000")
+    ln.add_argument("--url", default=None, help="server address in the links (default: the job's --url)")
     ln.set_defaults(run=_run_links)
+
+    tg = jsub.add_parser("targets", help="per target and sampled frame: the followed hint box, or null where absent")
+    tg.add_argument("--db", default="popup.db")
+    tg.add_argument("job")
+    tg.add_argument("--json", action="store_true", help="print as JSON")
+    tg.set_defaults(run=_run_targets)
+
+    rj = jsub.add_parser("reject", help="reject submissions: they are left out of the export (which says so)")
+    rj.add_argument("--db", default="popup.db")
+    rj.add_argument("job")
+    rj.add_argument("submission", nargs="*", help="submission ids (see GET /api/jobs/JOB/submissions)")
+    rj.add_argument("--worker", default=None, help="reject every submission of this worker (e.g. w03)")
+    rj.add_argument("--reason", required=True, help="why (shown to the requester, kept in the database)")
+    rj.set_defaults(run=_run_reject)
+
+    rv = jsub.add_parser("revoke", help="withdraw a worker's link: it takes no more work")
+    rv.add_argument("--db", default="popup.db")
+    rv.add_argument("job")
+    rv.add_argument("worker", help="worker name, e.g. w03")
+    rv.set_defaults(run=_run_revoke)
+
+    cl = jsub.add_parser("close", help="close a job: no more work is accepted (workers are told so)")
+    cl.add_argument("--db", default="popup.db")
+    cl.add_argument("job")
+    cl.set_defaults(run=_run_close)
 
     ls = jsub.add_parser("list", help="list the jobs in a database")
     ls.add_argument("--db", default="popup.db")
@@ -94,7 +127,7 @@ def _run_serve(args: argparse.Namespace) -> int:
 
     from .app import create_app
 
-    app = create_app(args.db)
+    app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to))
     db = app.state.db
     host = args.host
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -106,22 +139,40 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _run_create(args: argparse.Namespace) -> int:
-    from .jobs import create_job, folder_frames, frame_store, sample_video
-    from .vehicles import parse_target
+    """Create a job; on any failure remove what this call made (a new database file, the job's frames)."""
+    import shutil
 
-    targets = [parse_target(t) for t in args.target]  # fail on a bad target before any work
+    from .vehicles import parse_target_spec
+
+    specs = [parse_target_spec(t) for t in args.target]  # fail on a bad target before any work
     if args.workers < 1:
         raise InputError(None, "--workers", "expected at least one worker")
     if args.id is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", args.id):
         raise InputError(None, "--id", "expected letters, digits, '-', '_' or '.'")
-    db = _open(args.db, must_exist=False)
-    job_id = args.id or None
-    import secrets
+    postgres = args.db.startswith(("postgres://", "postgresql://"))
+    db_path = None if postgres else Path(args.db)
+    new_db = db_path is not None and not db_path.exists()
+    from .jobs import frame_store
 
-    job_id = job_id or "job-" + secrets.token_hex(4)
-    if db.job(job_id) is not None:
-        raise InputError(None, "--id", f"a job '{job_id}' already exists")
+    job_id = args.id or "job-" + secrets.token_hex(4)
     store = frame_store(args.db, args.store) / job_id
+    new_store = not store.exists()
+    try:
+        return _create(args, specs, job_id, store)
+    except BaseException:
+        if new_store and store.exists():
+            shutil.rmtree(store, ignore_errors=True)
+            if store.parent.exists() and not any(store.parent.iterdir()):
+                store.parent.rmdir()
+        if new_db and db_path is not None:
+            for suffix in ("", "-wal", "-shm", "-journal"):
+                Path(str(db_path) + suffix).unlink(missing_ok=True)
+        raise
+
+
+def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> int:
+    from .jobs import check_box, create_job, folder_frames, sample_video
+
     if args.video is not None:
         count = args.count
         if args.frames is not None:
@@ -131,14 +182,26 @@ def _run_create(args: argparse.Namespace) -> int:
             count = int(args.frames)
         if count is not None and count < 1:
             raise InputError(None, "--frames", "expected at least one frame")
+        if not args.video.is_file():
+            raise InputError(args.video, "", "video file not found")
+    elif args.frames is None:
+        raise InputError(None, "--frames", "give --video FILE or --frames DIR")
+    elif re.fullmatch(r"\d+", args.frames) and not Path(args.frames).is_dir():
+        raise InputError(None, "--frames", "a frame count needs --video; without it --frames is a folder")
+    elif not Path(args.frames).is_dir():
+        raise InputError(args.frames, "", "frames folder not found")
+    for key, value in (("--focal", args.focal), ("--cx", args.cx), ("--cy", args.cy)):
+        if value is not None and not (value > 0 and value < 1e6):
+            raise InputError(None, key, f"expected a positive number of pixels, found {value}")
+    db = _open(args.db, must_exist=False)
+    if db.job(job_id) is not None:
+        raise InputError(None, "--id", f"a job '{job_id}' already exists")
+    if args.video is not None:
         frames, fps, size = sample_video(args.video, args.fps or 2.0, count, store)
         source = f"video {args.video} sampled at {args.fps or 2.0:g}/s"
         name = args.name or args.video.stem
+        follow_source = {"kind": "video", "path": str(args.video.resolve())}
     else:
-        if args.frames is None:
-            raise InputError(None, "--frames", "give --video FILE or --frames DIR")
-        if re.fullmatch(r"\d+", args.frames) and not Path(args.frames).is_dir():
-            raise InputError(None, "--frames", "a frame count needs --video; without it --frames is a folder")
         folder = Path(args.frames)
         fps = args.fps or 10.0
         if fps <= 0:
@@ -148,17 +211,36 @@ def _run_create(args: argparse.Namespace) -> int:
         name = args.name or folder.resolve().name
         if name == "frames":
             name = folder.resolve().parent.name
-    for key, value in (("--focal", args.focal), ("--cx", args.cx), ("--cy", args.cy)):
-        if value is not None and not (value > 0 and value < 1e6):
-            raise InputError(None, key, f"expected a positive number of pixels, found {value}")
+        follow_source = {"kind": "folder", "path": str(folder.resolve())}
+    lo, hi = frames[0]["index"], frames[-1]["index"]
+    anchors = {}
+    for sp in specs:
+        if sp.box is not None:
+            if not lo <= sp.frame <= hi:
+                raise InputError(None, "--target", f"{sp.id}: frame {sp.frame} is outside the sampled frames "
+                                                   f"{lo}..{hi}")
+            anchors[sp.id] = (sp.frame, check_box(sp.box, size, "--target"))
+    targets = [(sp.id, sp.vehicle) for sp in specs]
     job_id, tokens = create_job(db, frames=frames, size=size, fps=fps, video_id=name, source=source,
                                 targets=targets, workers=args.workers, mode=args.assignment,
-                                camera=(args.focal, args.cx, args.cy), job_id=job_id)
+                                camera=(args.focal, args.cx, args.cy), job_id=job_id, follow_source=follow_source,
+                                anchors=anchors)
+    base = args.url.rstrip("/")
+    db.set_public_url(job_id, base)
     print(f"job {job_id}: {len(frames)} frames ({size[0]}x{size[1]}), targets "
           + ", ".join(f"{t}={v.label} {v.dimensions.length:g}x{v.dimensions.width:g}x{v.dimensions.height:g} m"
                       for t, v in targets)
           + f", {args.workers} workers ({args.assignment})")
-    base = args.url.rstrip("/")
+    if anchors:
+        from .jobs import targets_report
+
+        for t in targets_report(db, job_id)["targets"]:
+            if t["anchors"]:
+                seen = sum(f["box"] is not None for f in t["frames"])
+                print(f"  {t['id']}: followed to {seen} of {len(t['frames'])} sampled frames")
+    unmarked = [sp.id for sp in specs if sp.box is None]
+    if unmarked:
+        print(f"  no box for {', '.join(unmarked)}: mark them on the requester page so workers know which vehicle")
     for name_, token in tokens.items():
         print(f"{name_}: {base}/task/{token}")
     return 0
@@ -184,21 +266,85 @@ def _run_status(args: argparse.Namespace) -> int:
 
 def _run_export(args: argparse.Namespace) -> int:
     from ..files import write_json
-    from .jobs import export_document
+    from .jobs import export_job
 
     out: Path = args.out
-    doc = export_document(_open(args.db), args.job, relative_to=out.parent.resolve())
+    doc, left_out = export_job(_open(args.db), args.job, relative_to=out.parent.resolve())
     write_json(out, doc)
-    print(f"wrote {out}: {len(doc['submissions'])} submissions on {len(doc['video']['frames'])} frames")
+    print(f"wrote {out}: {len(doc['submissions'])} submissions on {len(doc['video']['frames'])} frames"
+          + (f"; left out {len(left_out)}:" if left_out else ""))
+    for lo in left_out:
+        print(f"  {lo['id']} ({lo['worker']}, frame {lo['frame']}, {lo['target']}): {lo['why']}")
     return 0
 
 
-def _run_links(args: argparse.Namespace) -> int:
+def _job_of(args: argparse.Namespace) -> tuple[Database, dict]:
     db = _open(args.db)
-    if db.job(args.job) is None:
+    job = db.job(args.job)
+    if job is None:
         raise InputError(None, "JOB", f"no job '{args.job}'")
-    for w in db.workers(args.job):
-        print(f"{w['name']}: {args.url.rstrip('/')}/task/{w['token']}")
+    return db, job
+
+
+def _run_links(args: argparse.Namespace) -> int:
+    db, job = _job_of(args)
+    base = (args.url or job["public_url"] or "http://127.0.0.1:8000").rstrip("/")
+    for w in db.workers_detail(args.job):
+        print(f"{w['name']}: {base}/task/{w['token']}" + (" (revoked)" if w["revoked"] else ""))
+    return 0
+
+
+def _run_targets(args: argparse.Namespace) -> int:
+    from .jobs import targets_report
+
+    rep = targets_report(_open(args.db), args.job)
+    if args.json:
+        print(json.dumps(rep, indent=1))
+        return 0
+    for t in rep["targets"]:
+        rng = f"frames {t['first_frame'] if t['first_frame'] is not None else 'start'}.." \
+              f"{t['last_frame'] if t['last_frame'] is not None else 'end'}"
+        print(f"{t['id']} ({t['label']}, {rng}):")
+        for f in t["frames"]:
+            box = "null" if f["box"] is None else ",".join(f"{v:.0f}" for v in f["box"])
+            print(f"  frame {f['frame']:>6}: {box:<22} {f['state']}")
+    return 0
+
+
+def _run_reject(args: argparse.Namespace) -> int:
+    db, _ = _job_of(args)
+    subs = db.submissions(args.job)
+    ids = list(args.submission)
+    if args.worker is not None:
+        if db.worker_by_name(args.job, args.worker) is None:
+            raise InputError(None, "--worker", f"no worker '{args.worker}' in job '{args.job}'")
+        ids += [s["id"] for s in subs if s["worker"] == args.worker]
+    if not ids:
+        raise InputError(None, "SUBMISSION", "give submission ids or --worker NAME")
+    known = {s["id"] for s in subs}
+    for sid in ids:
+        if sid not in known:
+            raise InputError(None, "SUBMISSION", f"no submission '{sid}' in job '{args.job}'")
+    for sid in ids:
+        db.reject_submission(sid, args.reason)
+    print(f"rejected {len(ids)} submission{'s' * (len(ids) != 1)} of job {args.job}: left out of the export")
+    return 0
+
+
+def _run_revoke(args: argparse.Namespace) -> int:
+    db, _ = _job_of(args)
+    w = db.worker_by_name(args.job, args.worker)
+    if w is None:
+        raise InputError(None, "WORKER", f"no worker '{args.worker}' in job '{args.job}'")
+    db.revoke_worker(w["token"])
+    print(f"{args.worker}'s link of job {args.job} is withdrawn: it takes no more work")
+    return 0
+
+
+def _run_close(args: argparse.Namespace) -> int:
+    db, _ = _job_of(args)
+    db.close_job(args.job)
+    print(f"job {args.job} is closed: no more work is accepted")
     return 0
 
 

@@ -54,8 +54,34 @@ MIGRATIONS: list[tuple[int, str, list[str]]] = [
             UNIQUE (worker_token, frame_id, target_id))""",
         """CREATE INDEX submissions_by_frame ON submissions (frame_id)""",
     ]),
+    (2, "target boxes and ranges, closing jobs, revoking links, rejecting work, worker activity", [
+        """CREATE TABLE target_boxes (
+            job_id TEXT NOT NULL REFERENCES jobs(id), target_id TEXT NOT NULL,
+            frame_id TEXT NOT NULL REFERENCES frames(id), state TEXT NOT NULL,
+            x0 DOUBLE PRECISION, y0 DOUBLE PRECISION, x1 DOUBLE PRECISION, y1 DOUBLE PRECISION,
+            PRIMARY KEY (job_id, target_id, frame_id))""",
+        """CREATE TABLE target_anchors (
+            job_id TEXT NOT NULL REFERENCES jobs(id), target_id TEXT NOT NULL, idx INTEGER NOT NULL,
+            x0 DOUBLE PRECISION NOT NULL, y0 DOUBLE PRECISION NOT NULL,
+            x1 DOUBLE PRECISION NOT NULL, y1 DOUBLE PRECISION NOT NULL, PRIMARY KEY (job_id, target_id, idx))""",
+        """ALTER TABLE targets ADD COLUMN first_idx INTEGER""",
+        """ALTER TABLE targets ADD COLUMN last_idx INTEGER""",
+        """ALTER TABLE jobs ADD COLUMN closed DOUBLE PRECISION""",
+        """ALTER TABLE jobs ADD COLUMN follow_source TEXT""",
+        """ALTER TABLE jobs ADD COLUMN public_url TEXT""",
+        """ALTER TABLE workers ADD COLUMN revoked DOUBLE PRECISION""",
+        """ALTER TABLE workers ADD COLUMN last_seen DOUBLE PRECISION""",
+        """ALTER TABLE workers ADD COLUMN platform TEXT""",
+        """ALTER TABLE submissions ADD COLUMN rejected TEXT""",
+    ]),
 ]
+BOX_STATES = ("marked", "followed", "hidden", "out")
+"""A target's state on a sampled frame: drawn by the requester, followed from a drawn box, hidden there by
+the requester's word, or out of the picture (the follower lost it or it left)."""
 SCHEMA_VERSION = MIGRATIONS[-1][0]
+
+
+_JOB_COLUMNS = "id, video_id, fps, width, height, f, cx, cy, source, created, closed, follow_source, public_url"
 
 
 class Conflict(Exception):
@@ -175,11 +201,11 @@ class Database:
         return self.query("SELECT value FROM meta WHERE key = ?", ("requester_token",))[0][0]
 
     def jobs(self) -> list[dict[str, Any]]:
-        rows = self.query("SELECT id, video_id, fps, width, height, f, cx, cy, source, created FROM jobs ORDER BY created")
+        rows = self.query("SELECT " + _JOB_COLUMNS + " FROM jobs ORDER BY created")
         return [_job(r) for r in rows]
 
     def job(self, job_id: str) -> dict[str, Any] | None:
-        rows = self.query("SELECT id, video_id, fps, width, height, f, cx, cy, source, created FROM jobs WHERE id = ?",
+        rows = self.query("SELECT " + _JOB_COLUMNS + " FROM jobs WHERE id = ?",
                           (job_id,))
         return _job(rows[0]) if rows else None
 
@@ -195,18 +221,126 @@ class Database:
         return {"id": r[0], "job_id": r[1], "index": r[2], "time": r[3], "path": r[4]}
 
     def targets(self, job_id: str) -> list[dict[str, Any]]:
-        rows = self.query("SELECT id, label, length, width, height, source FROM targets WHERE job_id = ? ORDER BY id",
-                          (job_id,))
+        rows = self.query("SELECT id, label, length, width, height, source, first_idx, last_idx FROM targets "
+                          "WHERE job_id = ? ORDER BY id", (job_id,))
         return [{"id": r[0], "label": r[1], "dimensions": {"length": r[2], "width": r[3], "height": r[4]},
-                 "source": r[5]} for r in rows]
+                 "source": r[5], "first": r[6], "last": r[7]} for r in rows]
 
     def workers(self, job_id: str) -> list[dict[str, Any]]:
         rows = self.query("SELECT token, name FROM workers WHERE job_id = ? ORDER BY name", (job_id,))
         return [{"token": r[0], "name": r[1]} for r in rows]
 
     def worker(self, token: str) -> dict[str, Any] | None:
-        rows = self.query("SELECT token, job_id, name FROM workers WHERE token = ?", (token,))
-        return {"token": rows[0][0], "job_id": rows[0][1], "name": rows[0][2]} if rows else None
+        rows = self.query("SELECT token, job_id, name, revoked, last_seen, platform FROM workers WHERE token = ?",
+                          (token,))
+        return _worker(rows[0]) if rows else None
+
+    def workers_detail(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self.query("SELECT token, job_id, name, revoked, last_seen, platform FROM workers WHERE job_id = ? "
+                          "ORDER BY name", (job_id,))
+        return [_worker(r) for r in rows]
+
+    def worker_by_name(self, job_id: str, name: str) -> dict[str, Any] | None:
+        rows = self.query("SELECT token, job_id, name, revoked, last_seen, platform FROM workers "
+                          "WHERE job_id = ? AND name = ?", (job_id, name))
+        return _worker(rows[0]) if rows else None
+
+    def touch_worker(self, token: str, platform: dict[str, str] | None = None, every_s: float = 20.0) -> None:
+        """Record the worker's last activity (at most once per ``every_s``) and, once, their platform ids."""
+        now = time.time()
+        with self.transaction() as ex:
+            if platform:
+                ex("UPDATE workers SET platform = ? WHERE token = ? AND platform IS NULL",
+                   (json.dumps(platform, sort_keys=True), token))
+            ex("UPDATE workers SET last_seen = ? WHERE token = ? AND (last_seen IS NULL OR last_seen < ?)",
+               (now, token, now - every_s))
+
+    def revoke_worker(self, token: str) -> None:
+        with self.transaction() as ex:
+            ex("UPDATE workers SET revoked = ? WHERE token = ? AND revoked IS NULL", (time.time(), token))
+
+    def close_job(self, job_id: str) -> None:
+        with self.transaction() as ex:
+            ex("UPDATE jobs SET closed = ? WHERE id = ? AND closed IS NULL", (time.time(), job_id))
+
+    def set_follow_source(self, job_id: str, source: dict[str, Any]) -> None:
+        with self.transaction() as ex:
+            ex("UPDATE jobs SET follow_source = ? WHERE id = ?", (json.dumps(source), job_id))
+
+    def set_public_url(self, job_id: str, url: str) -> None:
+        """The address workers reach the server at (used for the links; never the request's Host header)."""
+        with self.transaction() as ex:
+            ex("UPDATE jobs SET public_url = ? WHERE id = ?", (url, job_id))
+
+    # --- target boxes --------------------------------------------------------------------
+
+    def anchors(self, job_id: str, target_id: str) -> dict[int, tuple[float, float, float, float]]:
+        """The requester's boxes of a target: source frame number -> ``(x0, y0, x1, y1)`` [px]."""
+        rows = self.query("SELECT idx, x0, y0, x1, y1 FROM target_anchors WHERE job_id = ? AND target_id = ? "
+                          "ORDER BY idx", (job_id, target_id))
+        return {r[0]: (r[1], r[2], r[3], r[4]) for r in rows}
+
+    def set_anchor(self, job_id: str, target_id: str, idx: int,
+                   box: tuple[float, float, float, float] | None) -> None:
+        """Add, replace or (``box`` None) remove a requester's box on source frame ``idx``."""
+        with self.transaction() as ex:
+            ex("DELETE FROM target_anchors WHERE job_id = ? AND target_id = ? AND idx = ?", (job_id, target_id, idx))
+            if box is not None:
+                ex("INSERT INTO target_anchors (job_id, target_id, idx, x0, y0, x1, y1) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                   (job_id, target_id, idx, *box))
+
+    def target_boxes(self, job_id: str) -> dict[tuple[str, str], dict[str, Any]]:
+        """``(target id, frame id) -> {"state", "box"}`` of every sampled frame with a known state."""
+        rows = self.query("SELECT target_id, frame_id, state, x0, y0, x1, y1 FROM target_boxes WHERE job_id = ?",
+                          (job_id,))
+        return {(r[0], r[1]): {"state": r[2], "box": None if r[3] is None else [r[3], r[4], r[5], r[6]]}
+                for r in rows}
+
+    def set_target_boxes(self, job_id: str, target_id: str, states: dict[str, tuple[str, Any]],
+                         keep_hidden: bool = True) -> None:
+        """Replace a target's states per frame id: ``{frame id: (state, box or None)}``.
+
+        With ``keep_hidden``, frames the requester marked hidden stay hidden.
+        """
+        with self.transaction() as ex:
+            hidden = {r[0] for r in ex("SELECT frame_id FROM target_boxes WHERE job_id = ? AND target_id = ? "
+                                       "AND state = 'hidden'", (job_id, target_id))} if keep_hidden else set()
+            ex("DELETE FROM target_boxes WHERE job_id = ? AND target_id = ?", (job_id, target_id))
+            for fid, (state, box) in states.items():
+                if state not in BOX_STATES:
+                    raise ValueError(f"unknown box state {state!r}")
+                if fid in hidden:
+                    state = "hidden"
+                b = box if box is not None else (None, None, None, None)
+                ex("INSERT INTO target_boxes (job_id, target_id, frame_id, state, x0, y0, x1, y1) "
+                   "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (job_id, target_id, fid, state, *b))
+
+    def set_hidden(self, job_id: str, target_id: str, frame_id: str, hidden: bool) -> None:
+        """Mark a target hidden on a frame (or undo it: the frame's state is then found by following again)."""
+        with self.transaction() as ex:
+            ex("DELETE FROM target_boxes WHERE job_id = ? AND target_id = ? AND frame_id = ? AND state = 'hidden'",
+               (job_id, target_id, frame_id))
+            if hidden:
+                ex("DELETE FROM target_boxes WHERE job_id = ? AND target_id = ? AND frame_id = ?",
+                   (job_id, target_id, frame_id))
+                ex("INSERT INTO target_boxes (job_id, target_id, frame_id, state) VALUES (?, ?, ?, 'hidden')",
+                   (job_id, target_id, frame_id))
+
+    def set_range(self, job_id: str, target_id: str, first: int | None, last: int | None) -> None:
+        """The first and last source frame number of a target (None: from the start / to the end)."""
+        with self.transaction() as ex:
+            ex("UPDATE targets SET first_idx = ?, last_idx = ? WHERE job_id = ? AND id = ?",
+               (first, last, job_id, target_id))
+
+    # --- rejecting ---------------------------------------------------------------------------
+
+    def reject_submission(self, sub_id: str, reason: str) -> bool:
+        """Reject a stored submission (left out of the export); False when there is no such submission."""
+        with self.transaction() as ex:
+            if not ex("SELECT 1 FROM submissions WHERE id = ?", (sub_id,)):
+                return False
+            ex("UPDATE submissions SET rejected = ? WHERE id = ?", (reason, sub_id))
+        return True
 
     def assignments(self, token: str) -> list[dict[str, Any]]:
         rows = self.query(
@@ -231,24 +365,34 @@ class Database:
         return [(r[0], r[1], r[2]) for r in rows]
 
     def submissions(self, job_id: str) -> list[dict[str, Any]]:
+        """Every stored submission of a job, rejected ones included (``rejected``: the reason, else None)."""
         rows = self.query(
-            "SELECT s.id, w.name, f.idx, s.target_id, s.body, s.created, s.frame_id FROM submissions s "
+            "SELECT s.id, w.name, f.idx, s.target_id, s.body, s.created, s.frame_id, s.rejected FROM submissions s "
             "JOIN workers w ON w.token = s.worker_token JOIN frames f ON f.id = s.frame_id "
             "WHERE w.job_id = ? ORDER BY f.idx, w.name, s.target_id", (job_id,))
         return [{"id": r[0], "worker": r[1], "frame": r[2], "target": r[3], "body": json.loads(r[4]),
-                 "created": r[5], "frame_id": r[6]} for r in rows]
+                 "created": r[5], "frame_id": r[6], "rejected": r[7]} for r in rows]
+
+    def submission_job(self, sub_id: str) -> str | None:
+        rows = self.query("SELECT w.job_id FROM submissions s JOIN workers w ON w.token = s.worker_token "
+                          "WHERE s.id = ?", (sub_id,))
+        return rows[0][0] if rows else None
 
     def add_submission(self, sub_id: str, token: str, frame_id: str, target_id: str, body: dict[str, Any]) -> bool:
         """Store a submission; True if new, False if this id was stored before (a retry).
 
-        Raises :class:`Conflict` when the assignment already holds a different submission.
+        Raises :class:`Conflict` when the assignment already holds a different submission, or this id
+        was stored with a different body.
         """
         text = json.dumps(body, sort_keys=True, allow_nan=False)
         with self.transaction() as ex:
-            prior = ex("SELECT id, worker_token, frame_id, target_id FROM submissions WHERE id = ? OR "
+            prior = ex("SELECT id, worker_token, frame_id, target_id, body FROM submissions WHERE id = ? OR "
                        "(worker_token = ? AND frame_id = ? AND target_id = ?)", (sub_id, token, frame_id, target_id))
-            for pid, ptoken, pframe, ptarget in prior:
+            for pid, ptoken, pframe, ptarget, pbody in prior:
                 if pid == sub_id and (ptoken, pframe, ptarget) == (token, frame_id, target_id):
+                    if pbody != text:
+                        raise Conflict("this submission was already stored with different lines (from another "
+                                       "tab or device?); the stored one is kept")
                     return False
                 if pid == sub_id:
                     raise Conflict("this submission id is already used for another assignment")
@@ -286,7 +430,13 @@ class Database:
 
 def _job(r: tuple) -> dict[str, Any]:
     return {"id": r[0], "video_id": r[1], "fps": r[2], "width": r[3], "height": r[4], "f": r[5], "cx": r[6],
-            "cy": r[7], "source": r[8], "created": r[9]}
+            "cy": r[7], "source": r[8], "created": r[9], "closed": r[10],
+            "follow_source": json.loads(r[11]) if r[11] else None, "public_url": r[12]}
+
+
+def _worker(r: tuple) -> dict[str, Any]:
+    return {"token": r[0], "job_id": r[1], "name": r[2], "revoked": r[3], "last_seen": r[4],
+            "platform": json.loads(r[5]) if r[5] else None}
 
 
 def open_db(target: str | Path) -> Database:

@@ -8,19 +8,24 @@ into ``{"error": message}`` with its status.
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import hmac
+import html
 import re
 from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+from urllib.parse import urlsplit
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 from ..errors import InputError
 from .db import Conflict, Database
-from .jobs import export_document, job_status
+from .jobs import ABSENT, check_box, export_job, job_status, presence, refollow, state_of, targets_report
 from .validation import ClientError, check_submission, json_body, parse_submission
 
 STATIC = Path(__file__).parent / "static"
@@ -32,6 +37,10 @@ SECURITY_HEADERS = {
     "Cache-Control": "no-store",
 }
 IMAGE_HEADERS = {**SECURITY_HEADERS, "Cache-Control": "private, max-age=3600"}
+PLATFORM_SUBMIT = ("https://www.mturk.com", "https://workersandbox.mturk.com")
+"""Where a task page may post its final submit (``turkSubmitTo``); ``popup serve --allow-submit-to`` adds more."""
+PLATFORM_KEYS = ("assignmentId", "hitId", "workerId", "turkSubmitTo", "PROLIFIC_PID", "STUDY_ID", "SESSION_ID")
+PREVIEW = "ASSIGNMENT_ID_NOT_AVAILABLE"
 TOKEN = re.compile(r"[A-Za-z0-9_-]{8,64}")
 FRAME_ID = re.compile(r"[0-9a-f]{1,32}")
 
@@ -48,8 +57,27 @@ def error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status, headers=SECURITY_HEADERS)
 
 
-def page(name: str) -> FileResponse:
-    return FileResponse(STATIC / name, headers=SECURITY_HEADERS, media_type="text/html")
+def page(name: str, submit_origins: tuple[str, ...] = ()) -> FileResponse:
+    """A static page; ``submit_origins`` are the only places its forms may post to (CSP form-action)."""
+    headers = dict(SECURITY_HEADERS)
+    headers["Content-Security-Policy"] += "; form-action " + " ".join(("'self'", *submit_origins))
+    return FileResponse(STATIC / name, headers=headers, media_type="text/html")
+
+
+def message_page(status: int, title: str, text: str) -> HTMLResponse:
+    """A short page for a person (a bad or withdrawn link), not raw JSON."""
+    body = (f'<!doctype html><html lang="en"><head><meta charset="utf-8">'
+            f'<meta name="viewport" content="width=device-width, initial-scale=1"><title>Popup: {html.escape(title)}'
+            f'</title><link rel="stylesheet" href="/static/app.css"></head><body><header><h1>Popup</h1></header>'
+            f'<main><h2 id="page-title">{html.escape(title)}</h2><p id="page-text">{html.escape(text)}</p></main>'
+            f'</body></html>')
+    return HTMLResponse(body, status_code=status, headers=SECURITY_HEADERS)
+
+
+def completion_code(request: Request, token: str) -> str:
+    """A worker's completion code: a keyed hash of their link (the requester can recompute it, a worker cannot)."""
+    mac = hmac.new(request.app.state.requester_token.encode(), b"popup-done:" + token.encode(), hashlib.sha256)
+    return base64.b32encode(mac.digest()[:10]).decode()[:12]
 
 
 def guarded(fn: Handler) -> Handler:
@@ -76,13 +104,68 @@ def require_requester(request: Request) -> None:
         raise ClientError(401, "missing or wrong requester token (Authorization: Bearer <token>)")
 
 
-async def worker_of(request: Request) -> dict[str, Any]:
-    """The worker whose token is in the path, or a 404."""
+async def worker_of(request: Request, allow_revoked: bool = False) -> dict[str, Any]:
+    """The worker whose token is in the path: a 404 for an unknown link, a 410 for a withdrawn one."""
     token = request.path_params["token"]
     w = await run_in_threadpool(db_of(request).worker, token) if TOKEN.fullmatch(token) else None
     if w is None:
         raise ClientError(404, "no such task link")
+    if w["revoked"] is not None and not allow_revoked:
+        raise ClientError(410, "this task link was withdrawn by the requester")
     return w
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+class BoxIn(_Body):
+    frame: int
+    box: Annotated[list[float], Field(min_length=4, max_length=4)] | None
+
+
+class HiddenIn(_Body):
+    frame: int
+    hidden: bool
+
+
+class RangeIn(_Body):
+    first: int | None
+    last: int | None
+
+
+class RejectIn(_Body):
+    reason: Annotated[str, Field(min_length=1, max_length=500)]
+
+
+async def body_as(request: Request, model: type[_Body]) -> Any:
+    data = await json_body(request)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ClientError(422, f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}") from None
+
+
+def _job_or_404(db: Database, job_id: str) -> dict[str, Any]:
+    job = db.job(job_id)
+    if job is None:
+        raise ClientError(404, f"no job '{job_id}'")
+    return job
+
+
+def _frame_id(db: Database, job_id: str, index: int) -> str:
+    for fr in db.frames(job_id):
+        if fr["index"] == index:
+            return fr["id"]
+    raise ClientError(422, f"frame {index} is not a sampled frame of job '{job_id}'")
+
+
+def _target_or_404(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
+    for t in db.targets(job_id):
+        if t["id"] == target_id:
+            return t
+    raise ClientError(404, f"no target '{target_id}' in job '{job_id}'")
 
 
 # --- pages -------------------------------------------------------------------------------
@@ -96,8 +179,16 @@ async def requester_page(request: Request) -> Response:
 
 
 async def task_page(request: Request) -> Response:
-    await worker_of(request)
-    return page("task.html")
+    try:
+        await worker_of(request)
+    except ClientError as exc:
+        if exc.status == 404:
+            return message_page(404, "This task link does not work",
+                                "Check that you copied the whole link. If it still does not work, ask the person who "
+                                "sent it for a new one.")
+        return message_page(exc.status, "This task link was withdrawn",
+                            "The requester has withdrawn this link; there is no more work on it. Thank you.")
+    return page("task.html", (*PLATFORM_SUBMIT, *request.app.state.submit_origins))
 
 
 # --- requester API -----------------------------------------------------------------------
@@ -116,18 +207,21 @@ async def api_job(request: Request) -> Response:
 async def api_workers(request: Request) -> Response:
     require_requester(request)
     db, job_id = db_of(request), request.path_params["job"]
-    if await run_in_threadpool(db.job, job_id) is None:
-        raise ClientError(404, f"no job '{job_id}'")
-    base = str(request.base_url).rstrip("/")
-    workers = await run_in_threadpool(db.workers, job_id)
-    return ok({"workers": [{"name": w["name"], "link": f"{base}/task/{w['token']}"} for w in workers]})
+    job = await run_in_threadpool(_job_or_404, db, job_id)
+    base = (request.app.state.public_url or job["public_url"] or "").rstrip("/")
+    workers = await run_in_threadpool(db.workers_detail, job_id)
+    return ok({"public_url": base or None, "workers": [
+        {"name": w["name"], "link": f"{base}/task/{w['token']}" if base else f"/task/{w['token']}",
+         "revoked": w["revoked"] is not None, "last_seen": w["last_seen"], "platform": w["platform"],
+         "completion_code": completion_code(request, w["token"])} for w in workers]})
 
 
 async def api_annotations(request: Request) -> Response:
     require_requester(request)
     job_id = request.path_params["job"]
-    doc = await run_in_threadpool(export_document, db_of(request), job_id)
+    doc, left_out = await run_in_threadpool(export_job, db_of(request), job_id)
     headers = dict(SECURITY_HEADERS)
+    headers["X-Popup-Left-Out"] = str(len(left_out))
     if request.query_params.get("download"):
         headers["Content-Disposition"] = f'attachment; filename="{job_id}-annotations.json"'
     return JSONResponse(doc, headers=headers)
@@ -141,24 +235,163 @@ async def api_frame(request: Request) -> Response:
     return FileResponse(fr["path"], headers=IMAGE_HEADERS)
 
 
+async def api_left_out(request: Request) -> Response:
+    require_requester(request)
+    _, left_out = await run_in_threadpool(export_job, db_of(request), request.path_params["job"])
+    return ok({"left_out": left_out})
+
+
+async def api_submissions(request: Request) -> Response:
+    """Every submission with everything stored: front answers, "not visible", rejection."""
+    require_requester(request)
+    db, job_id = db_of(request), request.path_params["job"]
+    await run_in_threadpool(_job_or_404, db, job_id)
+    subs = await run_in_threadpool(db.submissions, job_id)
+    return ok({"submissions": [{"id": s["id"], "worker": s["worker"], "frame": s["frame"], "frame_id": s["frame_id"],
+                                "target": s["target"], "created": s["created"], "rejected": s["rejected"],
+                                "not_visible": bool(s["body"].get("not_visible")), "crop": s["body"]["crop"],
+                                "lines": s["body"]["lines"]} for s in subs]})
+
+
+async def api_targets(request: Request) -> Response:
+    require_requester(request)
+    return ok(await run_in_threadpool(targets_report, db_of(request), request.path_params["job"]))
+
+
+def _one_target(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
+    return next(t for t in targets_report(db, job_id)["targets"] if t["id"] == target_id)
+
+
+async def api_target_box(request: Request) -> Response:
+    """The requester draws (or with ``box: null`` removes) a target's box on a frame; the target is followed again."""
+    require_requester(request)
+    db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
+    data = await body_as(request, BoxIn)
+
+    def apply() -> dict[str, Any]:
+        job = _job_or_404(db, job_id)
+        _target_or_404(db, job_id, tid)
+        _frame_id(db, job_id, data.frame)
+        box = None
+        if data.box is not None:
+            try:
+                box = check_box(data.box, (job["width"], job["height"]), "box")
+            except InputError as exc:
+                raise ClientError(422, exc.message) from None
+        db.set_anchor(job_id, tid, data.frame, box)
+        refollow(db, job_id, tid)
+        return _one_target(db, job_id, tid)
+    return ok(await run_in_threadpool(apply))
+
+
+async def api_target_hidden(request: Request) -> Response:
+    require_requester(request)
+    db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
+    data = await body_as(request, HiddenIn)
+
+    def apply() -> dict[str, Any]:
+        _job_or_404(db, job_id)
+        _target_or_404(db, job_id, tid)
+        db.set_hidden(job_id, tid, _frame_id(db, job_id, data.frame), data.hidden)
+        if not data.hidden:
+            refollow(db, job_id, tid)
+        return _one_target(db, job_id, tid)
+    return ok(await run_in_threadpool(apply))
+
+
+async def api_target_range(request: Request) -> Response:
+    require_requester(request)
+    db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
+    data = await body_as(request, RangeIn)
+    if data.first is not None and data.last is not None and data.first > data.last:
+        raise ClientError(422, f"first frame {data.first} is after last frame {data.last}")
+
+    def apply() -> dict[str, Any]:
+        _job_or_404(db, job_id)
+        _target_or_404(db, job_id, tid)
+        db.set_range(job_id, tid, data.first, data.last)
+        return _one_target(db, job_id, tid)
+    return ok(await run_in_threadpool(apply))
+
+
+async def api_reject(request: Request) -> Response:
+    require_requester(request)
+    db, sub_id = db_of(request), request.path_params["submission"]
+    data = await body_as(request, RejectIn)
+    if not TOKEN.fullmatch(sub_id) or not await run_in_threadpool(db.reject_submission, sub_id, data.reason):
+        raise ClientError(404, "no such submission")
+    return ok({"id": sub_id, "rejected": data.reason})
+
+
+async def api_revoke(request: Request) -> Response:
+    require_requester(request)
+    db, job_id, name = db_of(request), request.path_params["job"], request.path_params["worker"]
+    w = await run_in_threadpool(db.worker_by_name, job_id, name)
+    if w is None:
+        raise ClientError(404, f"no worker '{name}' in job '{job_id}'")
+    await run_in_threadpool(db.revoke_worker, w["token"])
+    return ok({"worker": name, "revoked": True})
+
+
+async def api_close(request: Request) -> Response:
+    require_requester(request)
+    db, job_id = db_of(request), request.path_params["job"]
+    await run_in_threadpool(_job_or_404, db, job_id)
+    await run_in_threadpool(db.close_job, job_id)
+    return ok({"job": job_id, "closed": True})
+
+
 # --- worker API --------------------------------------------------------------------------
 
-def _assignments(db: Database, w: dict[str, Any]) -> dict[str, Any]:
+def _platform(request: Request) -> dict[str, str]:
+    """The crowd platform's parameters the task page was opened with (MTurk, Prolific)."""
+    out = {}
+    for k in PLATFORM_KEYS:
+        v = request.query_params.get(k)
+        if v is not None and re.fullmatch(r"[A-Za-z0-9_.:/-]{1,200}", v):
+            out[k] = v
+    return out
+
+
+def _external_submit(request: Request, platform: dict[str, str]) -> str | None:
+    """``turkSubmitTo``'s ``/mturk/externalSubmit`` if it is an allowed origin (else the final post is refused)."""
+    to = platform.get("turkSubmitTo")
+    if not to:
+        return None
+    parts = urlsplit(to)
+    origin = f"{parts.scheme}://{parts.netloc}"
+    if origin not in (*PLATFORM_SUBMIT, *request.app.state.submit_origins) or parts.path.strip("/"):
+        raise ClientError(422, f"turkSubmitTo {to} is not a platform this server posts to")
+    return origin + "/mturk/externalSubmit"
+
+
+def _assignments(request: Request, db: Database, w: dict[str, Any]) -> dict[str, Any]:
     job = db.job(w["job_id"])
     assert job is not None
+    platform = _platform(request)
+    preview = platform.get("assignmentId") == PREVIEW
+    if not preview:
+        db.touch_worker(w["token"], {k: v for k, v in platform.items() if k != "turkSubmitTo"} or None)
     targets = {t["id"]: t for t in db.targets(w["job_id"])}
+    pres = presence(db, w["job_id"])
+    asked = [a for a in db.assignments(w["token"]) if pres[(a["target"], a["frame"])]["state"] not in ABSENT]
+    all_done = bool(asked) and all(a["submission"] is not None for a in asked)
     return {
         "worker": w["name"], "job": job["id"], "image_size": [job["width"], job["height"]],
+        "closed": job["closed"] is not None, "preview": preview,
+        "external_submit": _external_submit(request, platform),
+        "completion_code": completion_code(request, w["token"]) if all_done else None,
         "assignments": [{"frame": a["frame"], "index": a["index"], "target": a["target"],
                          "target_label": targets[a["target"]]["label"],
                          "dimensions": targets[a["target"]]["dimensions"],
-                         "done": a["submission"] is not None} for a in db.assignments(w["token"])],
+                         "hint": pres[(a["target"], a["frame"])]["box"],
+                         "done": a["submission"] is not None} for a in asked],
     }
 
 
 async def w_assignments(request: Request) -> Response:
     w = await worker_of(request)
-    return ok(await run_in_threadpool(_assignments, db_of(request), w))
+    return ok(await run_in_threadpool(_assignments, request, db_of(request), w))
 
 
 async def w_frame(request: Request) -> Response:
@@ -178,9 +411,16 @@ def _store(db: Database, token: str, data: Any) -> tuple[str, bool]:
         raise ClientError(404, "no such task link")
     if not db.is_assigned(token, sub.frame, sub.target):
         raise ClientError(403, "this frame and vehicle are not in your task")
+    if w["revoked"] is not None:
+        raise ClientError(410, "this task link was withdrawn by the requester")
     job = db.job(w["job_id"])
     assert job is not None
+    if job["closed"] is not None:
+        raise ClientError(410, "this job is closed: the requester accepts no more work")
+    if state_of(db, w["job_id"], sub.target, sub.frame) in ABSENT:
+        raise ClientError(409, "the requester has since marked this vehicle as not in this frame; nothing to do here")
     body = check_submission(sub, job["width"], job["height"])
+    db.touch_worker(token)
     try:
         return sub.id, db.add_submission(sub.id, token, sub.frame, sub.target, body)
     except Conflict as exc:

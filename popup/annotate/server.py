@@ -25,8 +25,10 @@ def free_port() -> int:
 
 
 class ServerProcess:
-    def __init__(self, db: str | Path, port: int | None = None, log: Path | None = None):
+    def __init__(self, db: str | Path, port: int | None = None, log: Path | None = None,
+                 extra: tuple[str, ...] = ()):
         self.db, self.port = str(db), port or free_port()
+        self.extra = tuple(extra)
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = log
         self.proc: subprocess.Popen | None = None
@@ -36,7 +38,7 @@ class ServerProcess:
         out = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 (the child keeps it)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
-             "--port", str(self.port)], stdout=subprocess.PIPE, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+             "--port", str(self.port), *self.extra], stdout=subprocess.PIPE, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         assert self.proc.stdout is not None
         deadline = time.monotonic() + timeout
         for _ in range(3):

@@ -116,11 +116,45 @@ def lookup(name: str) -> Vehicle:
     if key in VEHICLES:
         return VEHICLES[key]
     starts = [k for k in VEHICLES if k.startswith(key + "-")]
+    if len(starts) > 1:  # "toyota-corolla": the model itself, not the hatchback
+        years = [k for k in starts if re.fullmatch(r"\d{4}", k[len(key) + 1:])]
+        starts = years if len(years) == 1 else starts
     if len(starts) == 1:
         return VEHICLES[starts[0]]
     hint = starts or difflib.get_close_matches(key, VEHICLES, n=3, cutoff=0.5)
     more = f" (did you mean {', '.join(hint)}?)" if hint else " (see 'popup job vehicles', or give LxWxH in metres)"
     raise InputError(None, "--target", f"unknown vehicle '{name}'{more}")
+
+
+class TargetSpec(NamedTuple):
+    """A ``--target``: its id, vehicle, and optionally the requester's box on one source frame."""
+
+    id: str
+    vehicle: Vehicle
+    frame: int | None = None
+    box: tuple[float, float, float, float] | None = None
+
+
+def parse_target_spec(spec: str) -> TargetSpec:
+    """``car-1=toyota-corolla-2019`` or ``car-1=3.9x1.6x1.5``, optionally ``@FRAME:x0,y0,x1,y1`` [px].
+
+    FRAME is the source frame number (a KITTI file's number, a video's frame
+    count from 0) on which the box is drawn.
+    """
+    what, at, where = spec.partition("@")
+    tid, vehicle = parse_target(what)
+    if not at:
+        return TargetSpec(tid, vehicle)
+    m = re.fullmatch(r"\s*(\d+)\s*:\s*([-+0-9.eE]+)\s*,\s*([-+0-9.eE]+)\s*,\s*([-+0-9.eE]+)\s*,\s*([-+0-9.eE]+)\s*",
+                     where)
+    if not m:
+        raise InputError(None, "--target", f"expected ID=MODEL@FRAME:x0,y0,x1,y1 (e.g. car-1=car@0:412,170,520,240), "
+                                           f"found '{spec}'")
+    try:
+        box = tuple(float(g) for g in m.groups()[1:])
+    except ValueError:
+        raise InputError(None, "--target", f"'{where}': box corners must be numbers") from None
+    return TargetSpec(tid, vehicle, int(m.group(1)), box)  # type: ignore[arg-type]
 
 
 def parse_target(spec: str) -> tuple[str, Vehicle]:
