@@ -7,13 +7,36 @@ PY     := $(VENV)/bin/python
 APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 postgresql
 POSTGRES_URL := postgresql://popup:popup@127.0.0.1/postgres
 
-.PHONY: demo test postgres system-packages install evaluate evaluation-docs bench clean
+.PHONY: demo test check check-py310 wheel-demo postgres system-packages install evaluate evaluation-docs bench clean
 
 demo: install
 	MUJOCO_GL=egl $(VENV)/bin/popup demo --out out/demo
 
 test: install postgres
 	MUJOCO_GL=egl POPUP_TEST_POSTGRES=$(POSTGRES_URL) $(PY) -m pytest -q
+
+# Lint, types, the import layering and the fast tests: no apt, no PostgreSQL, well under 2 minutes.
+check: $(VENV)/.installed
+	$(VENV)/bin/ruff check popup exporters tests bench
+	$(VENV)/bin/mypy popup
+	$(VENV)/bin/lint-imports --no-cache
+	MUJOCO_GL=egl $(PY) -m pytest -q -m "not slow and not browser" -p no:cacheprovider
+
+# The fast tests on the lowest Python that pyproject.toml promises (3.10), in a venv of their own.
+PY310 ?= $(shell command -v python3.10 || ls /root/.pyenv/versions/3.10*/bin/python3.10 2>/dev/null | head -n 1)
+check-py310:
+	@test -n "$(PY310)" || { echo "no python3.10 on this machine: cannot test the lowest supported Python"; exit 1; }
+	$(PY310) -m venv .venv310
+	.venv310/bin/python -m pip install -q --upgrade pip
+	.venv310/bin/python -m pip install -q -e ".[test]"
+	MUJOCO_GL=egl .venv310/bin/python -m pytest -q -m "not slow and not browser" -p no:cacheprovider
+
+# `popup demo` from an installed wheel, in a fresh venv, outside the checkout.
+wheel-demo: install
+	rm -rf dist .venv-wheel && $(PY) -m pip wheel -q --no-deps -w dist .
+	$(PYTHON) -m venv .venv-wheel && .venv-wheel/bin/python -m pip install -q --upgrade pip
+	.venv-wheel/bin/python -m pip install -q "$$(ls dist/popup-*.whl)[all]"
+	cd $$(mktemp -d) && MUJOCO_GL=egl $(CURDIR)/.venv-wheel/bin/popup demo --out demo && test -f demo/summary.json
 
 # The local PostgreSQL cluster running, with a role for the web app's PostgreSQL tests.
 postgres: system-packages
@@ -53,4 +76,4 @@ bench: install
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf out eval-report .pytest_cache
+	rm -rf out eval-report .pytest_cache dist .venv310 .venv-wheel

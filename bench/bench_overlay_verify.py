@@ -51,8 +51,8 @@ def main() -> None:
         save_tracks(truth._replace(format="popup.tracks/1"), tmp / "tracks.json")
         overlay_s = []
         for i in range(args.repeat):
-            s, _ = timed(lambda: overlay_cli(tmp / "tracks.json", tmp / f"overlay{i}",
-                                             annotations=SAMPLE / "annotations.json", interpolate=True))
+            s, _ = timed(lambda i=i: overlay_cli(tmp / "tracks.json", tmp / f"overlay{i}",
+                                                 annotations=SAMPLE / "annotations.json", interpolate=True))
             overlay_s.append(s)
         print(f"overlay, 31 KITTI frames (PNGs, contact sheet, H.264 MP4, reprojection.csv): "
               f"median {statistics.median(overlay_s):.2f} s, worst {max(overlay_s):.2f} s (target < 5 s)")
@@ -67,7 +67,7 @@ def main() -> None:
         for i in range(args.repeat):
             # A fresh copy each time, so the SUMO run is part of every measurement.
             export_scene(tmp / "scene.json", tmp / f"export{i}", names)
-            s, (ok, lines) = timed(lambda: verify_cli(tmp / f"export{i}", tmp / f"verify{i}"))
+            s, (ok, lines) = timed(lambda i=i: verify_cli(tmp / f"export{i}", tmp / f"verify{i}"))
             assert ok, lines
             verify_s.append(s)
         print(f"verify, all {len(names)} exporters incl. the SUMO run and {len(scene.times)} MuJoCo renders: "

@@ -64,7 +64,7 @@ class Submission(NamedTuple):
 class Frame(NamedTuple):
     """A sampled frame: its index in the video, time [s] from the first frame, image path."""
 
-    index: int
+    index: int  # type: ignore[assignment]  # the format's name for it, though it hides tuple.index
     time: float
     image: Path | None = None
 
@@ -291,7 +291,8 @@ def annotations_to_json(ann: Annotations, relative_to: Path | None = None) -> di
             "id": ann.video.id,
             "fps": ann.video.fps,
             "image_size": list(ann.video.image_size),
-            "frames": [{"index": fr.index, "time": round(fr.time, 6), **image_ref(fr.image)} for fr in ann.video.frames],
+            "frames": [{"index": fr.index, "time": round(fr.time, 6), **image_ref(fr.image)}
+                       for fr in ann.video.frames],
         },
         "camera": camera_json(ann.camera),
         "targets": [{"id": t.id, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions)))} for t in ann.targets],

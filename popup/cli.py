@@ -113,7 +113,8 @@ def _add_sample_scene(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sample-scene", help="regenerate a shipped sample scene (kitti-0001 or synthetic-crash)")
     p.add_argument("name", choices=("kitti-0001", "synthetic-crash"))
     p.add_argument("--out", type=Path, required=True, help="scene folder, e.g. scenes/kitti-0001")
-    p.add_argument("--kitti", type=Path, default=None, help="KITTI tracking root (kitti-0001 is cut from sequence 0001)")
+    p.add_argument("--kitti", type=Path, default=None,
+                   help="KITTI tracking root (kitti-0001 is cut from sequence 0001)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing synthetic-crash folder")
     p.set_defaults(run=_run_sample_scene)
@@ -145,7 +146,8 @@ def _add_scene(sub: argparse._SubParsersAction) -> None:
                    help="moving camera: KITTI oxts file (.txt) or a CSV frame,x,y,z,roll,pitch,yaw of camera poses")
     p.add_argument("--calib", type=Path, default=None,
                    help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
-    p.add_argument("--pitch", type=float, default=None, help="static camera pitch [deg, down positive]; default: estimated")
+    p.add_argument("--pitch", type=float, default=None,
+                   help="static camera pitch [deg, down positive]; default: estimated")
     p.add_argument("--roll", type=float, default=None, help="static camera roll [deg]; default: estimated")
     p.add_argument("--rate", type=float, default=10.0, help="scene rate [Hz]")
     p.add_argument("--road", type=Path, default=None, help="a SUMO .net.xml or OpenDRIVE .xodr to use as the road")

@@ -170,8 +170,8 @@ def true_collision(folder: Path, recipe: Recipe) -> float | None:
         return None
     poses = read_ego_poses(folder / recipe.ego_poses, folder / recipe.calib if recipe.calib else None) \
         if recipe.ego_poses else None
-    truth = load_tracks(folder / "truth.json", family="popup.truth")
-    return _first(build_scene(truth, camera_height=recipe.camera_height, ego_poses=poses).collisions)
+    truth_tracks = load_tracks(folder / "truth.json", family="popup.truth")
+    return _first(build_scene(truth_tracks, camera_height=recipe.camera_height, ego_poses=poses).collisions)
 
 
 def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | None = None) -> SceneResult:

@@ -141,10 +141,12 @@ def filter_outliers(ann: Annotations) -> tuple[Annotations, FilterReport]:
             for j, i in enumerate(with_crop):
                 if ox[j] <= OVERLAP_MIN or oy[j] <= OVERLAP_MIN:
                     keep_set[i] = False
-                    dropped_sets.append(DroppedSet(frame, target, ann.submissions[i].worker, float(ox[j]), float(oy[j])))
+                    dropped_sets.append(DroppedSet(frame, target, ann.submissions[i].worker, float(ox[j]),
+                                                   float(oy[j])))
 
         for e, name in enumerate(ENTRIES):
-            refs = [(i, k) for i in idx if keep_set[i] for k, ln in enumerate(ann.submissions[i].lines) if ln.entry == e]
+            refs = [(i, k) for i in idx if keep_set[i]
+                    for k, ln in enumerate(ann.submissions[i].lines) if ln.entry == e]
             if len(refs) < MIN_LINES:
                 continue
             pts = np.array([ann.submissions[i].lines[k].points for i, k in refs])

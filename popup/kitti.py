@@ -85,7 +85,7 @@ class KittiLabels(NamedTuple):
     rotation_y: NDArray[np.float64]
 
     def select(self, mask: NDArray[np.bool_]) -> KittiLabels:
-        return KittiLabels(*(col[mask] for col in self))
+        return KittiLabels._make(col[mask] for col in self)
 
 
 def read_labels(path: str | Path) -> KittiLabels:

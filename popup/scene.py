@@ -164,10 +164,12 @@ def source_frames(scene: Scene) -> tuple[NDArray[np.int64], NDArray[np.float64]]
 
 # --- JSON ---------------------------------------------------------------------------
 
-def _nums(a: NDArray, nd: int = 6) -> list:
+def _nums(a: NDArray | float, nd: int = 6) -> Any:
+    """Numbers (nested lists of them) rounded to ``nd`` decimals, NaN as null."""
     a = np.asarray(a, dtype=float)
     if a.ndim == 0:
-        return round(float(a), nd) if math.isfinite(a) else None  # type: ignore[return-value]
+        v = float(a)
+        return round(v, nd) if math.isfinite(v) else None
     return [_nums(v, nd) for v in a]
 
 

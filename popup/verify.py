@@ -130,12 +130,12 @@ class Verification(NamedTuple):
                        f"tracks, {len(sc.rows)} boxes at the annotated frames (reported, never failed: the scene "
                        "stands boxes upright on its ground, so a tilted camera shows here)")
         for c in self.checks:
-            w = c.worst
+            cw = c.worst
             if c.error is not None:
                 out.append(f"{c.name:>12}: read-back failed ({c.seconds:.2f} s)")
                 continue
             status = "ok" if not c.failures(self.threshold_px) else "FAIL"
-            worst = f"max {w.max_px:.3f} px ({w.actor}, frame {w.frame})" if w else "nothing in view"
+            worst = f"max {cw.max_px:.3f} px ({cw.actor}, frame {cw.frame})" if cw else "nothing in view"
             planar = f"; planar, heights up to {c.height_gap_m:.2f} m off" if c.height_gap_m is not None else ""
             out.append(f"{c.name:>12}: {status} {worst}, {len(c.rows)} boxes compared ({c.seconds:.2f} s){planar}")
         for c in self.checks:

@@ -63,7 +63,8 @@ def test_perfect_lines_lie_exactly_on_projected_edges_and_no_truth_leaks():
 
 def test_perfect_drops_edges_outside_the_image():
     truth = _truth()
-    shifted = truth.tracks[0]._replace(states=truth.tracks[0].states + [[-23.5, 0, 0, 0, 0]])  # frame 0 runs off the left edge
+    # frame 0 runs off the left edge
+    shifted = truth.tracks[0]._replace(states=truth.tracks[0].states + [[-23.5, 0, 0, 0, 0]])
     ann = simulate_crowd(truth._replace(tracks=(shifted,)), SIZE, model=CrowdModel.perfect(), seed=0)
     ann = _roundtrip(ann)  # the loader accepts it: no point outside the image
     assert all(np.all(ln.points >= 0) for s in ann.submissions for ln in s.lines)

@@ -12,6 +12,8 @@ from popup.demo import FORMAT, RECIPES, run_demo
 from popup.errors import InputError
 from popup.samples.synthetic_crash import COLLISION_TIME
 
+pytestmark = pytest.mark.slow  # the whole flow on both scenes, ~30 s
+
 EXPORTERS = ("sumo", "mujoco", "usd", "openscenario", "highway", "kitti")
 
 

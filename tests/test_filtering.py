@@ -65,6 +65,7 @@ def test_filters_need_enough_work_to_judge(clip_0000):
     # One good set and the wrong-vehicle set in a frame: no median box is meaningful, so nothing is judged.
     ann, _, _ = _plant(five_workers(clip_0000))
     frame = ann.video.frames[3].index
-    few = ann._replace(submissions=tuple(s for s in ann.submissions if s.frame != frame or s.worker in ("w0", "w-wrong")))
+    few = ann._replace(submissions=tuple(s for s in ann.submissions
+                                         if s.frame != frame or s.worker in ("w0", "w-wrong")))
     _, report = filter_outliers(few)
     assert report.dropped_sets == () and all(d.frame != frame for d in report.dropped_lines)

@@ -129,8 +129,8 @@ def test_moving_camera_from_kitti_oxts():
 
 def test_pose_csv_matches_the_static_case(tmp_path):
     csv = tmp_path / "poses.csv"
-    rows = ["frame,x,y,z,roll,pitch,yaw"] + [f"{k},{5 + k * math.cos(0.1)},{2 + k * math.sin(0.1)},{HEIGHT},0,{PITCH},0.1"
-                                           for k in range(41)]
+    rows = ["frame,x,y,z,roll,pitch,yaw"] + [
+        f"{k},{5 + k * math.cos(0.1)},{2 + k * math.sin(0.1)},{HEIGHT},0,{PITCH},0.1" for k in range(41)]
     csv.write_text("\n".join(rows) + "\n")
     poses = read_pose_csv(csv)
     s = build_scene(tracks_from_world(KEY_TIMES), ego_poses=poses, camera_height=HEIGHT)

@@ -46,6 +46,7 @@ def reconstructed(tmp_path_factory, truth):
     return rec.tracks, load_scene(out / "scene.json"), out / "export"
 
 
+@pytest.mark.slow
 def test_generator_reproduces_the_shipped_scene(tmp_path):
     synthetic.make_synthetic_crash(tmp_path / "crash")
     for name in ("annotations.json", "truth.json", "scene.json", "README.md"):
@@ -96,6 +97,7 @@ def test_frames_show_the_truth(truth):
             assert rgb[channel] > 2 * max(np.delete(rgb, channel)), (track.target, frame.index, rgb)
 
 
+@pytest.mark.slow
 def test_reconstruction_is_accurate(reconstructed, truth):
     tracks, _, _ = reconstructed
     by_target = truth.by_target()
@@ -110,6 +112,7 @@ def test_reconstruction_is_accurate(reconstructed, truth):
     assert errors.max() < 4.0
 
 
+@pytest.mark.slow
 def test_collision_found_by_the_scene_sumo_and_mujoco(reconstructed):
     from popup_exporters import mujoco, sumo
 

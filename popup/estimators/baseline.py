@@ -111,4 +111,5 @@ def fit_frame(obs: FrameLines, dims: Dimensions, f: float | None, cx: float, cy:
                        options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 400})
         if best is None or res.fun < best.fun:
             best = res
+    assert best is not None  # restarts >= 1 (BaselineConfig.validate)
     return BaselineFit(lo + span * best.x, True)

@@ -100,6 +100,7 @@ def estimate_frame(obs: list[FrameLines], t: int, dims: Dimensions, f: float | N
         p[[0, 1, 2, 4]] = np.clip(p[[0, 1, 2, 4]], lo[[0, 1, 2, 4], None], hi[[0, 1, 2, 4], None])
         p[3] = np.mod(p[3], np.pi)
         r2, dlen = kernels.residuals(p[0], p[1], p[2], p[3], p[4], dims, cx, cy, step.points, step.entries)
+        assert dlen is not None  # residuals computes lengths by default
         log_w = np.log(paper_err(r2, dlen, config.sigma_px) + 1e-300)
     w = normalised_weights(log_w)
     return Estimate(p[:, np.argmax(w)].copy(), _weighted_std(p, w), used, True)

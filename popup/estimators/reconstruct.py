@@ -154,7 +154,7 @@ def method_config(method: str, options: Any = None, *, window: int | None = None
     kind = ESTIMATORS[method].config
     if options is not None and not isinstance(options, kind):
         raise TypeError(f"options for {method} must be a {kind.__name__}, not {type(options).__name__}")
-    cfg = options if options is not None else kind()
+    cfg: Any = options if options is not None else kind()
     if particles is not None:
         if "particles" not in cfg._fields:
             raise InputError(None, "--particles", f"{method} has no particles")

@@ -77,7 +77,7 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
     ax.plot(*cam[0], marker="^", color="black", ms=8, zorder=5, ls="none", label="camera")
     for c in scene.collisions:
         ax.plot(*c.position, marker="x", color="red", ms=12, mew=3, zorder=7, ls="none")
-        ax.annotate(f"collision {c.actors[0]} / {c.actors[1]}\nt = {c.time:.1f} s", c.position,
+        ax.annotate(f"collision {c.actors[0]} / {c.actors[1]}\nt = {c.time:.1f} s", tuple(c.position),
                     textcoords="offset points", xytext=(8, -18), color="red", fontsize=8, zorder=7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (camera forward at the first frame)")

@@ -67,5 +67,5 @@ def read_frame(path: Path | None, size: tuple[int, int]) -> NDArray[np.uint8]:
         if (img.shape[1], img.shape[0]) != tuple(size):
             raise InputError(path, "", f"image is {img.shape[1]}x{img.shape[0]} px, the annotations say "
                              f"video.image_size {size[0]}x{size[1]}")
-        return img
+        return np.asarray(img, dtype=np.uint8)
     return np.full((size[1], size[0], 3), CANVAS_GREY, np.uint8)

@@ -196,7 +196,8 @@ def draw_crop(img: NDArray, crop: NDArray, colour: tuple[int, int, int], dashed:
     for c, towards in zip(corners, (corners[[1, 3]], corners[[0, 2]], corners[[3, 1]], corners[[2, 0]])):
         for t in towards:
             d = t - c
-            cv2.line(img, fixed_point(c), fixed_point(c + tick * d / max(np.hypot(*d), 1e-9)), colour, 1, cv2.LINE_AA, SHIFT)
+            cv2.line(img, fixed_point(c), fixed_point(c + tick * d / max(np.hypot(*d), 1e-9)), colour, 1,
+                     cv2.LINE_AA, SHIFT)
 
 
 def _place_label(taken: list[tuple[int, int, int, int]], x: int, y: int, w: int, h: int,
@@ -223,8 +224,8 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
         if s.crop is not None:
             draw_crop(img, s.crop, colours.get(s.target, DROPPED_COLOUR), (s.frame, s.target, s.worker) in drops.sets)
     if truth is not None:
-        for corners in projected_boxes(truth, frame).values():
-            draw_box(img, corners, TRUTH_COLOUR, 1, front=False)
+        for true_corners in projected_boxes(truth, frame).values():
+            draw_box(img, true_corners, TRUTH_COLOUR, 1, front=False)
     labels = []
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
@@ -239,7 +240,8 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
             if set_dropped or (s.frame, s.target, s.worker, k) in drops.lines:
                 draw_dashed(img, ln.points[0], ln.points[1], DROPPED_COLOUR)
             else:
-                cv2.line(img, fixed_point(ln.points[0]), fixed_point(ln.points[1]), ENTRY_COLOURS[ln.entry], 1, cv2.LINE_AA, SHIFT)
+                cv2.line(img, fixed_point(ln.points[0]), fixed_point(ln.points[1]), ENTRY_COLOURS[ln.entry], 1,
+                         cv2.LINE_AA, SHIFT)
     taken = [(0, 0, 620, 24), (img.shape[1] - LEGEND_WIDTH - 8, 0, img.shape[1], 120)]
     for text, corners, colour in sorted(labels, key=lambda item: item[1][:, 1].min()):
         (w, h), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
@@ -269,8 +271,9 @@ def reprojection(tracks: Tracks, ann: Annotations, drops: _Drops) -> list[LineRe
             continue
         points = np.array([s.lines[k].points for k in keep])
         entries = np.array([s.lines[k].entry for k in keep])
-        r2, dlen = line_residuals(*(state[i:i + 1] for i in range(4)), state[4:5], t.dimensions,
-                                  tracks.camera.cx, tracks.camera.cy, points, entries)
+        x, y, z, yaw, f = (state[i:i + 1] for i in range(5))
+        r2, dlen = line_residuals(x, y, z, yaw, f, t.dimensions, tracks.camera.cx, tracks.camera.cy, points, entries)
+        assert dlen is not None
         for j, k in enumerate(keep):
             out.append(LineResidual(s.frame, s.target, s.worker, ENTRIES[entries[j]], k,
                                     float(np.sqrt(0.5 * r2[0, j])), float(dlen[0, j])))

@@ -38,7 +38,8 @@ def draw_box(img: NDArray, corners: NDArray, colour: tuple[int, int, int], thick
     if front:
         f = FRONT_FACE
         for a, b in ((f[0], f[2]), (f[1], f[3])):
-            cv2.line(img, fixed_point(corners[a]), fixed_point(corners[b]), colour, max(thickness - 1, 1), cv2.LINE_AA, SHIFT)
+            cv2.line(img, fixed_point(corners[a]), fixed_point(corners[b]), colour, max(thickness - 1, 1),
+                     cv2.LINE_AA, SHIFT)
 
 
 def draw_dashed(img: NDArray, p: NDArray, q: NDArray, colour: tuple[int, int, int], dash: float = 6.0,
@@ -49,7 +50,8 @@ def draw_dashed(img: NDArray, p: NDArray, q: NDArray, colour: tuple[int, int, in
     starts = np.arange(0.0, max(length, 1e-9), dash + gap)
     for s in starts:
         e = min(s + dash, length)
-        cv2.line(img, fixed_point(p + (q - p) * s / max(length, 1e-9)), fixed_point(p + (q - p) * e / max(length, 1e-9)),
+        cv2.line(img, fixed_point(p + (q - p) * s / max(length, 1e-9)),
+                 fixed_point(p + (q - p) * e / max(length, 1e-9)),
                  colour, thickness, cv2.LINE_AA, SHIFT)
 
 

@@ -35,7 +35,10 @@ def make_sample_scene(kitti_root: str | Path, out: str | Path, seed: int = 0) ->
     shutil.copyfile(paths.calib, out / "calib.txt")
     oxts_rows = paths.oxts.read_text().splitlines()[: SAMPLE_LAST_FRAME + 1]
     write_text(out / "oxts.txt", "\n".join(oxts_rows) + "\n")
-    save_tracks(load_clip(kitti_root, seq, SAMPLE_TRACKS, all_frames).truth, out / "truth.json")
+    truth = load_clip(kitti_root, seq, SAMPLE_TRACKS, all_frames).truth
+    if truth is None:
+        raise InputError(paths.labels, "", f"tracks {SAMPLE_TRACKS} not found")
+    save_tracks(truth, out / "truth.json")
     clip = load_clip(kitti_root, seq, SAMPLE_TRACKS, sampled)
     clip = clip._replace(frame_images={fr: out / "frames" / f"{fr:06d}.png" for fr in sampled})
     sim = simulate_clip(clip, CrowdModel.paper(), seed)

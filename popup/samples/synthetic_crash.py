@@ -146,7 +146,7 @@ def crash_plan() -> tuple[CarPlan, CarPlan]:
 
 def crash_motion(plans: tuple[CarPlan, ...], end: float) -> list[Motion]:
     """Both cars' motion on a :data:`STEP` grid from 0 to ``end`` [s] (velocities piecewise linear in time)."""
-    t = np.arange(int(round(end / STEP)) + 1) * STEP
+    t = np.arange(int(round(end / STEP)) + 1, dtype=np.float64) * STEP
     k_c = int(round(COLLISION_TIME / STEP))
     impact = [p.speed * _unit(p.heading) for p in plans]
     common = sum(p.mass * v for p, v in zip(plans, impact)) / sum(p.mass for p in plans)
@@ -201,7 +201,8 @@ def truth_scene() -> Scene:
     centre, rotation = camera_pose()
     n = len(times)
     camera = CameraTrack(CAMERA, np.tile(centre, (n, 1)), np.tile(rotation, (n, 1, 1)))
-    source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.samples.synthetic_crash", "fps": FPS,
+    source = {"video": NAME, "method": "synthetic-ground-truth", "generator": "popup.samples.synthetic_crash",
+              "fps": FPS,
               "camera": "static", "camera_height": CAMERA_HEIGHT, "pitch": CAMERA_PITCH, "roll": 0.0,
               "first_contact": round(first_contact(plans, motions), 6)}
     return Scene(FPS, times, frames.astype(float), camera, actors, roads()[0], scene_collisions(actors, times), source)
@@ -241,7 +242,8 @@ def render_video(scene: Scene, frames: NDArray, work: Path) -> dict[int, NDArray
 def _check_in_view(truth: Tracks) -> None:
     """Every box corner inside the image at every frame (the scene is designed so; a guard for edits)."""
     for tr in truth.tracks:
-        px = project_cuboid(*tr.states[:, :4].T, tr.dimensions, CAMERA.f, CAMERA.cx, CAMERA.cy)
+        x, y, z, yaw = tr.states[:, :4].T
+        px = project_cuboid(x, y, z, yaw, tr.dimensions, CAMERA.f, CAMERA.cx, CAMERA.cy)
         inside = (px[..., 0] >= 0) & (px[..., 0] <= CAMERA.width) & (px[..., 1] >= 0) & (px[..., 1] <= CAMERA.height)
         if not inside.all():
             raise AssertionError(f"{tr.target} leaves the image at frames {tr.frames[~inside.all(axis=1)]}")

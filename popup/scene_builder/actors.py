@@ -67,7 +67,7 @@ def track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scene
     behind, _ = _pchip(t_key, pos[:, :2], np.clip(t_key - TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     span = np.minimum(t_key + TRAVEL_WINDOW / 2, t_key[-1]) - np.maximum(t_key - TRAVEL_WINDOW / 2, t_key[0])
     travel = (ahead - behind) / np.where(span > 0, span, np.inf)[:, None]
-    yaw = _resolve_front(yaw, travel)
+    yaw = _resolve_front(np.asarray(yaw), travel)
 
     n = len(scene_times)
     present = (scene_times >= t_key[0] - 1e-9) & (scene_times <= t_key[-1] + 1e-9)

@@ -20,7 +20,9 @@ def _overlap(a: NDArray, b: NDArray) -> NDArray[np.float64] | None:
     for i in range(len(b)):
         e0, e1 = b[i], b[(i + 1) % len(b)]
         ex, ey = e1 - e0
-        inside = lambda p: ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]) >= 0  # noqa: E731
+        def inside(p: NDArray, e0: NDArray = e0, ex: float = ex, ey: float = ey) -> bool:
+            return bool(ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]) >= 0)
+
         out = []
         for j in range(len(poly)):
             p, q = np.array(poly[j]), np.array(poly[(j + 1) % len(poly)])
