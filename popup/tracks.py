@@ -1,8 +1,22 @@
 """Per-frame 3D vehicle states: ``popup.tracks/1`` (estimates) and ``popup.truth/1``.
 
 A :class:`Track` holds one target's states as arrays over its frames, in the
-camera frame of :mod:`popup.geometry`.  Underdetermined states are NaN in the
-arrays and ``null`` in the file; they are never dropped.
+camera frame of :mod:`popup.geometry`.  A state's ``status`` says what it is
+based on:
+
+``ok``
+    lines of this frame were used;
+``predicted``
+    inside the track (between its first and last observed frame) but no usable
+    lines in this frame: the estimator's estimate from its neighbours, with the
+    std that honestly has;
+``unobserved``
+    before the target's first or after its last observed frame: no pose;
+``underdetermined``
+    the estimator could not determine it (baseline: a whole entry missing).
+
+States without a pose are NaN in the arrays and ``null`` in the file; no state
+is ever dropped.
 """
 
 from __future__ import annotations
@@ -22,7 +36,10 @@ from .jsondoc import JsonDoc, check_format, image_size
 STATE_FIELDS = ("x", "y", "z", "yaw", "f")
 """Columns of :attr:`Track.states`: bottom centre [m], yaw [rad], focal length [px]."""
 
-OK, UNDERDETERMINED = "ok", "underdetermined"
+OK, PREDICTED, UNOBSERVED, UNDERDETERMINED = "ok", "predicted", "unobserved", "underdetermined"
+STATUSES = (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED)
+WITH_POSE = (OK, PREDICTED)
+"""Statuses whose state has numbers."""
 
 
 class Track(NamedTuple):
@@ -44,7 +61,13 @@ class Track(NamedTuple):
 
     @property
     def ok(self) -> NDArray[np.bool_]:
+        """States estimated from lines of their own frame."""
         return np.array([s == OK for s in self.status], dtype=bool)
+
+    @property
+    def has_pose(self) -> NDArray[np.bool_]:
+        """States with numbers: ``ok`` or ``predicted`` (the track's span)."""
+        return np.array([s in WITH_POSE for s in self.status], dtype=bool)
 
 
 class Tracks(NamedTuple):
@@ -73,8 +96,8 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
         for i in range(len(t.frames)):
             state: dict[str, Any] = {"frame": int(t.frames[i]), "time": _num(t.times[i]), "status": t.status[i]}
             for j, name in enumerate(STATE_FIELDS):
-                state[name] = _num(t.states[i, j]) if t.status[i] == OK else None
-            if t.status[i] == OK and np.any(np.isfinite(t.std[i])):
+                state[name] = _num(t.states[i, j]) if t.status[i] in WITH_POSE else None
+            if t.status[i] in WITH_POSE and np.any(np.isfinite(t.std[i])):
                 state["std"] = {name: _num(t.std[i, j]) for j, name in enumerate(STATE_FIELDS)}
             else:
                 state["std"] = None
@@ -122,16 +145,16 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
             frames[i] = sd["frame"].integer()
             times[i] = sd["time"].number()
             st = sd["status"].str()
-            if st not in (OK, UNDERDETERMINED):
-                raise sd["status"].fail(f"expected 'ok' or 'underdetermined', found '{st}'")
+            if st not in STATUSES:
+                raise sd["status"].fail(f"expected one of {', '.join(STATUSES)}, found '{st}'")
             status.append(st)
-            if st == OK:
+            if st in WITH_POSE:
                 for j, name in enumerate(STATE_FIELDS):
                     v = sd.get(name)
                     if v is None and name == "f":
                         states[i, j] = camera.f
                     elif v is None:
-                        raise InputError(source, f"{sd.path}.{name}", "missing number in an 'ok' state")
+                        raise InputError(source, f"{sd.path}.{name}", f"missing number in a '{st}' state")
                     else:
                         states[i, j] = v.number()
                 sdd = sd.get("std")

@@ -176,6 +176,7 @@ def test_a_frame_where_everyone_skipped_is_underdetermined_not_dropped(tmp_path,
     # The filters estimate that frame from its neighbours.
     assert main(["reconstruct", str(f), "--method", "pf", "--particles", "3000", "--out", str(out), "--quiet"]) == 0
     states = json.loads((out / "tracks.json").read_text())["tracks"][0]["states"]
-    assert states[4]["status"] == "ok" and states[4]["lines_used"] == 0
+    assert states[4]["status"] == "predicted" and states[4]["lines_used"] == 0
+    assert states[4]["std"]["z"] > 0
     truth = clip_0000.truth.tracks[0].states[4, :3]
     assert np.linalg.norm([states[4][k] - v for k, v in zip("xyz", truth)]) < 0.12 * truth[2]

@@ -140,3 +140,26 @@ def test_cli_writes_tracks_and_filtering_in_the_published_format(tmp_path, clip_
     filtering = json.loads((out / "filtering.json").read_text())
     assert filtering["counts"]["sets"] == len(ann.submissions)
     assert "wrote" in capsys.readouterr().out
+
+
+def test_a_target_that_leaves_is_unobserved_after_it_left_and_absent_from_the_scene(clip_0000):
+    """Issue 11: no lines -> no 'ok'; outside the observed span no pose at all; the scene drops the car there."""
+    from popup.scene_builder import build_scene
+
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)
+    frames = [fr.index for fr in ann.video.frames]
+    gone, hidden = set(frames[-3:]), frames[4]  # left the picture for the last three frames; hidden in the fifth
+    ann = ann._replace(submissions=tuple(s for s in ann.submissions if s.frame not in gone | {hidden}))
+    for method in ("pf", "baseline"):
+        result = reconstruct(ann, method, particles=3000 if method == "pf" else None, progress=False)
+        track = result.tracks.tracks[0]
+        status = dict(zip(track.frames.tolist(), track.status))
+        assert all(status[f] == "unobserved" for f in gone), (method, status)
+        assert all(np.isnan(track.states[i]).all() for i, f in enumerate(track.frames) if f in gone)
+        assert status[hidden] == ("predicted" if method == "pf" else "underdetermined"), method
+        assert all(status[f] == "ok" for f in frames[:4] + frames[5:-3])
+        assert all(track.lines_used[i] > 0 for i, s in enumerate(track.status) if s == "ok")
+    scene = build_scene(result.tracks, camera_height=1.65, pitch=0.0, roll=0.0)
+    last_seen = ann.video.frames[-4].time
+    car = scene.actors[0]
+    assert not car.present[scene.times > last_seen + 1e-6].any() and car.present[scene.times <= last_seen].all()

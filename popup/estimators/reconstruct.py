@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from ..annotations import Annotations, Target
@@ -21,7 +22,7 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
-from ..tracks import OK, UNDERDETERMINED, Track, Tracks, save_tracks
+from ..tracks import OK, PREDICTED, UNDERDETERMINED, UNOBSERVED, WITH_POSE, Track, Tracks, save_tracks
 from .baseline import BaselineConfig, fit_frame
 from .engine import Kernels, kernels
 from .observations import FrameLines, frame_lines
@@ -38,9 +39,9 @@ class Reconstruction(NamedTuple):
         out = [f"outlier filter: dropped {len(c.dropped_sets)} of {c.sets_total} annotation sets, "
                f"{len(c.dropped_lines)} of {c.lines_total} lines"]
         for t in self.tracks.tracks:
-            n_ok = sum(s == OK for s in t.status)
-            out.append(f"{t.target}: {n_ok} of {len(t.status)} frames estimated"
-                       + ("" if n_ok == len(t.status) else f", {len(t.status) - n_ok} underdetermined"))
+            counts = {s: t.status.count(s) for s in (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED) if s in t.status}
+            out.append(f"{t.target}: {counts.get(OK, 0)} of {len(t.status)} frames from their lines"
+                       + "".join(f", {n} {s}" for s, n in counts.items() if s != OK))
         out.append(f"focal length: {self.tracks.camera.f:.1f} px")
         return out
 
@@ -185,10 +186,11 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
     times = np.array([fr.time for fr in ann.video.frames])
     for (target, obs), (states, std, ok) in zip(problem.observations, est.per_target):
-        states = np.where(ok[:, None], states, np.nan)
-        tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(ok[:, None], std, np.nan),
-                            tuple(OK if k else UNDERDETERMINED for k in ok),
-                            np.array([len(o.entries) for o in obs], dtype=np.int64)))
+        lines = np.array([len(o.entries) for o in obs], dtype=np.int64)
+        status = honest_status(ok, lines)
+        pose = np.isin(status, WITH_POSE)
+        tracks.append(Track(target.id, target.dimensions, frames, times, np.where(pose[:, None], states, np.nan),
+                            np.where(pose[:, None], std, np.nan), tuple(str(s) for s in status), lines))
     f_shared = est.f
     if f_shared is None:
         # Per-frame estimates of f (baseline, paper-pf, pf without a shared f): report their median.
@@ -196,6 +198,19 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
         f_shared = float(np.median(fs)) if len(fs) else np.nan
     camera = Camera(float(f_shared), ann.camera.cx, ann.camera.cy, W, H)
     return Reconstruction(Tracks(method, params, camera, tuple(tracks)), report)
+
+
+def honest_status(estimated: NDArray[np.bool_], lines_used: NDArray[np.int64]) -> NDArray[np.str_]:
+    """Each frame's status (:mod:`popup.tracks`): ``unobserved`` outside the span of frames with lines,
+    ``ok`` where this frame's lines were used, ``predicted`` where an estimate has no lines of its own,
+    ``underdetermined`` where the estimator gave none."""
+    status = np.where(estimated, np.where(lines_used > 0, OK, PREDICTED), UNDERDETERMINED).astype(object)
+    seen = np.flatnonzero(lines_used > 0)
+    outside = np.ones(len(status), bool)
+    if len(seen):
+        outside[seen[0]:seen[-1] + 1] = False
+    status[outside] = UNOBSERVED
+    return status.astype(str)
 
 
 def _params(method: str, cfg: Any) -> dict[str, Any]:

@@ -120,7 +120,7 @@ def states_at(track: Track, frames: NDArray) -> NDArray[np.float64]:
     """
     frames = np.asarray(frames, dtype=float)
     out = np.full((len(frames), 5), np.nan)
-    ok = track.ok
+    ok = track.has_pose
     key_frames, key = track.frames[ok].astype(float), track.states[ok].copy()
     if len(key_frames) >= 2:
         key[:, 3] = np.unwrap(key[:, 3], period=np.pi)

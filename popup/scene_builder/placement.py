@@ -32,7 +32,7 @@ def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Times, states ``(m, 5)`` and std ``(m, 5)`` of a track's usable states, one per distinct time."""
-    ok = track.ok & np.all(np.isfinite(track.states[:, :4]), axis=1)
+    ok = track.has_pose & np.all(np.isfinite(track.states[:, :4]), axis=1)
     t, s, sd = track.times[ok], track.states[ok], track.std[ok]
     times, first = np.unique(t, return_index=True)
     return times, s[first], sd[first]
