@@ -1,6 +1,6 @@
 """Crowd annotations: reading, validating and writing ``popup.annotations/1``.
 
-The format is fixed in DESIGN.md.  :func:`load_annotations` is the entry
+The format is documented in docs/FORMATS.md.  :func:`load_annotations` is the entry
 point; every rule it enforces raises :class:`~popup.errors.InputError` naming
 the file and the JSON path.  Coordinates are source-image pixels.
 """

@@ -88,7 +88,7 @@ def _num(v: float) -> float | None:
 
 
 def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
-    """The JSON document of ``tracks`` in the format DESIGN.md fixes."""
+    """The JSON document of ``tracks`` in the format docs/FORMATS.md documents."""
     cam = tracks.camera
     out_tracks = []
     for t in tracks.tracks:
