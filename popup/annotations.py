@@ -16,9 +16,9 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import ENTRIES, Dimensions
+from .geometry import ENTRIES, Camera, Dimensions
 from .jsondoc import JsonDoc, check_format, image_size
-from .lens import Distortion, parse_distortion
+from .lens import Distortion, parse_distortion, undistort_points
 
 FORMAT = "popup.annotations/1"
 
@@ -250,6 +250,38 @@ def parse_annotations(doc: Any, source: Path | None = None) -> Annotations:
         seen.add(key)
         submissions.append(sub)
     return Annotations(video, camera, targets, tuple(submissions), source)
+
+
+def undistorted(ann: Annotations) -> Annotations:
+    """``ann`` with every line endpoint moved from the distorted source image to the ideal pinhole image
+    of the same intrinsics (``camera.distortion`` removed); unchanged without a distortion."""
+    lens = ann.camera.distortion
+    if lens is None:
+        return ann
+    if ann.camera.f is None:
+        raise InputError(ann.source, "camera.f", "a lens distortion needs the focal length (give --f or --camera)")
+    cam = Camera(ann.camera.f, ann.camera.cx, ann.camera.cy, *ann.video.image_size)
+    subs = []
+    for s in ann.submissions:
+        if not s.lines:
+            subs.append(s)
+            continue
+        ideal = undistort_points(np.array([ln.points for ln in s.lines]).reshape(-1, 2), cam, lens).reshape(-1, 2, 2)
+        subs.append(s._replace(lines=tuple(ln._replace(points=p) for ln, p in zip(s.lines, ideal))))
+    return ann._replace(camera=ann.camera._replace(distortion=None), submissions=tuple(subs))
+
+
+def with_camera(ann: Annotations, f: float | None = None, cx: float | None = None, cy: float | None = None,
+                distortion: Distortion | None = None) -> Annotations:
+    """``ann`` with the given intrinsics [px] and lens replacing the file's (None: keep the file's)."""
+    for name, v in (("--f", f), ("--cx", cx), ("--cy", cy)):
+        if v is not None and not (math.isfinite(v) and (v > 0 or name != "--f")):
+            kind = "a positive number" if name == "--f" else "a number"
+            raise InputError(None, name, f"expected {kind} of pixels, found {v}")
+    cam = ann.camera
+    return ann._replace(camera=cam._replace(f=cam.f if f is None else float(f), cx=cam.cx if cx is None else float(cx),
+                                            cy=cam.cy if cy is None else float(cy),
+                                            distortion=cam.distortion if distortion is None else distortion))
 
 
 def load_annotations(path: str | Path) -> Annotations:

@@ -45,16 +45,25 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="likelihood kernel: numba when installed (auto), or force one")
+    p.add_argument("--camera", type=Path, default=None, help="camera file from popup calibrate (f, cx, cy, lens)")
+    p.add_argument("--f", type=float, default=None, help="focal length [px]; overrides the file and --camera")
+    p.add_argument("--cx", type=float, default=None, help="principal point x [px]; overrides the file and --camera")
+    p.add_argument("--cy", type=float, default=None, help="principal point y [px]; overrides the file and --camera")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_reconstruct)
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
-    from .annotations import load_annotations
+    from .annotations import load_annotations, with_camera
+    from .calibration import read_camera_file
     from .estimators.reconstruct import reconstruct, save_reconstruction
 
     ann = load_annotations(args.annotations)
+    if args.camera is not None:
+        cam = read_camera_file(args.camera)
+        ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion)
+    ann = with_camera(ann, args.f, args.cx, args.cy)
     result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
                          engine=args.engine, progress=not args.quiet)
     written = save_reconstruction(result, args.annotations, args.out)
@@ -264,13 +273,36 @@ def _run_verify(args: argparse.Namespace) -> int:
 
 # --- serve / job (issue: annotation web app) -------------------------------------
 
+# --- calibrate (issue: real cameras) ---------------------------------------------
+
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="checkerboard video or image folder -> camera file (intrinsics, lens)")
+    p.add_argument("source", type=Path, help="a video of the checkerboard, or a folder of images")
+    p.add_argument("--board", default="9x6", help="inner corners per row x per column (default 9x6)")
+    p.add_argument("--square", type=float, default=0.025, help="square size [m]")
+    p.add_argument("--model", choices=("opencv", "fisheye"), default="opencv", help="lens model")
+    p.add_argument("--out", type=Path, required=True, help="camera file to write (popup.camera/1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_calibrate)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from .calibration import calibrate_cli, summary
+
+    cal = calibrate_cli(args.source, args.board, args.square, args.out, model=args.model, progress=not args.quiet)
+    print(summary(cal))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _add_annotate(sub: argparse._SubParsersAction) -> None:
     from .annotate.cli import add_commands
 
     add_commands(sub)
 
 
-COMMANDS = [_add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_sample_scene, _add_scene, _add_export,
+COMMANDS = [_add_calibrate, _add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_sample_scene, _add_scene,
+            _add_export,
             _add_replay, _add_demo, _add_overlay, _add_verify, _add_annotate]
 
 

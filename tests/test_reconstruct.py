@@ -163,3 +163,48 @@ def test_a_target_that_leaves_is_unobserved_after_it_left_and_absent_from_the_sc
     last_seen = ann.video.frames[-4].time
     car = scene.actors[0]
     assert not car.present[scene.times > last_seen + 1e-6].any() and car.present[scene.times <= last_seen].all()
+
+
+def test_lines_through_a_known_lens_are_undistorted_before_estimation(clip_0000):
+    """Issue 10: perfect lines drawn on the distorted image reconstruct as well as on the pinhole image."""
+    from popup.geometry import Camera
+    from popup.lens import Distortion, distort_points
+
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)
+    cam = Camera(ann.camera.f, ann.camera.cx, ann.camera.cy, *ann.video.image_size)
+    lens = Distortion("opencv", (-0.28, 0.09, 0.0005, -0.0004, 0.0))
+    subs = tuple(s._replace(lines=tuple(ln._replace(points=distort_points(ln.points, cam, lens)) for ln in s.lines))
+                 for s in ann.submissions)
+    moved = max(np.abs(a.points - b.points).max() for s, d in zip(ann.submissions, subs)
+                for a, b in zip(s.lines, d.lines))
+    assert moved > 5.0  # the lens moves the lines by several pixels: ignoring it would cost accuracy
+    plain = reconstruct(ann, "baseline", progress=False).tracks.tracks[0]
+    bent = ann._replace(submissions=subs, camera=ann.camera._replace(distortion=lens))
+    fixed = reconstruct(bent, "baseline", progress=False).tracks.tracks[0]
+    ignored = reconstruct(bent._replace(camera=bent.camera._replace(distortion=None)), "baseline",
+                          progress=False).tracks.tracks[0]
+    truth = clip_0000.truth.tracks[0]
+    assert np.nanmax(position_errors(fixed, truth)) < 0.05 and np.nanmax(position_errors(plain, truth)) < 0.05
+    assert np.nanmedian(position_errors(ignored, truth)) > 2 * np.nanmedian(position_errors(fixed, truth))
+
+
+def test_reconstruct_takes_the_camera_from_a_file_and_flags(tmp_path, clip_0000, capsys):
+    ann = perfect_annotations(clip_0000, workers=2)
+    f = tmp_path / "ann.json"
+    save_annotations(ann, f)
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"format": "popup.camera/1", "f": 721.5377, "fx": 721.5377, "fy": 721.5377,
+                               "cx": 609.5593, "cy": 172.854, "image_size": [1242, 375], "distortion": None,
+                               "rms_px": 0.2, "images_used": 20}))
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(f), "--method", "baseline", "--camera", str(cam), "--cx", "600",
+                 "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "tracks.json").read_text())
+    assert doc["camera"]["f"] == pytest.approx(721.5377) and doc["camera"]["cx"] == 600.0
+    assert doc["camera"]["cy"] == pytest.approx(172.854)
+    capsys.readouterr()
+    assert main(["reconstruct", str(f), "--f", "-3", "--out", str(tmp_path / "o2"), "--quiet"]) == 2
+    assert "--f" in capsys.readouterr().err
+    cam.write_text(json.dumps({"format": "popup.tracks/1"}))
+    assert main(["reconstruct", str(f), "--camera", str(cam), "--out", str(tmp_path / "o3"), "--quiet"]) == 2
+    assert "not a camera file" in capsys.readouterr().err

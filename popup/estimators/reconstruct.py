@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from ..annotations import Annotations, Target
+from ..annotations import Annotations, Target, undistorted
 from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
@@ -175,6 +175,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     ``particles`` and ``window`` (paper-pf), when given, override its fields.
     """
     cfg = method_config(method, options, window=window, particles=particles)
+    ann = undistorted(ann)
     clean, report = filter_outliers(ann)
     W, H = ann.video.image_size
     problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
