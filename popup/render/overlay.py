@@ -309,8 +309,11 @@ def write_video(path: Path, images: Iterable[NDArray], size: tuple[int, int], fp
 
     ffmpeg encodes in its own process while ``images`` is still being produced.
     """
-    import imageio_ffmpeg
-
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise InputError(None, "overlay.mp4", "writing the overlay video needs imageio-ffmpeg: "
+                                              "pip install 'popup[video]'") from None
     w, h = size
     pad_w, pad_h = w % 2, h % 2
     writer = imageio_ffmpeg.write_frames(str(path), (w + pad_w, h + pad_h), fps=fps, codec="libx264",
