@@ -232,3 +232,16 @@ def test_annotations_named_by_the_tracks_are_found(sample, tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 7
     assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(2.0)  # the sampling rate of the annotated frames
     cap.release()
+
+
+def test_a_missing_video_extra_is_a_one_line_error(monkeypatch, tmp_path):
+    import sys
+
+    import numpy as np
+
+    from popup.errors import InputError
+    from popup.render.overlay import write_video
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # as if popup[video] were not installed
+    with pytest.raises(InputError, match=r"pip install 'popup\[video\]'"):
+        write_video(tmp_path / "o.mp4", [np.zeros((4, 4, 3), np.uint8)], (4, 4), 10.0)
