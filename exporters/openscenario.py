@@ -1,4 +1,4 @@
-"""OpenSCENARIO 1.2 with an OpenDRIVE road, written with scenariogeneration.
+"""OpenSCENARIO 1.0 or 1.2 with an OpenDRIVE road, written as players run it with their defaults.
 
 What is converted, once, here:
 
@@ -10,15 +10,47 @@ What is converted, once, here:
   * heading``.
 - **Frame and angles**: OpenSCENARIO's world is right-handed, z up, metres,
   heading counter-clockwise from +x in radians: Popup's world frame, unchanged.
-- **Time**: each actor is a ``FollowTrajectoryAction`` in ``position`` mode on
-  a polyline whose vertex times are absolute simulation times, simulation
-  time 0 being the scene's first time ``t0``; a vehicle not yet present at
-  ``t0`` waits at its first pose.  The story stops one step after the end.
+- **Height**: ``z`` is the road surface under the vehicle
+  (:func:`popup.scene_builder.roads.surface_height`: 0 on the flat generated
+  road), the scene's own estimate only where the road is a user's file.
+- **Time**: simulation time 0 is the scene's first time ``t0``.  Each actor is
+  a ``FollowTrajectoryAction`` in ``position`` mode on a polyline whose vertex
+  times are absolute simulation times, with the vehicle property
+  ``plineInterpolation = segment`` (esmini then interpolates heading along
+  every segment, not only near corners).  No vertex lies within
+  :data:`FILTER_RADIUS` and :data:`FILTER_HEADING` of the previous one (esmini
+  drops such vertices by default, ``--traj_filter 0.1``): those are left out
+  here, so the polyline a player keeps is the polyline written.
+
+A player evaluates the storyboard at step time ``t`` and the actions it starts
+there move the vehicles from the next step on (esmini 2.x:
+``ScenarioEngine::step``).  So every trigger is a ``SimulationTimeCondition``
+set half a step before the step it must act on: the Act and the trajectories
+of vehicles present at ``t0`` start at time 0 (``greaterOrEqual 0``; 1.0 has
+no such rule: ``greaterThan -1``); a vehicle whose track starts later is
+removed in ``Init`` (``DeleteEntityAction``) and added one step before it
+appears (``AddEntityAction`` at its first pose, with its trajectory); a
+vehicle whose track ends before the scene is deleted on its last step, so it
+is gone from the next; the storyboard stops on the scene's last step.
+
+With ``late_entry="wait"`` (CARLA ScenarioRunner, which spawns every vehicle
+at the start and whose ``AddEntityAction`` spawns a second, unscripted actor)
+a late vehicle stands at its first pose from the start instead.
+
+``osc_version="1.0"`` (CARLA ScenarioRunner's dialect) writes revMinor 0,
+``priority="overwrite"`` and the Trajectory directly under
+``FollowTrajectoryAction``, valid against the 1.0, 1.1, 1.2 and 1.3 schemas;
+``"1.2"`` (default) the same with 1.2's ``override`` and ``greaterOrEqual``.
+
 - **Road**: the scene's OpenDRIVE file when it has one; otherwise the scene's
   straight road (its centreline, lane counts and width) as OpenDRIVE 1.7
-  (revMinor 5); a user's SUMO network is converted by netconvert.
+  (header revMinor 7, valid against the 1.7 schema); a user's SUMO network is
+  converted by netconvert.
 
 Files: ``scene.xosc``, ``road.xodr``, ``popup_openscenario.json`` (ids, t0).
+:func:`play` interprets ``scene.xosc`` the way a player does (the start
+triggers, entity removal and addition, the vertices its filter keeps, the
+stop trigger), and :func:`read_back` returns what it plays.
 """
 
 from __future__ import annotations
@@ -26,28 +58,42 @@ from __future__ import annotations
 import math
 import shutil
 import xml.etree.ElementTree as ET
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from popup.errors import InputError
 from popup.export import Exporter
-from popup.files import read_marker, write_json
-from popup.scene import ActorPoses, Scene
+from popup.files import read_marker, write_json, write_text
+from popup.scene import Actor, ActorPoses, Scene
+from popup.scene_builder.roads import surface_height
 
 NAME = "openscenario"
 MARKER = "popup_openscenario.json"
+VERSIONS = ("1.0", "1.2")
+LATE_ENTRY = ("add", "wait")
 REAR_AXLE = 0.22
 """Rear axle position as a fraction of the length from the rear bumper (a typical passenger car)."""
 WHEELBASE = 0.58
 """Wheelbase as a fraction of the length."""
+FILTER_RADIUS = 0.1
+"""esmini's default ``--traj_filter`` radius [m]: a vertex nearer than this to the last kept one ..."""
+FILTER_HEADING = 0.1
+"""... and turned less than this [rad] from it is dropped by esmini."""
+FILTER_MARGIN = 0.005
+"""Extra distance [m] / angle [rad] a kept vertex keeps from esmini's thresholds (rounding in the file)."""
+_TINY = 1e-9
 
 
 def x_center(length: float) -> float:
     """Distance [m] from the rear axle forward to the box centre."""
     return length / 2 - REAR_AXLE * length
 
+
+# --- the road ------------------------------------------------------------------------------
 
 def _road(scene: Scene, out: Path) -> None:
     road = scene.road
@@ -62,103 +108,361 @@ def _road(scene: Scene, out: Path) -> None:
 
         netconvert(["--sumo-net-file", str(src), "--opendrive-output", str(out / "road.xodr")], "road.source")
         return
-    from scenariogeneration import xodr
+    from .opendrive import write_generated_road
 
-    start, end = road.centerline[0], road.centerline[-1]
-    length = float(np.linalg.norm(end - start))
-    odr_road = xodr.create_road(xodr.Line(length), id=0, left_lanes=road.lanes_left, right_lanes=road.lanes_right,
-                                lane_width=road.lane_width)
-    odr_road.planview.set_start_point(float(start[0]), float(start[1]),
-                                      math.atan2(end[1] - start[1], end[0] - start[0]))
-    odr = xodr.OpenDrive("popup_road")
-    odr.add_road(odr_road)
-    odr.adjust_roads_and_lanes()
-    odr.write_xml(str(out / "road.xodr"))
+    write_generated_road(scene, out / "road.xodr")
 
 
-def export(scene: Scene, out: Path, **opts: Any) -> Path:
-    """Write ``scene.xosc`` and ``road.xodr`` into ``out``; returns the scenario file."""
-    from scenariogeneration import xosc
+# --- writing ---------------------------------------------------------------------------------
 
+def _el(parent: ET.Element | None, tag: str, **attrib: Any) -> ET.Element:
+    """A new element (under ``parent`` unless None) with its attributes written as OpenSCENARIO text."""
+    text = {k: _txt(v) for k, v in attrib.items()}
+    return ET.Element(tag, text) if parent is None else ET.SubElement(parent, tag, text)
+
+
+def _txt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(round(v, 9)) if math.isfinite(v) else "0"
+    return str(v)
+
+
+def _world(parent: ET.Element, p: NDArray) -> ET.Element:
+    pos = _el(parent, "Position")
+    _el(pos, "WorldPosition", x=float(p[0]), y=float(p[1]), z=float(p[2]), h=float(p[3]), p=0.0, r=0.0)
+    return pos
+
+
+def _time_trigger(parent: ET.Element, tag: str, name: str, threshold: float, rule: str) -> None:
+    trig = _el(parent, tag)
+    cond = _el(_el(trig, "ConditionGroup"), "Condition", name=name, delay=0.0, conditionEdge="none")
+    _el(_el(cond, "ByValueCondition"), "SimulationTimeCondition", value=threshold, rule=rule)
+
+
+def _unique(p: NDArray, q: NDArray, radius: float, heading: float) -> bool:
+    """esmini's ``VerticesUnique``: apart by ``radius`` [m] or turned by ``heading`` [rad]."""
+    return bool(math.hypot(p[0] - q[0], p[1] - q[1]) >= radius or abs(p[3] - q[3]) >= heading)
+
+
+def keep_vertices(pose: NDArray, times: NDArray, radius: float = FILTER_RADIUS + FILTER_MARGIN,
+                  heading: float = FILTER_HEADING + FILTER_MARGIN, window: int = 30) -> NDArray[np.int64]:
+    """Indices of the vertices ``(m, 4)`` to write so that esmini's filter keeps them all.
+
+    The first and the last are kept; every kept vertex is ``radius`` [m] or
+    ``heading`` [rad] from the one before.  Among such choices (each skipping
+    at most ``window`` vertices, the last reachable from any) the one whose
+    linear interpolation in time strays least from the dropped vertices (in
+    x, y) is taken (minimax, by dynamic programming), then the one with fewest
+    vertices.
+    """
+    n = len(pose)
+    if n <= 2:
+        return np.arange(n)
+    best = np.full(n, np.inf)
+    count = np.zeros(n, int)
+    prev = np.full(n, -1)
+    best[0] = 0.0
+    for j in range(1, n):
+        lo = 0 if j == n - 1 else max(0, j - window)
+        for i in range(j - 1, lo - 1, -1):
+            if not np.isfinite(best[i]) or (j < n - 1 and not _unique(pose[i], pose[j], radius, heading)):
+                continue
+            m = slice(i + 1, j)
+            w = ((times[m] - times[i]) / (times[j] - times[i]))[:, None]
+            lerp = (1 - w) * pose[i, :2] + w * pose[j, :2]
+            cost = max(best[i], float(np.linalg.norm(pose[m, :2] - lerp, axis=1).max(initial=0.0)))
+            if cost < best[j] - 1e-9 or (abs(cost - best[j]) <= 1e-9 and count[i] + 1 < count[j]):
+                best[j], count[j], prev[j] = cost, count[i] + 1, i
+    keep = [n - 1]
+    while keep[-1] > 0:
+        keep.append(int(prev[keep[-1]]))
+    return np.array(keep[::-1])
+
+
+def reference_poses(scene: Scene, a: Actor) -> NDArray[np.float64]:
+    """Rear-axle ``WorldPosition`` (x, y, z, h) ``(n, 4)`` of an actor at every scene time (NaN where absent)."""
+    yaw = a.pose[:, 3]
+    ref = a.pose[:, :2] - x_center(a.dimensions.length) * np.column_stack([np.cos(yaw), np.sin(yaw)])
+    ground = surface_height(scene.road, a.pose[:, :2])
+    z = np.where(np.isfinite(ground), ground, a.pose[:, 2])
+    return np.column_stack([ref, z, yaw])
+
+
+def _vehicle(obj: ET.Element, a: Actor, model: str, ego_type: bool) -> None:
+    L, W, H = a.dimensions
+    vehicle = _el(obj, "Vehicle", name=model, vehicleCategory="car")
+    bbox = _el(vehicle, "BoundingBox")
+    _el(bbox, "Center", x=x_center(L), y=0.0, z=H / 2)
+    _el(bbox, "Dimensions", width=W, length=L, height=H)
+    _el(vehicle, "Performance", maxSpeed=70.0, maxAcceleration=10.0, maxDeceleration=10.0)
+    axles = _el(vehicle, "Axles")
+    _el(axles, "FrontAxle", maxSteering=0.5, wheelDiameter=0.65, trackWidth=0.85 * W, positionX=WHEELBASE * L,
+        positionZ=0.325)
+    _el(axles, "RearAxle", maxSteering=0.0, wheelDiameter=0.65, trackWidth=0.85 * W, positionX=0.0, positionZ=0.325)
+    props = _el(vehicle, "Properties")
+    _el(props, "Property", name="plineInterpolation", value="segment")
+    if ego_type:
+        _el(props, "Property", name="type", value="ego_vehicle")
+
+
+def export(scene: Scene, out: Path, *, osc_version: str = "1.2", late_entry: str = "add",
+           names: dict[str, str] | None = None, models: dict[str, str] | None = None, **opts: Any) -> Path:
+    """Write ``scene.xosc`` and ``road.xodr`` into ``out``; returns the scenario file.
+
+    ``names`` and ``models`` (by actor id) override the entity names (default:
+    the actor ids) and the Vehicle names (default ``<name>_vehicle``); an
+    actor of kind ``ego`` gets the property ``type = ego_vehicle`` (CARLA
+    ScenarioRunner's ego marker) when ``names`` is given.
+    """
+    if osc_version not in VERSIONS:
+        raise InputError(None, "--osc-version", f"expected one of {', '.join(VERSIONS)}, found '{osc_version}'")
+    if late_entry not in LATE_ENTRY:
+        raise ValueError(f"late_entry must be one of {LATE_ENTRY}, not {late_entry!r}")
     out = Path(out)
     _road(scene, out)
+    minor = int(osc_version.split(".")[1])
+    ge = (lambda t: (t, "greaterOrEqual")) if minor >= 2 else (lambda t: (t - 1.0 if t == 0 else t, "greaterThan"))
+    dt = 1.0 / scene.rate
     t0 = float(scene.times[0])
-    duration = float(scene.times[-1] - t0)
-    entities = xosc.Entities()
-    init = xosc.Init()
-    act = xosc.Act("replay", xosc.ValueTrigger("start", 0, xosc.ConditionEdge.none,
-                                                xosc.SimulationTimeCondition(0, xosc.Rule.greaterThan)))
-    names: dict[str, str] = {}
-    still: dict[str, float] = {}
+    rel = scene.times - t0
+    last = len(rel) - 1
+    entity = {a.id: (names or {}).get(a.id, a.id) for a in scene.actors}
+    if len(set(entity.values())) != len(entity):
+        raise ValueError(f"entity names must be unique: {entity}")
+
+    root = ET.Element("OpenSCENARIO")
+    _el(root, "FileHeader", revMajor=1, revMinor=minor, date=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
+        description="Popup reconstruction", author="popup")
+    _el(root, "ParameterDeclarations")
+    _el(root, "CatalogLocations")
+    _el(_el(root, "RoadNetwork"), "LogicFile", filepath="road.xodr")
+    entities = _el(root, "Entities")
+    board = ET.Element("Storyboard")
+    init_actions = _el(_el(board, "Init"), "Actions")
+    story = _el(board, "Story", name="popup_story")
+    act = _el(story, "Act", name="replay")
+    privates: list[ET.Element] = []
+    groups: list[ET.Element] = []
+    spans: dict[str, list[int]] = {}
     for a in scene.actors:
-        L, W, H = a.dimensions
-        name = a.id
-        names[name] = a.id
-        xc = x_center(L)
-        bbox = xosc.BoundingBox(W, L, H, xc, 0, H / 2)
-        front = xosc.Axle(0.5, 0.65, 0.85 * W, WHEELBASE * L, 0.325)
-        rear = xosc.Axle(0.0, 0.65, 0.85 * W, 0.0, 0.325)
-        category = xosc.VehicleCategory.car
-        entities.add_scenario_object(name, xosc.Vehicle(f"{name}_vehicle", category, bbox, front, rear, 70, 10, 10))
+        name = entity[a.id]
+        obj = _el(entities, "ScenarioObject", name=name)
+        _vehicle(obj, a, (models or {}).get(a.id, f"{name}_vehicle"), names is not None and a.kind == "ego")
         k = np.flatnonzero(a.present)
-        yaw = a.pose[k, 3]
-        ref = a.pose[k, :2] - xc * np.column_stack([np.cos(yaw), np.sin(yaw)])
-        positions = [xosc.WorldPosition(float(x), float(y), float(z), float(h))
-                     for (x, y), z, h in zip(ref, a.pose[k, 2], yaw)]
-        init.add_init_action(name, xosc.TeleportAction(positions[0]))
-        if len(k) == 1:  # seen once: it stands at its one pose (a polyline needs two vertices)
-            still[name] = float(scene.times[k[0]] - t0)
-            continue
-        trajectory = xosc.Trajectory(f"{name}_trajectory", False)
-        trajectory.add_shape(xosc.Polyline([float(t - t0) for t in scene.times[k]], positions))
-        follow = xosc.FollowTrajectoryAction(trajectory, xosc.FollowingMode.position, xosc.ReferenceContext.absolute,
-                                             1, 0)
-        event = xosc.Event(f"{name}_event", xosc.Priority.override)
-        event.add_action(f"{name}_follow", follow)
-        event.add_trigger(xosc.ValueTrigger(f"{name}_start", 0, xosc.ConditionEdge.none,
-                                            xosc.SimulationTimeCondition(0, xosc.Rule.greaterThan)))
-        maneuver = xosc.Maneuver(f"{name}_maneuver")
-        maneuver.add_event(event)
-        group = xosc.ManeuverGroup(f"{name}_group")
-        group.add_actor(name)
-        group.add_maneuver(maneuver)
-        act.add_maneuver_group(group)
-    story = xosc.Story("popup_story")
-    story.add_act(act)
-    stop = xosc.ValueTrigger("stop", 0, xosc.ConditionEdge.rising,
-                             xosc.SimulationTimeCondition(duration + 1.0 / scene.rate, xosc.Rule.greaterThan), "stop")
-    board = xosc.StoryBoard(init, stop)
-    board.add_story(story)
-    scenario = xosc.Scenario("Popup reconstruction", "popup", xosc.ParameterDeclarations(), entities, board,
-                             xosc.RoadNetwork(roadfile="road.xodr"), xosc.Catalog(), osc_minor_version=2)
-    scenario.write_xml(str(out / "scene.xosc"))
-    write_json(out / MARKER, {"exporter": NAME, "t0": t0, "rate": float(scene.rate), "actors": names, "still": still})
+        ref = reference_poses(scene, a)[k]
+        ref[:, 3] = np.unwrap(ref[:, 3])
+        first, final = int(k[0]), int(k[-1])
+        spans[name] = [first, final]
+        late = first > 0 and late_entry == "add"
+        if late:
+            ga = _el(init_actions, "GlobalAction")
+            _el(_el(ga, "EntityAction", entityRef=name), "DeleteEntityAction")
+        private = _el(None, "Private", entityRef=name)
+        _world(_el(_el(private, "PrivateAction"), "TeleportAction"), ref[0])
+        privates.append(private)
+
+        group = _el(None, "ManeuverGroup", maximumExecutionCount=1, name=f"{name}_group")
+        _el(_el(group, "Actors", selectTriggeringEntities=False), "EntityRef", entityRef=name)
+        maneuver = _el(group, "Maneuver", name=f"{name}_maneuver")
+        # Everything for this vehicle starts on the step before it appears (time 0 if present at t0).
+        start = float(rel[first] - 1.5 * dt) if first > 0 else 0.0
+        if late:
+            event = _el(maneuver, "Event", name=f"{name}_enter", priority="parallel", maximumExecutionCount=1)
+            action = _el(_el(event, "Action", name=f"{name}_add"), "GlobalAction")
+            _world(_el(_el(action, "EntityAction", entityRef=name), "AddEntityAction"), ref[0])
+            _time_trigger(event, "StartTrigger", f"{name}_enter_time", start, "greaterThan")
+        if len(k) > 1:
+            keep = keep_vertices(ref, rel[k])
+            priority = "overwrite" if minor == 0 else "override"
+            event = _el(maneuver, "Event", name=f"{name}_event", priority=priority, maximumExecutionCount=1)
+            routing = _el(_el(_el(event, "Action", name=f"{name}_follow"), "PrivateAction"), "RoutingAction")
+            follow = _el(routing, "FollowTrajectoryAction")
+            trajectory = _el(follow, "Trajectory", name=f"{name}_trajectory", closed=False)
+            polyline = _el(_el(trajectory, "Shape"), "Polyline")
+            for j in keep:
+                _world(_el(polyline, "Vertex", time=float(rel[k[j]])), ref[j])
+            _el(_el(follow, "TimeReference"), "Timing", domainAbsoluteRelative="absolute", scale=1.0, offset=0.0)
+            _el(follow, "TrajectoryFollowingMode", followingMode="position")
+            _time_trigger(event, "StartTrigger", f"{name}_start", *(ge(0.0) if first == 0 else
+                                                                     (start, "greaterThan")))
+        if final < last:  # the track ends before the scene: delete it on its last step
+            event = _el(maneuver, "Event", name=f"{name}_leave", priority="parallel", maximumExecutionCount=1)
+            action = _el(_el(event, "Action", name=f"{name}_delete"), "GlobalAction")
+            _el(_el(action, "EntityAction", entityRef=name), "DeleteEntityAction")
+            _time_trigger(event, "StartTrigger", f"{name}_leave_time", float(rel[final] - 0.5 * dt), "greaterThan")
+        if len(maneuver):
+            groups.append(group)
+    init_actions.extend(privates)
+    if not groups:
+        raise InputError(None, "actors", "the scene has no actor to play")
+    act.extend(groups)
+    _time_trigger(act, "StartTrigger", "start", *ge(0.0))
+    _time_trigger(board, "StopTrigger", "stop", float(rel[last] - 0.5 * dt), "greaterThan")
+    root.append(board)
+    ET.indent(root)
+    write_text(out / "scene.xosc", '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, "unicode") + "\n")
+    write_json(out / MARKER, {"exporter": NAME, "t0": t0, "rate": float(scene.rate), "osc_version": osc_version,
+                              "late_entry": late_entry, "actors": {v: k for k, v in entity.items()}, "spans": spans})
     return out / "scene.xosc"
 
 
+# --- playing it back as a player does ----------------------------------------------------------
+
+def esmini_filter(vertices: NDArray, radius: float = FILTER_RADIUS, heading: float = FILTER_HEADING
+                  ) -> NDArray[np.float64]:
+    """The vertices ``(m, 5)`` (t, x, y, z, h) esmini keeps (``PolyLineShape::FinalizeVertices``).
+
+    First and last are kept; a vertex within ``radius`` [m] and ``heading`` [rad]
+    of the last kept one is merged away; a stand-still of more than 1 s keeps
+    its start pose at its end time.
+    """
+    v = [row.copy() for row in vertices]
+    if len(v) <= 2 or radius <= 0:
+        return np.array(v).reshape(-1, 5)
+
+    def unique(p: NDArray, q: NDArray) -> bool:
+        near = math.hypot(p[1] - q[1], p[2] - q[2]) < radius + _TINY
+        turned = abs(math.remainder(p[4] - q[4], 2 * math.pi)) < heading + _TINY
+        return not (near and turned)
+
+    a, b, c = 0, 1, 2
+    while c < len(v):
+        if not unique(v[a], v[b]):
+            if not unique(v[a], v[c]):
+                v[b] = v[c]
+                c += 1
+            else:
+                if v[c][0] - v[a][0] < 1.0 + _TINY:
+                    a += 1
+                    v[a] = v[c]
+                else:  # stand-still: B takes A's pose at B's time
+                    v[b] = np.concatenate([[v[b][0]], v[a][1:]])
+                    a += 1
+                    v[a] = v[b]
+                    a += 1
+                    v[a] = v[c]
+                b, c = c + 1, c + 2
+        else:
+            a += 1
+            v[a] = v[b]
+            b += 1
+            c += 1
+    if b < len(v):
+        a += 1
+        v[a] = v[b]
+    return np.array(v[: a + 1])
+
+
+def _fires(cond: ET.Element | None, times: NDArray) -> int | None:
+    """The first step whose time satisfies a ``SimulationTimeCondition`` (None: never, or not a time condition)."""
+    if cond is None:
+        return None
+    sim = cond.find(".//SimulationTimeCondition")
+    if sim is None:
+        return None
+    value, rule = float(sim.get("value")), sim.get("rule")
+    ok = {"greaterThan": times > value, "greaterOrEqual": times >= value, "equalTo": np.isclose(times, value),
+          "lessThan": times < value, "lessOrEqual": times <= value}.get(rule)
+    if ok is None:
+        raise InputError(None, "SimulationTimeCondition", f"rule {rule!r} is not read back")
+    hits = np.flatnonzero(ok)
+    return int(hits[0]) if len(hits) else None
+
+
+def _pose(pos: ET.Element | None) -> NDArray[np.float64]:
+    w = pos.find("WorldPosition") if pos is not None else None
+    if w is None:
+        raise InputError(None, "Position", "only WorldPosition is read back")
+    return np.array([float(w.get(k, 0.0)) for k in ("x", "y", "z", "h")])
+
+
+def _along(vertices: NDArray, t: NDArray) -> NDArray[np.float64]:
+    """Poses ``(m, 4)`` on a position-mode polyline at times ``t``: linear between vertices (segment
+    interpolation of heading), held before the first, and driven on at the last segment's velocity after it."""
+    vt = vertices[:, 0]
+    h = np.unwrap(vertices[:, 4])
+    cols = [vertices[:, 1], vertices[:, 2], vertices[:, 3], h]
+    out = np.column_stack([np.interp(t, vt, c) for c in cols])
+    if len(vt) > 1 and vt[-1] > vt[-2]:
+        after = t > vt[-1]
+        vel = (vertices[-1, 1:3] - vertices[-2, 1:3]) / (vt[-1] - vt[-2])
+        out[after, :2] = vertices[-1, 1:3] + np.outer(t[after] - vt[-1], vel)
+    return out
+
+
+def play(out: Path, steps: int | None = None) -> dict[str, tuple[NDArray, NDArray]]:
+    """Step ``scene.xosc`` as a player does at the scene's step; rear-axle poses per entity name.
+
+    At step ``k`` (time ``k dt``) the storyboard is evaluated; what it starts
+    moves vehicles from step ``k + 1``.  Entities exist from the start unless
+    deleted; a trajectory is the polyline after :func:`esmini_filter`; the run
+    ends on the step the stop trigger fires.  Returns ``{name: (times (m,),
+    pose (m, 4) x, y, z, h)}`` for the steps where the entity exists.
+    """
+    out = Path(out)
+    meta = read_marker(out, MARKER, "OpenSCENARIO")
+    root = ET.parse(out / "scene.xosc").getroot()
+    dt = 1.0 / float(meta["rate"])
+    n = steps or int(round(max(s[1] for s in meta["spans"].values()))) + 10
+    times = np.arange(n) * dt
+    board = root.find("Storyboard")
+    stop = _fires(board.find("StopTrigger"), times)
+    n = n if stop is None else stop + 1
+    times = times[:n]
+    names = [o.get("name") for o in root.iter("ScenarioObject")]
+    active = {name: np.ones(n, bool) for name in names}
+    pose = {name: np.full((n, 4), np.nan) for name in names}
+    for ga in board.findall("Init/Actions/GlobalAction/EntityAction"):
+        if ga.find("DeleteEntityAction") is not None:
+            active[ga.get("entityRef")][:] = False
+    for private in board.findall("Init/Actions/Private"):
+        tp = private.find(".//TeleportAction/Position")
+        if tp is not None:
+            pose[private.get("entityRef")][:] = _pose(tp)
+    act = board.find("Story/Act")
+    act_k = _fires(act.find("StartTrigger"), times)
+    if act_k is None:
+        raise InputError(out / "scene.xosc", "Act/StartTrigger", "the Act never starts")
+    for group in act.iter("ManeuverGroup"):
+        actor = group.find("Actors/EntityRef").get("entityRef")
+        for event in group.iter("Event"):
+            k = _fires(event.find("StartTrigger"), times)
+            if k is None:
+                continue
+            k = max(k, act_k) + 1  # takes effect on the next step
+            if k >= n:
+                continue
+            for ea in event.iter("EntityAction"):
+                name = ea.get("entityRef")
+                if ea.find("AddEntityAction") is not None:
+                    active[name][k:] = True
+                    pose[name][k:] = _pose(ea.find("AddEntityAction/Position"))
+                if ea.find("DeleteEntityAction") is not None:
+                    active[name][k:] = False
+            for follow in event.iter("FollowTrajectoryAction"):
+                vertices = np.array([[float(v.get("time")), *_pose(v.find("Position"))]
+                                     for v in follow.iter("Vertex")])
+                pose[actor][k:] = _along(esmini_filter(vertices), times[k:])
+    return {name: (times[active[name]], pose[name][active[name]]) for name in names}
+
+
 def read_back(out: Path) -> dict[str, ActorPoses]:
-    """The trajectories of ``scene.xosc`` back to world bottom-centre poses per actor id."""
+    """What a player plays of ``scene.xosc`` (:func:`play`), back to world bottom-centre poses per actor id."""
     out = Path(out)
     meta = read_marker(out, MARKER, "OpenSCENARIO")
     root = ET.parse(out / "scene.xosc").getroot()
     centres = {obj.get("name"): float(obj.find(".//BoundingBox/Center").get("x"))
                for obj in root.iter("ScenarioObject")}
-    vertices = {}
-    for group in root.iter("ManeuverGroup"):
-        name = group.find(".//Actors/EntityRef").get("entityRef")
-        vertices[name] = [(float(v.get("time")), v.find("Position/WorldPosition")) for v in group.iter("Vertex")]
-    for private in root.iter("Private"):
-        name = private.get("entityRef")
-        if name in meta.get("still", {}):
-            vertices[name] = [(meta["still"][name], private.find(".//TeleportAction/Position/WorldPosition"))]
     result = {}
-    for name, rows in vertices.items():
-        a = np.array([[t] + [float(w.get(k, 0.0)) for k in ("x", "y", "z", "h")] for t, w in rows])
-        yaw = np.unwrap(a[:, 4])
+    for name, (t, p) in play(out).items():
+        yaw = np.unwrap(p[:, 3]) if len(p) else p[:, 3]
         xc = centres[name]
-        pose = np.column_stack([a[:, 1] + xc * np.cos(yaw), a[:, 2] + xc * np.sin(yaw), a[:, 3], yaw])
-        result[meta["actors"].get(name, name)] = ActorPoses(meta["t0"] + a[:, 0], pose)
+        world = np.column_stack([p[:, 0] + xc * np.cos(yaw), p[:, 1] + xc * np.sin(yaw), p[:, 2], yaw])
+        result[meta["actors"].get(name, name)] = ActorPoses(meta["t0"] + t, world)
     return result
 
 
-EXPORTER = Exporter(NAME, "openscenario", ("scenariogeneration", "xmlschema"), export, read_back)
+EXPORTER = Exporter(NAME, "openscenario", ("scenariogeneration", "xmlschema"), export, read_back,
+                    options=("osc_version",), title="OpenSCENARIO")

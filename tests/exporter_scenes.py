@@ -114,3 +114,42 @@ def assert_poses_match(scene: Scene, back: dict, position_m: float, yaw_deg: flo
         assert np.abs(got.pose[:, :3] - want[:, :3]).max() < position_m, actor.id
         dyaw = np.angle(np.exp(1j * (got.pose[:, 3] - want[:, 3])))
         assert np.degrees(np.abs(dyaw)).max() < yaw_deg, actor.id
+
+
+def with_presence(actor: Actor, present: np.ndarray) -> Actor:
+    """``actor`` present only where ``present`` (and where it was): rows elsewhere become NaN."""
+    present = actor.present & present
+    nan = np.nan
+    return actor._replace(present=present, pose=np.where(present[:, None], actor.pose, nan),
+                          speed=np.where(present, actor.speed, nan), yaw_rate=np.where(present, actor.yaw_rate, nan),
+                          std=np.where(present[:, None], actor.std, nan))
+
+
+def partial_scene() -> Scene:
+    """:func:`crossing_scene` with car-2 appearing at 0.5 s and car-1's track ending at 2.0 s (before the
+    cars meet at 2.0-2.5 s): a vehicle present only part of the time, at the start and at the end."""
+    scene = crossing_scene()
+    car1 = with_presence(scene.actor("car-1"), scene.times <= 2.0 + 1e-9)
+    actors = (car1, scene.actor("car-2"))
+    return scene._replace(actors=actors, collisions=first_contacts(scene.times, actors))
+
+
+def slow_scene(rate: float = 10.0, n: int = 61) -> Scene:
+    """A car creeping up at 0.4-0.8 m/s (4-8 cm a step), standing 2 s, and a parked car with 2 cm of jitter,
+    with heights estimated 0.1-0.4 m off the flat road (as a reconstruction's are)."""
+    rng = np.random.default_rng(0)
+    times = np.arange(n) / rate
+    speed = np.where(times < 2.0, 0.8, np.where(times < 4.0, 0.0, 0.4))
+    x = 10.0 + np.concatenate([[0.0], np.cumsum(speed[:-1] / rate)])
+    creep = _actor("car-slow", "car", Dimensions(4.4, 1.8, 1.5), np.ones(n, bool),
+                   np.column_stack([x, np.full(n, 1.75)]), np.zeros(n), rate)
+    parked_xy = np.column_stack([22.0 + 0.02 * rng.standard_normal(n), -1.75 + 0.02 * rng.standard_normal(n)])
+    parked = _actor("car-parked", "car", Dimensions(4.0, 1.7, 1.45), np.ones(n, bool), parked_xy,
+                    0.01 * rng.standard_normal(n), rate)
+    actors = []
+    for a, dz in ((creep, 0.1), (parked, -0.4)):
+        pose = a.pose.copy()
+        pose[:, 2] = dz + 0.05 * rng.standard_normal(n)
+        actors.append(a._replace(pose=pose))
+    base = crossing_scene(rate=rate, n=n)
+    return base._replace(actors=tuple(actors), collisions=first_contacts(times, tuple(actors)))

@@ -100,12 +100,12 @@ def _road_from_sumo(root: ET.Element, path: Path) -> Road:
 def _road_from_opendrive(root: ET.Element, path: Path) -> Road:
     best = None
     for road in root.iter("road"):
-        pts = []
+        pts: list[NDArray] = []
         for g in road.iter("geometry"):
             x, y, hdg, length = (float(g.get(k, 0)) for k in ("x", "y", "hdg", "length"))
             s = np.linspace(0.0, length, max(2, int(length // 2) + 2))
             arc = g.find("arc")
-            k = float(arc.get("curvature")) if arc is not None else 0.0
+            k = float(arc.get("curvature", 0.0)) if arc is not None else 0.0
             if abs(k) < 1e-12:
                 seg = np.column_stack([x + s * math.cos(hdg), y + s * math.sin(hdg)])
             else:
@@ -121,10 +121,17 @@ def _road_from_opendrive(root: ET.Element, path: Path) -> Road:
         left = section.findall("left/lane")
         right = section.findall("right/lane")
         width_el = section.find(".//lane/width")
-        width = float(width_el.get("a")) if width_el is not None else LANE_WIDTH
+        width = float(width_el.get("a", LANE_WIDTH)) if width_el is not None else LANE_WIDTH
         length = _polyline_length(line)
         if best is None or length > best[0]:
             best = (length, Road(line, width, len(left), len(right), str(path)))
     if best is None or best[1].lanes_left + best[1].lanes_right == 0:
         raise InputError(path, "OpenDRIVE", "no road with a plan view and lanes")
     return best[1]
+
+
+def surface_height(road: Road, xy: NDArray) -> NDArray[np.float64]:
+    """Height [m] of the road surface under points ``(m, 2)``: 0 on a generated road (flat, at the
+    world's ground plane), NaN on a user's road file (its elevation is not read: keep the estimate)."""
+    xy = np.asarray(xy, dtype=float)
+    return np.full(len(xy), np.nan if road.source is not None else 0.0)
