@@ -19,7 +19,9 @@ The environment (register it with :func:`register_env`, then
 ``gymnasium.make("popup-replay-v0", config={"replay_file": ...})``): every
 reconstructed actor is a ``ReplayVehicle`` placed exactly at its recorded pose
 at each step (one env step = one scene step: simulation and policy frequency
-are the scene rate) and parked out of reach while its track is absent; the
+are the scene rate); it is on the road (``env.road.vehicles``: observed,
+rendered, collidable) exactly while its track is present, added when it
+appears and removed when it ends; the
 agent is a ``ContinuousAction`` vehicle (``[acceleration, steering]`` in
 [-1, 1]) starting on lane ``agent_lane`` at ``agent_longitudinal`` [m] along
 the road with ``agent_speed`` [m/s], or, with ``agent_actor`` set to an actor
@@ -101,12 +103,8 @@ def load_replay(path: str | Path) -> dict:
 
 
 @functools.cache
-def replay_env_class() -> type:
-    """The ``ReplayEnv`` class (built on first use, so importing this module does not import highway-env)."""
-    from highway_env.envs.common.abstract import AbstractEnv
-    from highway_env.road.lane import LineType, PolyLaneFixedWidth
-    from highway_env.road.road import Road, RoadNetwork
-    from highway_env.vehicle.behavior import IDMVehicle
+def replay_vehicle_class() -> type:
+    """The ``ReplayVehicle`` class (built on first use: importing this module does not import highway-env)."""
     from highway_env.vehicle.kinematics import Vehicle
 
     class ReplayVehicle(Vehicle):
@@ -135,12 +133,29 @@ def replay_env_class() -> type:
         def act(self, action=None) -> None:
             pass
 
-        def step(self, dt: float) -> None:
+        def advance(self) -> None:
+            """Move to the track's next step (the env calls this before each simulation step)."""
             self.k = min(self.k + 1, len(self.track["present"]) - 1)
             self.position, self.heading, self.speed = self._position(self.k), self._heading(self.k), self._speed(self.k)
             self.collidable = bool(self.track["present"][self.k])
             self.impact = None
             self.on_state_update()
+
+        def step(self, dt: float) -> None:
+            pass  # the track, not physics, moves it (advance)
+
+    return ReplayVehicle
+
+
+@functools.cache
+def replay_env_class() -> type:
+    """The ``ReplayEnv`` class (built on first use, so importing this module does not import highway-env)."""
+    from highway_env.envs.common.abstract import AbstractEnv
+    from highway_env.road.lane import LineType, PolyLaneFixedWidth
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    ReplayVehicle = replay_vehicle_class()
 
     class ReplayEnv(AbstractEnv):
         """Reconstructed actors replay their tracks while the agent drives among them."""
@@ -183,18 +198,7 @@ def replay_env_class() -> type:
             agent_track = next((t for t in tracks if t["id"] == self.config["agent_actor"]), None)
             if self.config["agent_actor"] is not None and agent_track is None:
                 raise ValueError(f"agent_actor {self.config['agent_actor']!r} is not an actor of the replay")
-            if agent_track is not None:
-                k = int(np.argmax(agent_track["present"]))
-                start = [agent_track["x"][k], agent_track["y"][k]]
-                agent = self.action_type.vehicle_class(self.road, start, agent_track["heading"][k],
-                                                       agent_track["speed"][k])
-                agent.LENGTH, agent.WIDTH = agent_track["length"], agent_track["width"]
-                agent.diagonal = float(np.hypot(agent.LENGTH, agent.WIDTH))
-            else:
-                lane = network.get_lane(("start", "end", self.config["agent_lane"]))
-                s = self.config["agent_longitudinal"]
-                agent = self.action_type.vehicle_class(self.road, lane.position(s, 0), lane.heading_at(s),
-                                                       self.config["agent_speed"])
+            agent = _agent(self, network, agent_track)
             agent.color = (50, 200, 0)
             self.controlled_vehicles = [agent]
             self.road.vehicles.append(agent)
@@ -203,7 +207,16 @@ def replay_env_class() -> type:
                     self.road, ("start", "end", j % len(lanes)), agent.lane.local_coordinates(agent.position)[0]
                     + 20.0 * (j + 1), speed=self.config["agent_speed"]))
             self.replayed = [ReplayVehicle(self.road, t, i) for i, t in enumerate(tracks) if t is not agent_track]
-            self.road.vehicles.extend(self.replayed)
+            self._sync_presence()
+
+        def _sync_presence(self) -> None:
+            sync_presence(self.road, self.replayed)
+
+        def _simulate(self, action=None) -> None:
+            for v in self.replayed:
+                v.advance()
+            self._sync_presence()
+            super()._simulate(action)
 
         def _reward(self, action) -> float:
             if self.vehicle.crashed:
@@ -217,6 +230,30 @@ def replay_env_class() -> type:
             return self.steps >= len(self.replay["times"]) - 1
 
     return ReplayEnv
+
+
+def _agent(env, network, agent_track: dict | None):
+    """The controlled vehicle: in ``agent_track``'s place (its first pose and speed), else on the configured lane."""
+    if agent_track is not None:
+        k = int(np.argmax(agent_track["present"]))
+        start = [agent_track["x"][k], agent_track["y"][k]]
+        agent = env.action_type.vehicle_class(env.road, start, agent_track["heading"][k], agent_track["speed"][k])
+        agent.LENGTH, agent.WIDTH = agent_track["length"], agent_track["width"]
+        agent.diagonal = float(np.hypot(agent.LENGTH, agent.WIDTH))
+        return agent
+    lane = network.get_lane(("start", "end", env.config["agent_lane"]))
+    s = env.config["agent_longitudinal"]
+    return env.action_type.vehicle_class(env.road, lane.position(s, 0), lane.heading_at(s), env.config["agent_speed"])
+
+
+def sync_presence(road, replayed: list) -> None:
+    """A replayed vehicle is on ``road`` (observed, drawn, collidable) exactly while its track is present."""
+    for v in replayed:
+        on = v in road.vehicles
+        if v.track["present"][v.k] and not on:
+            road.vehicles.append(v)
+        elif not v.track["present"][v.k] and on:
+            road.vehicles.remove(v)
 
 
 def make_env(**kwargs):
@@ -239,7 +276,7 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     """Run ``popup-replay-v0`` on ``out/replay.json`` (agent coasting) and return the replayed poses.
 
     Each actor's pose is read from the simulated vehicle after reset and after
-    every step where its track is present, converted back to Popup's world
+    every step where it is on the road, converted back to Popup's world
     frame (y and yaw negated; z from the replay file).
     """
     import gymnasium
@@ -250,14 +287,16 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     env.reset(seed=0)
     times = np.array(env.replay["times"])
     poses = np.full((len(env.replayed), len(times), 4), np.nan)
+    on_road = np.zeros((len(env.replayed), len(times)), bool)
     for k in range(len(times)):
         if k:
             env.step(np.zeros(2, dtype=np.float32))
         for j, vehicle in enumerate(env.replayed):
-            poses[j, k] = [vehicle.position[0], -vehicle.position[1], vehicle.track["z"][k], -vehicle.heading]
+            on_road[j, k] = vehicle in env.road.vehicles
+            z = vehicle.track["z"][k]
+            poses[j, k] = [vehicle.position[0], -vehicle.position[1], np.nan if z is None else z, -vehicle.heading]
     env.close()
-    return {v.track["id"]: ActorPoses(times[v.track["present"]], poses[j, v.track["present"]])
-            for j, v in enumerate(env.replayed)}
+    return {v.track["id"]: ActorPoses(times[on_road[j]], poses[j, on_road[j]]) for j, v in enumerate(env.replayed)}
 
 
 EXPORTER = Exporter("highway", "highway", ("highway_env", "gymnasium"), export, read_back)

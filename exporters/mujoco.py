@@ -27,7 +27,9 @@ Files written into ``out``:
     World frame = Popup's world frame (z up, metres, yaw CCW from +x), so
     ``pos`` is the actor pose's (x, y, z) and ``quat`` = (cos yaw/2, 0, 0,
     sin yaw/2).  An actor absent at step k is parked 100 m below the ground,
-    50 m apart from the others, where nothing sees or touches it.
+    50 m apart from the others, where nothing sees or touches it; its geoms
+    are also made transparent in :func:`render_frames`, and
+    :func:`first_contacts` counts no contact of an absent actor.
 
 :func:`replay` steps the model through the trajectories and reports each
 pair's first contact; :func:`render_frames` renders source-video frames
@@ -263,6 +265,7 @@ def first_contacts(out: Path) -> tuple[Collision, ...]:
     mujoco = import_mujoco()
     model, data, traj, order = _load(out)
     actor_of_geom = {model.geom(f"{name}/box").id: str(name) for name in traj["bodies"][1:]}
+    present = {str(name): traj["present"][j + 1] for j, name in enumerate(traj["bodies"][1:])}
     found: dict[tuple[str, str], Collision] = {}
     for k, t in enumerate(traj["times"]):
         _set_step(data, traj, order, k)
@@ -270,7 +273,7 @@ def first_contacts(out: Path) -> tuple[Collision, ...]:
         points: dict[tuple[str, str], list] = {}
         for c in data.contact[: data.ncon]:
             pair = tuple(sorted((actor_of_geom[c.geom1], actor_of_geom[c.geom2])))
-            if c.dist < 0 and pair not in found:
+            if c.dist < 0 and pair not in found and present[pair[0]][k] and present[pair[1]][k]:
                 points.setdefault(pair, []).append(c.pos[:2].copy())
         for pair, xy in points.items():
             found[pair] = Collision(float(t), pair, np.mean(xy, axis=0))
@@ -320,6 +323,14 @@ def _interpolated(traj: dict, frames: NDArray) -> tuple[NDArray, NDArray]:
     return pos, quat / np.linalg.norm(quat, axis=-1, keepdims=True)
 
 
+def _shown(traj: dict, frames: NDArray) -> NDArray[np.bool_]:
+    """Which bodies ``(b, m)`` to draw at source-video frames: present at both scene steps around the frame."""
+    steps = np.interp(frames, traj["frames"], np.arange(len(traj["frames"])))
+    k0 = np.floor(steps + 1e-9).astype(int)
+    k1 = np.minimum(np.ceil(steps - 1e-9).astype(int), len(traj["frames"]) - 1)
+    return traj["present"][:, k0] & traj["present"][:, k1]
+
+
 def render_frames(out: Path, frame_indices) -> dict[int, NDArray[np.uint8]]:
     """Render source-video frames through the exported camera: ``{frame index: (H, W, 3) RGB uint8}``.
 
@@ -334,12 +345,18 @@ def render_frames(out: Path, frame_indices) -> dict[int, NDArray[np.uint8]]:
     model, data, traj, order = _load(out)
     frames = np.asarray(frame_indices, dtype=float).ravel()
     pos, quat = _interpolated(traj, frames)
+    shown = _shown(traj, frames)
+    geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(str(name)).id]
+             for name in traj["bodies"]]
+    alpha = model.geom_rgba[:, 3].copy()
     width, height = (int(v) for v in model.cam_resolution[model.camera(CAMERA).id])
     images = {}
     with mujoco.Renderer(model, height=height, width=width) as renderer:
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         for j, frame in enumerate(frames):
+            for b, ids in enumerate(geoms):
+                model.geom_rgba[ids, 3] = alpha[ids] if shown[b, j] else 0.0
             data.mocap_pos[order] = pos[:, j]
             data.mocap_quat[order] = quat[:, j]
             mujoco.mj_forward(model, data)

@@ -20,8 +20,19 @@ Files written into the export folder:
 or the scene's own SUMO network, or its OpenDRIVE file converted),
 ``vtypes.add.xml``, ``routes.rou.xml`` (one route per edge, for vehicles added
 at run time), ``trajectories.fcd.xml`` (the scene as SUMO floating-car data),
-``scene.sumocfg`` (a plain ``sumo -c scene.sumocfg`` replays the trajectories
-through SUMO's ``fcd-replay`` device) and ``popup_sumo.json`` (ids, times).
+``replay.fcd.xml`` (the same, as SUMO's ``fcd-replay`` device reads it: see
+below), ``scene.sumocfg`` (a plain ``sumo -c scene.sumocfg`` replays the
+trajectories through that device) and ``popup_sumo.json`` (ids, times).
+
+Presence: a vehicle exists exactly while its actor is present, in both
+replays.  The ``fcd-replay`` device inserts a vehicle at its first FCD time
+but, after its last entry, drives it on at that entry's speed to the end of
+its one-edge route (SUMO 1.28 sets no arrival position).  So in
+``replay.fcd.xml`` the last entry of a track that ends before the scene
+carries the speed that takes the vehicle past its route's end within one
+step (it arrives, and is removed, on the next step); its pose is the
+scene's, only that entry's speed is not (vTypes allow ``maxSpeed`` 1000 m/s
+for it).
 
 :func:`replay` runs SUMO headless (libsumo) either commanding every pose with
 ``moveToXY`` (``keepRoute=2``: exact, also off the road) or through the
@@ -61,6 +72,8 @@ LANE_EXTENSION = 10.0
 """Length of lane added before and after an actor's own path [m]."""
 LANE_WIDTH = 3.5
 """Width of the lane along an actor's own path, at least its width + 1 m [m]."""
+LEAVE_MAX_SPEED = 1000.0
+"""vType ``maxSpeed`` [m/s], so that a track's last ``fcd-replay`` entry can carry it off its route in one step."""
 
 
 def _sumo_home() -> Path:
@@ -228,7 +241,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
     for a in scene.actors:
         L, W, H = a.dimensions
         vtype = ET.SubElement(add, "vType", id=f"vt_{ids[a.id]}", length=_fmt(L), width=_fmt(W), height=_fmt(H),
-                              vClass="passenger", guiShape="passenger", minGap="0")
+                              vClass="passenger", guiShape="passenger", minGap="0", maxSpeed=_fmt(LEAVE_MAX_SPEED))
         if a.kind == "ego":
             vtype.set("color", "yellow")
     _write_xml(add, out / "vtypes.add.xml")
@@ -251,6 +264,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
                               angle=_fmt(float(sumo_angle(a.pose[k, 3]))), type=f"vt_{ids[a.id]}",
                               speed=_fmt(abs(float(a.speed[k]))))
     _write_xml(fcd, out / "trajectories.fcd.xml")
+    _write_xml(_leaving(fcd, scene, ids, _read_net(out / "net.net.xml")), out / "replay.fcd.xml")
 
     cfg = ET.Element("configuration")
     inp = ET.SubElement(cfg, "input")
@@ -262,7 +276,7 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
     ET.SubElement(tim, "end", value=f"{end + 1.0 / scene.rate:.2f}")
     ET.SubElement(tim, "step-length", value=f"{1.0 / scene.rate:g}")
     dev = ET.SubElement(cfg, "device")
-    ET.SubElement(dev, "device.fcd-replay.files", value="trajectories.fcd.xml")
+    ET.SubElement(dev, "device.fcd-replay.files", value="replay.fcd.xml")
     res = ET.SubElement(cfg, "output")
     ET.SubElement(res, "fcd-output", value="fcd-replay.out.xml")
     ET.SubElement(res, "collision-output", value="collisions.out.xml")
@@ -284,6 +298,35 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
                                "last": int(len(a.present) - 1 - np.argmax(a.present[::-1]))} for a in scene.actors},
     })
     return out / "scene.sumocfg"
+
+
+def _leaving(fcd: ET.Element, scene: Scene, ids: dict[str, str], network: Any) -> ET.Element:
+    """A copy of the scene's FCD whose last entry of each track ending early drives off its route's end.
+
+    The device routes a vehicle on the edge of the lane nearest its first
+    entry; the speed set is (what is left of that lane + 5 m) per step.
+    """
+    import copy
+    import warnings
+
+    out = copy.deepcopy(fcd)
+    steps = list(out.iter("timestep"))
+    dt = 1.0 / scene.rate
+    for a in scene.actors:
+        k = np.flatnonzero(a.present)
+        if k[-1] == len(scene.times) - 1:
+            continue
+        entries = [next(v for v in steps[j].iter("vehicle") if v.get("id") == ids[a.id]) for j in (k[0], k[-1])]
+        first, last = ((float(v.get("x")), float(v.get("y"))) for v in entries)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            near = network.getNeighboringLanes(*first, 2 * LANE_WIDTH + a.dimensions.width)
+        if not near:
+            continue
+        lane = min(near, key=lambda ld: ld[1])[0]
+        left = lane.getLength() - lane.getClosestLanePosAndDist(last)[0]
+        entries[1].set("speed", _fmt(min(LEAVE_MAX_SPEED, (max(left, 0.0) + 5.0) / dt)))
+    return out
 
 
 def _marker(out: Path) -> dict[str, Any]:
@@ -358,8 +401,9 @@ def replay(out: Path, mode: str | None = None, **opts: Any) -> list[str]:
     gaps = [math.dist(xy[:2], got[k, vid][:2]) for k, rows in wanted.items() for vid, xy in rows.items()
             if (k, vid) in got]
     if gaps:
+        absent = sum(len(r) for r in wanted.values()) - len(gaps)
         lines.append(f"largest distance from the scene's front-bumper positions: {max(gaps):.3f} m "
-                     f"({len(gaps)} vehicle steps, {sum(len(r) for r in wanted.values()) - len(gaps)} not in SUMO's output)")
+                     f"({len(gaps)} vehicle steps, {absent} not in SUMO's output)")
     missing = sorted(set(meta["vehicles"].values()) - poses.keys())
     if missing:
         lines.append(f"vehicles missing from SUMO's output: {', '.join(missing)}")
@@ -434,7 +478,8 @@ def collisions(out: Path) -> dict[str, tuple[Collision, ...]]:
     out = Path(out)
     meta = _marker(out)
     folder = out / "replay-traci"
-    own = tuple(Collision(t, (a, b), np.full(2, np.nan)) for t, a, b in read_collisions(folder / "collisions.xml", meta))
+    own = tuple(Collision(t, (a, b), np.full(2, np.nan))
+                for t, a, b in read_collisions(folder / "collisions.xml", meta))
     return {"sumo": own, "sumo_boxes": box_collisions(read_fcd(folder / "fcd.xml", meta), meta)}
 
 
