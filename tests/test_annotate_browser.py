@@ -265,3 +265,388 @@ def test_end_to_end_kitti_reconstruction(chrome, tmp_path):
         assert track.status[i] == "ok"
         assert dist < 0.25  # lines within a pixel of the true edges: a few cm at 12-13 m
         assert orientation_error(yaw, yaw_est) < np.radians(3)
+
+
+# --- issue 11: pointing at targets, the worker's hint, phone, keyboard, two tabs, crowd platforms -----------
+
+SCENE = Path(__file__).parents[1] / "scenes" / "kitti-0001" / "frames"
+LABELS_0001 = Path(__file__).parent / "data" / "kitti_0001" / "label_02" / "0001.txt"
+
+
+def kitti_box(track: int, frame: int) -> list[float]:
+    for line in LABELS_0001.read_text().splitlines():
+        r = line.split()
+        if int(r[0]) == frame and int(r[1]) == track:
+            return [float(v) for v in r[6:10]]
+    raise KeyError((track, frame))
+
+
+def docs_shot(page, tmp: Path, name: str, full_page: bool = False) -> None:
+    page.screenshot(path=str(tmp / name), full_page=full_page)
+    if os.environ.get("POPUP_DOCS_SCREENSHOTS"):
+        DOCS.mkdir(parents=True, exist_ok=True)
+        shutil.copy(tmp / name, DOCS / name)
+
+
+def scene_job(tmp: Path, targets: list[str], workers: int = 1, extra: tuple[str, ...] = ()):
+    """kitti-0001 sampled at 2 fps (frames 0, 5, ..., 30), every worker on every frame."""
+    db = tmp / "popup.db"
+    args = ["job", "create", "--db", str(db), "--frames", str(SCENE), "--every", "5", "--workers", str(workers),
+            "--assignment", "all", "--id", "k", "--store", str(tmp / "frames")]
+    for t in targets:
+        args += ["--target", t]
+    assert main(args) == 0
+    tokens = {w["name"]: w["token"] for w in Database(db).workers("k")}
+    return ServerProcess(db, log=tmp / "server.log", extra=extra).start(), tokens, db
+
+
+def targets_now(server) -> dict:
+    return {t["id"]: {f["frame"]: f for f in t["frames"]} for t in requester_get(server, "/api/jobs/k/targets")["targets"]}
+
+
+def test_requester_points_at_a_target_and_corrects_a_followed_box(chrome, tmp_path):
+    from popup.annotate.following import iou
+
+    server, tokens, db = scene_job(tmp_path, ["kitti-6=car"])
+    try:
+        page = chrome.new_page(viewport={"width": 1360, "height": 1000}, bypass_csp=True)
+        page.goto(f"{server.url}/requester#token={server.token}")
+        strip = page.locator(".target[data-target='kitti-6'] .filmstrip")
+        strip.wait_for()
+        assert strip.locator("figure").count() == 7
+        assert "no box yet" in page.locator(".target[data-target='kitti-6'] h4").inner_text()
+
+        def draw(frame: int, box: list[float]) -> None:
+            page.locator(f".target[data-target='kitti-6'] figure[data-frame='{frame}']").click()
+            canvas = page.locator(f".target[data-target='kitti-6'] .editor[data-frame='{frame}'] canvas")
+            canvas.wait_for()
+            canvas.scroll_into_view_if_needed()
+            r = canvas.bounding_box()
+            s = r["width"] / 1242
+            page.mouse.move(r["x"] + box[0] * s, r["y"] + box[1] * s)
+            page.mouse.down()
+            page.mouse.move(r["x"] + box[2] * s, r["y"] + box[3] * s, steps=6)
+            page.mouse.up()
+
+        # point: one box around KITTI track 6 on frame 0; Popup follows it to the other six frames
+        draw(0, kitti_box(6, 0))
+        page.wait_for_selector(".target[data-target='kitti-6'] figure[data-frame='30'].st-followed")
+        t = targets_now(server)["kitti-6"]
+        assert iou(t[0]["box"], kitti_box(6, 0)) > 0.9 and t[0]["state"] == "marked"  # drawn within a few px
+        before = [iou(t[f]["box"], kitti_box(6, f)) for f in range(0, 31, 5)]
+        docs_shot(page, tmp_path, "11-requester-pointing.png")
+        # correct: frame 30 drifted onto the car in front (track 4); the requester draws the right box there
+        assert before[-1] < 0.5
+        draw(30, kitti_box(6, 30))
+        page.wait_for_selector(".target[data-target='kitti-6'] figure[data-frame='30'].st-marked")
+        t = targets_now(server)["kitti-6"]
+        after = [iou(t[f]["box"], kitti_box(6, f)) for f in range(0, 31, 5)]
+        print("\nkitti-6 hint IoU, one box:  " + " ".join(f"{v:.2f}" for v in before)
+              + "\nkitti-6 hint IoU, corrected: " + " ".join(f"{v:.2f}" for v in after))
+        assert min(after) >= 0.5
+        docs_shot(page, tmp_path, "12-requester-corrected.png")
+        # hidden on frame 20, last frame 25: never asked there
+        page.locator(".target[data-target='kitti-6'] figure[data-frame='20']").click()
+        page.click(".target[data-target='kitti-6'] .editor button.toggle-hidden")
+        page.wait_for_selector(".target[data-target='kitti-6'] figure[data-frame='20'].st-hidden")
+        page.locator(".target[data-target='kitti-6'] figure[data-frame='25']").click()
+        page.click(".target[data-target='kitti-6'] .editor button.set-last")
+        page.wait_for_selector(".target[data-target='kitti-6'] figure[data-frame='30'].st-outside")
+        t = targets_now(server)["kitti-6"]
+        assert t[20]["box"] is None and t[30]["box"] is None and t[25]["box"] is not None
+        import httpx
+
+        asked = [a["index"] for a in httpx.get(f"{server.url}/task/{tokens['w01']}/api/assignments").json()["assignments"]]
+        assert asked == [0, 5, 10, 15, 25]
+    finally:
+        server.stop()
+
+
+def hint_pixels(page) -> int:
+    """How many pixels of the step-1 canvas have the hint's colour (#ff2dd1)."""
+    return page.evaluate("""() => {
+        const c = document.getElementById('crop-canvas'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0;
+        for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i + 1] < 80 && d[i + 2] > 180) n++;
+        return n; }""")
+
+
+def test_worker_sees_the_hint_zooms_and_says_not_visible(chrome, tmp_path):
+    b4, b6 = (",".join(f"{v:g}" for v in kitti_box(t, 0)) for t in (4, 6))
+    server, tokens, db = scene_job(tmp_path, [f"kitti-4=toyota-corolla@0:{b4}", f"kitti-6=car@0:{b6}"])
+    try:
+        page = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
+        w = Worker(page, tmp_path)
+        page.goto(f"{server.url}/task/{tokens['w01']}")
+        page.click("#start")
+        page.wait_for_selector("#step1:not(.hidden)")
+        assert page.locator("#progress").inner_text().startswith("Frame 1 of 7, vehicle 1 of 2")
+        a = page.evaluate("popupTask.current()")
+        assert a["target"] == "kitti-4" and a["hint"] == pytest.approx(kitti_box(4, 0), abs=0.01)
+        # a far car (31 px wide): the view starts zoomed on it, and the outline is drawn
+        v = page.evaluate("popupTask.view()")
+        assert v["zoom"] >= 4
+        assert v["x0"] <= a["hint"][0] and v["x0"] + 1242 / v["zoom"] >= a["hint"][2]
+        assert hint_pixels(page) > 100
+        x, y = w.at("crop", a["hint"][0], a["hint"][1])
+        x1, _ = w.at("crop", a["hint"][2], a["hint"][3])
+        assert x1 - x > 100  # 31 source px shown over 100 screen px
+        docs_shot(page, tmp_path, "13-worker-hint-zoomed.png")
+        page.click("#zoom-all")
+        assert page.evaluate("popupTask.view().zoom") == 1 and page.locator("#zoom-all").is_disabled()
+        page.click("#zoom-in")
+        assert page.evaluate("popupTask.view().zoom") == 1.5
+        # draw this one, then say "not visible" for the second vehicle in one click
+        w.crop([a["hint"][0] - 2, a["hint"][1] - 2, a["hint"][2] + 2, a["hint"][3] + 2])
+        page.click("#done-step1")
+        for name in ("length", "width", "height"):
+            page.click(f"#open-{name}")
+            c = a["hint"]
+            w.drag("draw", (c[0] + 3, c[3] - 3), (c[2] - 3, c[3] - 5))
+            w.answer(0, "null")
+            if name == "length":
+                w.front(0, "0")
+            page.click("#modal-save")
+        page.click("#submit")
+        page.wait_for_function("document.querySelector('#progress').textContent.startsWith('Frame 1 of 7, vehicle 2 of 2')")
+        assert page.evaluate("popupTask.current().target") == "kitti-6"
+        page.click("#not-visible")
+        page.wait_for_function("document.querySelector('#progress').textContent.startsWith('Frame 2 of 7, vehicle 1 of 2')")
+        subs = {s["target"]: s for s in requester_get(server, "/api/jobs/k/submissions")["submissions"]}
+        assert subs["kitti-6"]["not_visible"] is True and subs["kitti-6"]["crop"] is None
+        assert [ln["front_end"] for ln in subs["kitti-4"]["lines"] if ln["entry"] == "length"] == [0]
+        from popup.annotations import parse_annotations
+
+        ann = parse_annotations(requester_get(server, "/api/jobs/k/annotations"))
+        nv = next(s for s in ann.submissions if s.target == "kitti-6")
+        assert nv.crop is None and {sk.reason for sk in nv.skips} == {"not visible"} and len(nv.skips) == 3
+    finally:
+        server.stop()
+
+
+TOUCH_TARGETS = """() => {
+    const small = [];
+    const visible = (e) => e.offsetParent !== null && getComputedStyle(e).visibility !== 'hidden';
+    for (const e of document.querySelectorAll('button, a, select, input[type=text], label, input[type=radio]')) {
+        if (!visible(e)) continue;
+        const t = e.matches('input[type=radio]') && e.closest('label') ? e.closest('label') : e;
+        const r = t.getBoundingClientRect();
+        if (r.width < 24 || r.height < 24) small.push(`${t.tagName}#${t.id}.${t.className} ${r.width.toFixed(0)}x${r.height.toFixed(0)}`);
+    }
+    return small; }"""
+
+
+def test_phone_width_touch_targets_and_keyboard(chrome, tmp_path):
+    b4 = ",".join(f"{v:g}" for v in kitti_box(4, 0))
+    server, tokens, db = scene_job(tmp_path, [f"kitti-4=car@0:{b4}"])
+    try:
+        ctx = chrome.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
+                                 has_touch=True, bypass_csp=True)
+        page = ctx.new_page()
+        w = Worker(page, tmp_path)
+        page.goto(f"{server.url}/task/{tokens['w01']}")
+        page.wait_for_selector("#instructions:not(.hidden)")
+
+        def fits(where: str) -> None:
+            assert page.evaluate("document.scrollingElement.scrollWidth") <= 390, where
+            assert page.evaluate(TOUCH_TARGETS) == [], where
+
+        fits("instructions")
+        page.click("#start")
+        page.wait_for_selector("#step1:not(.hidden)")
+        fits("step 1")
+        assert page.evaluate("popupTask.view().zoom") >= 4  # a 31 px car on a 390 px phone
+        docs_shot(page, tmp_path, "14-phone-step1.png")
+        a = page.evaluate("popupTask.current()")
+        w.crop([a["hint"][0] - 1, a["hint"][1] - 1, a["hint"][2] + 1, a["hint"][3] + 1])
+        page.click("#done-step1")
+        page.wait_for_selector("#step2:not(.hidden)")
+        fits("step 2")
+        # keyboard: Tab to "Length", Enter opens the pop-up with the focus inside; Tab stays inside; Esc closes
+        page.focus("#back-step1")
+        for _ in range(10):
+            page.keyboard.press("Tab")
+            if page.evaluate("document.activeElement.id") == "open-length":
+                break
+        assert page.evaluate("document.activeElement.id") == "open-length"
+        page.keyboard.press("Enter")
+        page.wait_for_selector("#modal:not(.hidden)")
+        assert page.evaluate("document.getElementById('modal').contains(document.activeElement)")
+        c = a["hint"]
+        w.drag("draw", (c[0] + 2, c[3] - 2), (c[2] - 2, c[3] - 4))
+        fits("pop-up with a line")
+        docs_shot(page, tmp_path, "15-phone-length-front.png")
+        seen = set()
+        for key in ["Tab"] * 14 + ["Shift+Tab"] * 14:
+            page.keyboard.press(key)
+            assert page.evaluate("document.getElementById('modal').contains(document.activeElement)"), key
+            seen.add(page.evaluate("document.activeElement.id || document.activeElement.name"))
+        assert {"modal-cancel", "cannot-draw", "front-0", "closer-0"} <= seen
+        page.keyboard.press("Escape")
+        assert page.locator("#modal").is_hidden()
+        assert page.evaluate("document.activeElement.id") == "open-length"  # focus goes back where it was
+    finally:
+        server.stop()
+
+
+def test_two_tabs_conflict_is_shown(chrome, tmp_path):
+    b4 = ",".join(f"{v:g}" for v in kitti_box(4, 0))
+    server, tokens, db = scene_job(tmp_path, [f"kitti-4=car@0:{b4}"])
+    try:
+        ctx = chrome.new_context(viewport={"width": 1360, "height": 900}, bypass_csp=True)
+        tabs = [ctx.new_page(), ctx.new_page()]
+        url = f"{server.url}/task/{tokens['w01']}"
+        tabs[0].goto(url)
+        tabs[0].click("#start")
+        tabs[0].wait_for_selector("#step1:not(.hidden)")
+        tabs[1].goto(url)  # the same link in a second tab (same browser storage)
+        tabs[1].wait_for_selector("#step1:not(.hidden)")
+        c = tabs[0].evaluate("popupTask.current().hint")
+        for k, tab in enumerate(tabs):
+            w = Worker(tab, tmp_path)
+            w.crop([c[0] - 1, c[1] - 1, c[2] + 1, c[3] + 1])
+            tab.click("#done-step1")
+            for name in ("length", "width", "height"):
+                tab.click(f"#open-{name}")
+                w.drag("draw", (c[0] + 2 + 3 * k, c[3] - 2), (c[2] - 2, c[3] - 4))
+                w.answer(0, "null")
+                if name == "length":
+                    w.front(0, "null")
+                tab.click("#modal-save")
+        tabs[0].click("#submit")
+        tabs[0].wait_for_function("document.querySelector('#progress').textContent.startsWith('Frame 2')")
+        tabs[1].click("#submit")
+        tabs[1].wait_for_selector("#message.error:not(.hidden)")
+        text = tabs[1].locator("#message").inner_text()
+        assert "Not saved" in text and "different lines" in text, text
+        docs_shot(tabs[1], tmp_path, "16-two-tabs-conflict.png")
+        (s,) = requester_get(server, "/api/jobs/k/submissions")["submissions"]
+        assert s["lines"][0]["points"][0][0] == pytest.approx(c[0] + 2, abs=0.6)  # the first tab's line is kept
+    finally:
+        server.stop()
+
+
+class StandIn:
+    """A stand-in for the crowd platform's externalSubmit endpoint on 127.0.0.1: records what is posted."""
+
+    def __init__(self):
+        import http.server
+        import threading
+        import urllib.parse
+
+        posts = self.posts = []
+
+        class H(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802
+                n = int(self.headers.get("content-length", 0))
+                posts.append((self.path, dict(urllib.parse.parse_qsl(self.rfile.read(n).decode()))))
+                self.send_response(200)
+                self.send_header("Content-Type", "text/html")
+                self.end_headers()
+                self.wfile.write(b"<html><body><h1 id='thanks'>HIT submitted</h1></body></html>")
+
+            def log_message(self, *a):
+                pass
+
+        self.server = http.server.HTTPServer(("127.0.0.1", 0), H)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.server.shutdown()
+
+
+def test_external_question_flow_against_a_stand_in(chrome, tmp_path):
+    stand_in = StandIn()
+    b4 = ",".join(f"{v:g}" for v in kitti_box(4, 0))
+    server, tokens, db = scene_job(tmp_path, [f"kitti-4=car@0:{b4}"], extra=("--allow-submit-to", stand_in.url))
+    try:
+        ctx = chrome.new_context(viewport={"width": 1360, "height": 900}, bypass_csp=True)
+        page = ctx.new_page()
+        base = f"{server.url}/task/{tokens['w01']}"
+        # preview (the HIT not yet accepted): instructions only, nothing can start, nothing is recorded
+        page.goto(base + "?assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE&hitId=H1")
+        page.wait_for_selector("#preview-banner:not(.hidden)")
+        assert page.locator("#start").is_disabled()
+        assert requester_get(server, "/api/jobs/k/workers")["workers"][0]["platform"] is None
+        # accepted: the work, then the final submit to turkSubmitTo/mturk/externalSubmit
+        page.goto(base + f"?assignmentId=A1&hitId=H1&workerId=W9&turkSubmitTo={stand_in.url}")
+        page.wait_for_selector("#instructions:not(.hidden)")
+        assert page.locator("#preview-banner").is_hidden()
+        page.click("#start")
+        for _ in range(7):
+            page.wait_for_selector("#step1:not(.hidden)")
+            n = page.evaluate("document.querySelector('#progress').textContent")
+            page.click("#not-visible")
+            page.wait_for_function(f"document.querySelector('#progress').textContent !== {n!r}")
+        page.wait_for_selector("#finish:not(.hidden)")
+        code = page.locator("#completion-code").inner_text()
+        worker = requester_get(server, "/api/jobs/k/workers")["workers"][0]
+        assert code and code == worker["completion_code"]
+        assert worker["platform"] == {"assignmentId": "A1", "hitId": "H1", "workerId": "W9"}
+        docs_shot(page, tmp_path, "17-completion-code.png")
+        page.click("#external-submit")
+        page.wait_for_selector("#thanks")
+        assert stand_in.posts == [("/mturk/externalSubmit", {"assignmentId": "A1", "completion_code": code})]
+        # Prolific: the code is shown to paste; no form posts anywhere
+        page.goto(base + "?PROLIFIC_PID=P123&STUDY_ID=S1&SESSION_ID=X")
+        page.wait_for_selector("#finish:not(.hidden)")
+        assert page.locator("#external-form").is_hidden() and "Prolific" in page.locator("#finish-text").inner_text()
+    finally:
+        server.stop()
+        stand_in.close()
+
+
+def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
+    import httpx
+
+    b4 = ",".join(f"{v:g}" for v in kitti_box(4, 0))
+    server, tokens, db = scene_job(tmp_path, [f"kitti-4=car@0:{b4}"], workers=2)
+    try:
+        page = chrome.new_page(viewport={"width": 1360, "height": 1000}, bypass_csp=True)
+        page.goto(f"{server.url}/requester#token={server.token}&refresh=1")
+        page.wait_for_selector(".workers")
+        assert page.locator(".gallery figure").count() == 0
+        # a worker submits; the page shows it by itself, drawn on its frame
+        a = httpx.get(f"{server.url}/task/{tokens['w02']}/api/assignments").json()["assignments"]
+        hint = a[0]["hint"]
+        sub = {"id": "sub-w02-frame0", "frame": a[0]["frame"], "target": "kitti-4",
+               "crop": [hint[0] - 1, hint[1] - 1, hint[2] + 1, hint[3] + 1],
+               "lines": [{"entry": "length", "points": [[hint[0] + 2, hint[3] - 2], [hint[2] - 2, hint[3] - 3]],
+                          "closer_end": None, "front_end": 1},
+                         {"entry": "width", "points": [[hint[0] + 2, hint[3] - 6], [hint[2] - 2, hint[3] - 6]],
+                          "closer_end": None},
+                         {"entry": "height", "skipped": True, "reason": "occluded"}]}
+        assert httpx.post(f"{server.url}/task/{tokens['w02']}/api/submissions", json=sub).status_code == 201
+        fig = page.locator(".gallery figure[data-id='sub-w02-frame0']")
+        fig.wait_for(timeout=10000)
+        page.wait_for_timeout(500)
+        red = fig.locator("canvas").evaluate("""c => { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i + 1] < 90 && d[i + 2] < 90) n++; return n; }""")
+        assert red > 20  # the length line is drawn on the frame
+        row = page.locator(".workers tr", has_text="w02")
+        assert "s ago" in row.inner_text()
+        docs_shot(page, tmp_path, "18-requester-work.png", full_page=True)
+        # reject it (the page asks for a reason), revoke w02's link
+        page.once("dialog", lambda d: d.accept("wrong vehicle"))
+        fig.locator("button.reject").click()
+        page.wait_for_selector(".gallery figure.rejected[data-id='sub-w02-frame0']")
+        page.wait_for_selector(".left-out li")
+        assert "wrong vehicle" in page.locator(".left-out").inner_text()
+        r = httpx.get(server.url + "/api/jobs/k/annotations", headers={"Authorization": f"Bearer {server.token}"})
+        assert r.json()["submissions"] == [] and r.headers["x-popup-left-out"] == "1"
+        page.once("dialog", lambda d: d.accept())
+        page.locator(".workers tr", has_text="w02").locator("button.revoke").click()
+        page.wait_for_selector(".workers tr:has-text('w02') .status-pill.closed")
+        worker = chrome.new_page(viewport={"width": 800, "height": 600})
+        worker.goto(f"{server.url}/task/{tokens['w02']}")
+        assert "withdrawn" in worker.locator("#page-title").inner_text()
+        # close the job: the other worker is told, not left guessing
+        page.once("dialog", lambda d: d.accept())
+        page.click("button.close-job")
+        page.wait_for_selector(".status-pill.closed >> text=closed")
+        worker.goto(f"{server.url}/task/{tokens['w01']}")
+        worker.wait_for_selector("#finish:not(.hidden)")
+        assert worker.locator("#finish-title").inner_text() == "This job is closed"
+    finally:
+        server.stop()

@@ -87,7 +87,7 @@
     const thumbW = 168, thumbH = 112;
     let last = null; // absent frames show where the box was last seen
     for (const f of t.frames) {
-      const fig = el("figure", undefined, `thumb ${f.state}`);
+      const fig = el("figure", undefined, `thumb st-${f.state}`);
       fig.dataset.frame = f.frame;
       if (["hidden", "out", "outside"].includes(f.state)) fig.classList.add("absent");
       const c = el("canvas"); c.width = thumbW; c.height = thumbH;

@@ -122,6 +122,7 @@
 
   function openAssignment(i) {
     current = i;
+    $("not-visible").disabled = false;
     const a = task.assignments[i];
     $("progress").textContent = progressText(i);
     $("task-title").textContent = `${progressText(i).split(" (")[0]}: ${label(a)}`;
@@ -175,10 +176,12 @@
     const maxW = Math.min(1200, mainWidth());
     const fit = Math.min(maxW / W(), 640 / H());
     const s = fit * ZOOMS[zoom];
-    const vw = W() / ZOOMS[zoom], vh = H() / ZOOMS[zoom]; // the canvas keeps its size; the view shrinks
+    // zoomed in, a wide picture on a narrow screen gets a taller window (at least 0.6 of its width)
+    const ch = Math.min(Math.max(H() * fit, zoom ? Math.min(0.6 * maxW, 640) : 0), H() * s);
+    const vw = W() / ZOOMS[zoom], vh = ch / s;
     const [fx, fy] = focusPoint();
     const x0 = clamp(fx - vw / 2, 0, W() - vw), y0 = clamp(fy - vh / 2, 0, H() - vh);
-    c.width = Math.round(W() * fit); c.height = Math.round(H() * fit);
+    c.width = Math.round(W() * fit); c.height = Math.round(ch);
     cropView = { x0, y0, s };
     $("zoom-in").disabled = zoom >= ZOOMS.length - 1;
     $("zoom-out").disabled = zoom <= 0;
