@@ -49,7 +49,8 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--f", type=float, default=None, help="focal length [px]; overrides the file and --camera")
     p.add_argument("--cx", type=float, default=None, help="principal point x [px]; overrides the file and --camera")
     p.add_argument("--cy", type=float, default=None, help="principal point y [px]; overrides the file and --camera")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (built whole, then moved into place)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_reconstruct)
 
@@ -58,6 +59,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations, with_camera
     from .calibration import read_camera_file
     from .estimators.reconstruct import reconstruct, save_reconstruction
+    from .files import output_folder
 
     ann = load_annotations(args.annotations)
     if args.camera is not None:
@@ -66,10 +68,11 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     ann = with_camera(ann, args.f, args.cx, args.cy)
     result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
                          engine=args.engine, progress=not args.quiet)
-    written = save_reconstruction(result, args.annotations, args.out)
+    with output_folder(args.out, force=args.force) as tmp:
+        save_reconstruction(result, args.annotations, tmp)
     for line in result.summary():
         print(line)
-    print(f"wrote {written[0]} and {written[1]}")
+    print(f"wrote {args.out / 'tracks.json'} and {args.out / 'filtering.json'}")
     return 0
 
 

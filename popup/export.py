@@ -157,6 +157,8 @@ def export_scene(scene_path: str | Path, out: str | Path, names: list[str], forc
     out = Path(out)
     with output_folder(out, force=force) as tmp:
         shutil.copyfile(scene_path, tmp / "scene.json")
+        if scene.road.source is not None and Path(scene.road.source).is_file():  # the copy reads it from beside it
+            shutil.copyfile(scene.road.source, tmp / Path(scene.road.source).name)
         for name, e in chosen.items():
             folder = tmp / name
             folder.mkdir()

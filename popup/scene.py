@@ -45,7 +45,7 @@ The ``popup.scene/1`` document
                  "speed": [...], "yaw_rate": [...],                   # [m/s], [rad/s]
                  "std": {"x": [...], "y": [...], "yaw": [...]}}],       # 1-sigma, null where unknown
      "road": {"centerline": [[x, y], ...], "lane_width": 3.5, "lanes_left": 1, "lanes_right": 1,
-              "source": null | "path/of/user.net.xml or .xodr"},       # relative to the scene file
+              "source": null | "scene-road.net.xml"},           # a user's .net.xml / .xodr, beside the scene
      "collisions": [{"time": 3.2, "actors": ["car-1", "car-2"], "position": [x, y]}]}
 
 Exporters (``exporters/<name>.py``) share one interface: ``export(scene, out,
@@ -305,9 +305,12 @@ def _parse_road(r: JsonDoc, source: Path | None) -> Road:
     road_source = r.get("source")
     road_path = None
     if road_source is not None:
-        road_path = road_source.str()
-        if not Path(road_path).is_absolute() and source is not None:
-            road_path = str(Path(source).resolve().parent / road_path)
+        name = road_source.str()
+        # A scene reads its road only from beside itself: a scene file cannot point Popup at any file on disk.
+        if Path(name).is_absolute() or Path(name).name != name or name in (".", ".."):
+            raise road_source.fail(f"expected the name of a road file beside the scene, found '{name}' "
+                                   "(popup scene --road copies the road there)")
+        road_path = str(Path(source).resolve().parent / name) if source is not None else name
     lanes = [r[k].integer() for k in ("lanes_left", "lanes_right")]
     if min(lanes) < 0 or sum(lanes) == 0:
         raise r.fail("expected non-negative lane counts, at least one lane")

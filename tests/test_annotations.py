@@ -174,7 +174,8 @@ def test_a_frame_where_everyone_skipped_is_underdetermined_not_dropped(tmp_path,
     assert states[4]["status"] == "underdetermined" and states[4]["x"] is None and states[4]["lines_used"] == 0
     assert all(s["status"] == "ok" for i, s in enumerate(states) if i != 4)
     # The filters estimate that frame from its neighbours.
-    assert main(["reconstruct", str(f), "--method", "pf", "--particles", "3000", "--out", str(out), "--quiet"]) == 0
+    assert main(["reconstruct", str(f), "--method", "pf", "--particles", "3000", "--out", str(out), "--quiet",
+                 "--force"]) == 0
     states = json.loads((out / "tracks.json").read_text())["tracks"][0]["states"]
     assert states[4]["status"] == "predicted" and states[4]["lines_used"] == 0
     assert states[4]["std"]["z"] > 0

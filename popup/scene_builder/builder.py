@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -53,6 +54,8 @@ from .roads import generated_road, road_from_file
 
 KITTI_CAMERA_HEIGHT = 1.65
 """Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
+MAX_STEPS = 1_000_000
+"""Most scene times a scene may have (about 28 h at 10 Hz; each actor costs ~100 bytes per step)."""
 
 
 class Clock(NamedTuple):
@@ -77,7 +80,11 @@ def scene_clock(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, NDAr
     """Scene times at ``rate`` [Hz] over the usable states' span, and the source frame at each."""
     t_all = np.concatenate([k[1] for k in usable])
     t0, t1 = float(t_all.min()), float(t_all.max())
-    steps = int(math.floor((t1 - t0) * rate + 1e-6)) + 1
+    span = (t1 - t0) * rate
+    if span >= MAX_STEPS:
+        raise InputError(None, "--rate", f"{t1 - t0:g} s of tracks at {rate:g} Hz would be {span:.3g} scene steps "
+                                         f"(at most {MAX_STEPS}); lower --rate or check the tracks' times")
+    steps = int(math.floor(span + 1e-6)) + 1
     times = t0 + np.arange(steps) / rate
     frame_of: dict[float, float] = {}
     for tr in tracks.tracks:
@@ -199,10 +206,20 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
         if value is not None and (not math.isfinite(value) or abs(value) >= 90):
             raise InputError(None, name, f"expected an angle in (-90, 90) degrees, found {value}")
     poses = read_ego_poses(ego_poses, calib) if ego_poses is not None else None
+    out = Path(out)
+    if road is not None:
+        road_from_file(Path(road))  # a bad road file is refused before anything is written
     scene = build_scene(tracks, camera_height=camera_height,
                         pitch=None if pitch_deg is None else math.radians(pitch_deg),
                         roll=None if roll_deg is None else math.radians(roll_deg),
                         ego_poses=poses, rate=rate, road=road,
                         # Recorded relative to the scene file, so the pair can move together.
                         tracks_path=Path(os.path.relpath(Path(tracks_path).resolve(), Path(out).resolve().parent)))
+    if road is not None:
+        # The road goes beside the scene, which reads it only from there (see popup.scene).
+        copy = out.parent / f"{out.stem}-road{''.join(Path(road).suffixes[-2:])}"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if Path(road).resolve() != copy.resolve():
+            shutil.copyfile(road, copy)
+        scene = scene._replace(road=scene.road._replace(source=str(copy.resolve())))
     return save_scene(scene, out)
