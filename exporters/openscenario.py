@@ -208,13 +208,14 @@ def _vehicle(obj: ET.Element, a: Actor, model: str, ego_type: bool) -> None:
 
 
 def export(scene: Scene, out: Path, *, osc_version: str = "1.2", late_entry: str = "add",
-           names: dict[str, str] | None = None, models: dict[str, str] | None = None, **opts: Any) -> Path:
+           names: dict[str, str] | None = None, models: dict[str, str] | None = None, ego: str | None = None,
+           **opts: Any) -> Path:
     """Write ``scene.xosc`` and ``road.xodr`` into ``out``; returns the scenario file.
 
     ``names`` and ``models`` (by actor id) override the entity names (default:
-    the actor ids) and the Vehicle names (default ``<name>_vehicle``); an
-    actor of kind ``ego`` gets the property ``type = ego_vehicle`` (CARLA
-    ScenarioRunner's ego marker) when ``names`` is given.
+    the actor ids) and the Vehicle names (default ``<name>_vehicle``); the
+    actor ``ego`` gets the property ``type = ego_vehicle`` (CARLA
+    ScenarioRunner's ego marker).
     """
     if osc_version not in VERSIONS:
         raise InputError(None, "--osc-version", f"expected one of {', '.join(VERSIONS)}, found '{osc_version}'")
@@ -249,7 +250,7 @@ def export(scene: Scene, out: Path, *, osc_version: str = "1.2", late_entry: str
     for a in scene.actors:
         name = entity[a.id]
         obj = _el(entities, "ScenarioObject", name=name)
-        _vehicle(obj, a, (models or {}).get(a.id, f"{name}_vehicle"), names is not None and a.kind == "ego")
+        _vehicle(obj, a, (models or {}).get(a.id, f"{name}_vehicle"), a.id == ego)
         k = np.flatnonzero(a.present)
         ref = reference_poses(scene, a)[k]
         ref[:, 3] = np.unwrap(ref[:, 3])
