@@ -289,7 +289,8 @@ def test_targets_followed_hidden_and_ranged(fresh, capsys):
     print("\nkitti-4 hint IoU per sampled frame: " + " ".join(f"{v:.2f}" for v in ious))
     assert min(ious) >= 0.5 and t4["frames"][0]["state"] == "marked"
     # the requester says kitti-6 is hidden on frame 20 and leaves after frame 25: never asked there
-    assert req(server, "POST", "/api/jobs/k/targets/kitti-6/hidden", json={"frame": 20, "hidden": True}).status_code == 200
+    r = req(server, "POST", "/api/jobs/k/targets/kitti-6/hidden", json={"frame": 20, "hidden": True})
+    assert r.status_code == 200
     r = req(server, "POST", "/api/jobs/k/targets/kitti-6/range", json={"first": None, "last": 25})
     assert r.status_code == 200
     frames6 = {f["frame"]: f for f in r.json()["frames"]}

@@ -29,6 +29,8 @@ pytestmark = pytest.mark.browser
 DATA = Path(__file__).parent / "data" / "annotate" / "kitti"
 DOCS = Path(__file__).parents[1] / "docs" / "annotate"
 CHROMIUM = "/usr/bin/chromium"
+TITLE = "document.querySelector('#task-title').textContent"
+PROGRESS = "document.querySelector('#progress').textContent"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--disable-quic"]
 
@@ -180,7 +182,7 @@ def test_worker_flow(chrome, tmp_path):
         assert page.locator("#open-height").inner_text() == "Height: cannot draw"
         w.shot("ready-to-submit")
         page.click("#submit")
-        page.wait_for_function("document.querySelector('#task-title').textContent.startsWith('Frame 2 of 2, vehicle 1 of 1')")
+        page.wait_for_function(f"{TITLE}.startsWith('Frame 2 of 2, vehicle 1 of 1')")
         page.wait_for_selector("#step1:not(.hidden)")
         w.shot("next-frame")
 
@@ -301,7 +303,8 @@ def scene_job(tmp: Path, targets: list[str], workers: int = 1, extra: tuple[str,
 
 
 def targets_now(server) -> dict:
-    return {t["id"]: {f["frame"]: f for f in t["frames"]} for t in requester_get(server, "/api/jobs/k/targets")["targets"]}
+    targets = requester_get(server, "/api/jobs/k/targets")["targets"]
+    return {t["id"]: {f["frame"]: f for f in t["frames"]} for t in targets}
 
 
 def test_requester_points_at_a_target_and_corrects_a_followed_box(chrome, tmp_path):
@@ -356,7 +359,8 @@ def test_requester_points_at_a_target_and_corrects_a_followed_box(chrome, tmp_pa
         assert t[20]["box"] is None and t[30]["box"] is None and t[25]["box"] is not None
         import httpx
 
-        asked = [a["index"] for a in httpx.get(f"{server.url}/task/{tokens['w01']}/api/assignments").json()["assignments"]]
+        got = httpx.get(f"{server.url}/task/{tokens['w01']}/api/assignments").json()
+        asked = [a["index"] for a in got["assignments"]]
         assert asked == [0, 5, 10, 15, 25]
     finally:
         server.stop()
@@ -365,7 +369,8 @@ def test_requester_points_at_a_target_and_corrects_a_followed_box(chrome, tmp_pa
 def hint_pixels(page) -> int:
     """How many pixels of the step-1 canvas have the hint's colour (#ff2dd1)."""
     return page.evaluate("""() => {
-        const c = document.getElementById('crop-canvas'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        const c = document.getElementById('crop-canvas');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
         let n = 0;
         for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i + 1] < 80 && d[i + 2] > 180) n++;
         return n; }""")
@@ -408,10 +413,10 @@ def test_worker_sees_the_hint_zooms_and_says_not_visible(chrome, tmp_path):
                 w.front(0, "0")
             page.click("#modal-save")
         page.click("#submit")
-        page.wait_for_function("document.querySelector('#progress').textContent.startsWith('Frame 1 of 7, vehicle 2 of 2')")
+        page.wait_for_function(f"{PROGRESS}.startsWith('Frame 1 of 7, vehicle 2 of 2')")
         assert page.evaluate("popupTask.current().target") == "kitti-6"
         page.click("#not-visible")
-        page.wait_for_function("document.querySelector('#progress').textContent.startsWith('Frame 2 of 7, vehicle 1 of 2')")
+        page.wait_for_function(f"{PROGRESS}.startsWith('Frame 2 of 7, vehicle 1 of 2')")
         subs = {s["target"]: s for s in requester_get(server, "/api/jobs/k/submissions")["submissions"]}
         assert subs["kitti-6"]["not_visible"] is True and subs["kitti-6"]["crop"] is None
         assert [ln["front_end"] for ln in subs["kitti-4"]["lines"] if ln["entry"] == "length"] == [0]
@@ -431,7 +436,8 @@ TOUCH_TARGETS = """() => {
         if (!visible(e)) continue;
         const t = e.matches('input[type=radio]') && e.closest('label') ? e.closest('label') : e;
         const r = t.getBoundingClientRect();
-        if (r.width < 24 || r.height < 24) small.push(`${t.tagName}#${t.id}.${t.className} ${r.width.toFixed(0)}x${r.height.toFixed(0)}`);
+        const size = `${r.width.toFixed(0)}x${r.height.toFixed(0)}`;
+        if (r.width < 24 || r.height < 24) small.push(`${t.tagName}#${t.id}.${t.className} ${size}`);
     }
     return small; }"""
 
@@ -621,8 +627,11 @@ def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
         fig = page.locator(".gallery figure[data-id='sub-w02-frame0']")
         fig.wait_for(timeout=10000)
         page.wait_for_timeout(500)
-        red = fig.locator("canvas").evaluate("""c => { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i + 1] < 90 && d[i + 2] < 90) n++; return n; }""")
+        red = fig.locator("canvas").evaluate("""c => {
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i + 1] < 90 && d[i + 2] < 90) n++;
+            return n; }""")
         assert red > 20  # the length line is drawn on the frame
         row = page.locator(".workers tr", has_text="w02")
         assert "s ago" in row.inner_text()

@@ -59,7 +59,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--cy", type=float, default=None, help="principal point y [px] (default: image centre)")
     c.add_argument("--id", default=None, help="job id (default: generated)")
     c.add_argument("--name", default=None, help="video id in the export (default: the video or folder name)")
-    c.add_argument("--store", type=Path, default=None, help="folder for the sampled frames (default: <db>.frames beside a SQLite file, ./popup-frames for PostgreSQL)")
+    c.add_argument("--store", type=Path, default=None,
+                   help="folder for the sampled frames (default: <db>.frames beside a SQLite file, "
+                        "./popup-frames for PostgreSQL)")
     c.add_argument("--url", default="http://127.0.0.1:8000", help="server address used in the printed links")
     c.set_defaults(run=_run_create)
 
@@ -170,11 +172,10 @@ def _run_create(args: argparse.Namespace) -> int:
         raise
 
 
-def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> int:
-    from .jobs import check_box, create_job, folder_frames, sample_video
-
+def _check_source(args: argparse.Namespace) -> int | None:
+    """Refuse bad --video/--frames/--focal before anything is written; the frame count with --video."""
+    count = args.count
     if args.video is not None:
-        count = args.count
         if args.frames is not None:
             if not re.fullmatch(r"\d+", args.frames):
                 raise InputError(None, "--frames", f"with --video, --frames is how many frames to sample, "
@@ -190,28 +191,42 @@ def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> 
         raise InputError(None, "--frames", "a frame count needs --video; without it --frames is a folder")
     elif not Path(args.frames).is_dir():
         raise InputError(args.frames, "", "frames folder not found")
+    elif (args.fps or 10.0) <= 0:
+        raise InputError(None, "--fps", "expected a positive frame rate")
     for key, value in (("--focal", args.focal), ("--cx", args.cx), ("--cy", args.cy)):
         if value is not None and not (value > 0 and value < 1e6):
             raise InputError(None, key, f"expected a positive number of pixels, found {value}")
+    return count
+
+
+def _sample(args: argparse.Namespace, count: int | None, store: Path) -> dict:
+    """Sampled frames, frame rate, size, a description and name, and where the full-rate frames are."""
+    from .jobs import folder_frames, sample_video
+
+    if args.video is not None:
+        frames, fps, size = sample_video(args.video, args.fps or 2.0, count, store)
+        return {"frames": frames, "fps": fps, "size": size, "source": f"video {args.video} sampled at "
+                f"{args.fps or 2.0:g}/s", "name": args.name or args.video.stem,
+                "follow_source": {"kind": "video", "path": str(args.video.resolve())}}
+    folder = Path(args.frames)
+    fps = args.fps or 10.0
+    frames, size = folder_frames(folder, fps, args.every, store)
+    name = args.name or folder.resolve().name
+    return {"frames": frames, "fps": fps, "size": size,
+            "source": f"folder {folder}" + (f", every {args.every}th image" if args.every > 1 else ""),
+            "name": folder.resolve().parent.name if name == "frames" and not args.name else name,
+            "follow_source": {"kind": "folder", "path": str(folder.resolve())}}
+
+
+def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> int:
+    from .jobs import check_box, create_job, targets_report
+
+    count = _check_source(args)
     db = _open(args.db, must_exist=False)
     if db.job(job_id) is not None:
         raise InputError(None, "--id", f"a job '{job_id}' already exists")
-    if args.video is not None:
-        frames, fps, size = sample_video(args.video, args.fps or 2.0, count, store)
-        source = f"video {args.video} sampled at {args.fps or 2.0:g}/s"
-        name = args.name or args.video.stem
-        follow_source = {"kind": "video", "path": str(args.video.resolve())}
-    else:
-        folder = Path(args.frames)
-        fps = args.fps or 10.0
-        if fps <= 0:
-            raise InputError(None, "--fps", "expected a positive frame rate")
-        frames, size = folder_frames(folder, fps, args.every, store)
-        source = f"folder {folder}" + (f", every {args.every}th image" if args.every > 1 else "")
-        name = args.name or folder.resolve().name
-        if name == "frames":
-            name = folder.resolve().parent.name
-        follow_source = {"kind": "folder", "path": str(folder.resolve())}
+    got = _sample(args, count, store)
+    frames, size = got["frames"], got["size"]
     lo, hi = frames[0]["index"], frames[-1]["index"]
     anchors = {}
     for sp in specs:
@@ -221,26 +236,22 @@ def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> 
                                                    f"{lo}..{hi}")
             anchors[sp.id] = (sp.frame, check_box(sp.box, size, "--target"))
     targets = [(sp.id, sp.vehicle) for sp in specs]
-    job_id, tokens = create_job(db, frames=frames, size=size, fps=fps, video_id=name, source=source,
-                                targets=targets, workers=args.workers, mode=args.assignment,
-                                camera=(args.focal, args.cx, args.cy), job_id=job_id, follow_source=follow_source,
-                                anchors=anchors)
+    job_id, tokens = create_job(db, frames=frames, size=size, fps=got["fps"], video_id=got["name"],
+                                source=got["source"], targets=targets, workers=args.workers, mode=args.assignment,
+                                camera=(args.focal, args.cx, args.cy), job_id=job_id,
+                                follow_source=got["follow_source"], anchors=anchors)
     base = args.url.rstrip("/")
     db.set_public_url(job_id, base)
     print(f"job {job_id}: {len(frames)} frames ({size[0]}x{size[1]}), targets "
           + ", ".join(f"{t}={v.label} {v.dimensions.length:g}x{v.dimensions.width:g}x{v.dimensions.height:g} m"
                       for t, v in targets)
           + f", {args.workers} workers ({args.assignment})")
-    if anchors:
-        from .jobs import targets_report
-
-        for t in targets_report(db, job_id)["targets"]:
-            if t["anchors"]:
-                seen = sum(f["box"] is not None for f in t["frames"])
-                print(f"  {t['id']}: followed to {seen} of {len(t['frames'])} sampled frames")
-    unmarked = [sp.id for sp in specs if sp.box is None]
-    if unmarked:
-        print(f"  no box for {', '.join(unmarked)}: mark them on the requester page so workers know which vehicle")
+    for t in targets_report(db, job_id)["targets"]:
+        if t["anchors"]:
+            seen = sum(f["box"] is not None for f in t["frames"])
+            print(f"  {t['id']}: followed to {seen} of {len(t['frames'])} sampled frames")
+        else:
+            print(f"  {t['id']}: no box: mark it on the requester page so workers know which vehicle")
     for name_, token in tokens.items():
         print(f"{name_}: {base}/task/{token}")
     return 0
@@ -257,7 +268,8 @@ def _run_status(args: argparse.Namespace) -> int:
           f"({st['frames']} frames x {st['workers']} workers, targets {', '.join(st['targets'])})")
     for name, w in st["per_worker"].items():
         print(f"  {name}: {w['done']}/{w['assigned']}")
-    print("  lines: " + ", ".join(f"{e} {n}" for e, n in st["lines"].items()) + f"; skipped entries: {len(st['skips'])}")
+    print("  lines: " + ", ".join(f"{e} {n}" for e, n in st["lines"].items())
+          + f"; skipped entries: {len(st['skips'])}")
     for e, t in st["time_per_entry"].items():
         if t["n"]:
             print(f"  time per {e}: median {t['median_s']} s over {t['n']}")

@@ -172,7 +172,8 @@ class Database:
         con = self._con()
         try:
             con.execute(self._sql("CREATE TABLE IF NOT EXISTS schema_migrations "
-                                  "(version INTEGER PRIMARY KEY, name TEXT NOT NULL, applied DOUBLE PRECISION NOT NULL)"))
+                                  "(version INTEGER PRIMARY KEY, name TEXT NOT NULL, "
+                                  "applied DOUBLE PRECISION NOT NULL)"))
             if self.postgres:
                 con.commit()
         except sqlite3.DatabaseError as exc:
@@ -188,7 +189,8 @@ class Database:
             with self.transaction() as ex:
                 for stmt in statements:
                     ex(stmt)
-                ex("INSERT INTO schema_migrations (version, name, applied) VALUES (?, ?, ?)", (version, name, time.time()))
+                ex("INSERT INTO schema_migrations (version, name, applied) VALUES (?, ?, ?)",
+                   (version, name, time.time()))
                 if version == 1:
                     ex("INSERT INTO meta (key, value) VALUES (?, ?)", ("requester_token", secrets.token_urlsafe(24)))
 
@@ -397,7 +399,8 @@ class Database:
                 if pid == sub_id:
                     raise Conflict("this submission id is already used for another assignment")
                 raise Conflict("this frame was already submitted for this vehicle")
-            ex("INSERT INTO submissions (id, worker_token, frame_id, target_id, body, created) VALUES (?, ?, ?, ?, ?, ?)",
+            ex("INSERT INTO submissions (id, worker_token, frame_id, target_id, body, created) "
+               "VALUES (?, ?, ?, ?, ?, ?)",
                (sub_id, token, frame_id, target_id, text, time.time()))
         return True
 
@@ -418,7 +421,8 @@ class Database:
                    (fr["id"], job["id"], fr["index"], fr["time"], fr["path"]))
             for t in targets:
                 d = t["dimensions"]
-                ex("INSERT INTO targets (job_id, id, label, length, width, height, source) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                ex("INSERT INTO targets (job_id, id, label, length, width, height, source) "
+                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
                    (job["id"], t["id"], t["label"], d["length"], d["width"], d["height"], t["source"]))
             for name in workers:
                 ex("INSERT INTO workers (token, job_id, name) VALUES (?, ?, ?)", (tokens[name], job["id"], name))

@@ -154,7 +154,8 @@ def _refine(template: GrayImage, image: GrayImage, box: Box) -> tuple[Box, float
         window = image[sy0:sy1, sx0:sx1]
         if window.shape[0] <= th or window.shape[1] <= tw:
             continue
-        tpl = cv2.resize(template, (tw, th), interpolation=cv2.INTER_AREA if s * w < template.shape[1] else cv2.INTER_LINEAR)
+        shrink = s * w < template.shape[1]
+        tpl = cv2.resize(template, (tw, th), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         res = cv2.matchTemplate(window, tpl, cv2.TM_CCOEFF_NORMED)
         _, score, _, (bx, by) = cv2.minMaxLoc(res)
         if score > best[1]:
@@ -185,7 +186,7 @@ def _one_way(frames: Sequence[GrayImage], start: int, box: Box, stop: int) -> li
             if score >= MIN_NCC:
                 nxt, how = found, "template"
             else:
-                nxt, how = tuple(np.add(cur, velocity)), "coast"  # type: ignore[assignment]
+                nxt, how = tuple(np.add(cur, velocity)), "coast"
         else:
             found, score = _refine(template, frames[k], nxt)
             if score >= REFINE_NCC:

@@ -41,7 +41,8 @@ def frame_store(db_target: str, store: str | Path | None = None) -> Path:
     return Path(db_target + ".frames")
 
 
-def sample_video(video: Path, rate: float, count: int | None, out: Path) -> tuple[list[dict[str, Any]], float, tuple[int, int]]:
+def sample_video(video: Path, rate: float, count: int | None,
+                 out: Path) -> tuple[list[dict[str, Any]], float, tuple[int, int]]:
     """Decode ``video`` with OpenCV and keep frames at ``rate`` per second (at most ``count``).
 
     Returns the frames (source frame number as ``index``, time from the first
@@ -263,7 +264,7 @@ def refollow(db: Database, job_id: str, target_id: str) -> None:
     if scale < 1.0:
         images = [cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for im in images]
     pos = {idx: k for k, idx in enumerate(indices)}
-    result = follow(images, {pos[i]: tuple(v * scale for v in b) for i, b in anchors.items()})  # type: ignore[misc]
+    result = follow(images, {pos[i]: tuple(v * scale for v in b) for i, b in anchors.items()})
     states: dict[str, tuple[str, Any]] = {}
     for fr in frames:
         k = pos.get(fr["index"])
@@ -304,7 +305,8 @@ ABSENT = ("hidden", "out", "outside")
 
 def state_of(db: Database, job_id: str, target_id: str, frame_id: str) -> str:
     """:func:`presence`'s state of one target on one frame, in two small queries."""
-    rows = db.query("SELECT t.first_idx, t.last_idx, f.idx, b.state FROM targets t JOIN frames f ON f.job_id = t.job_id "
+    rows = db.query("SELECT t.first_idx, t.last_idx, f.idx, b.state FROM targets t "
+                    "JOIN frames f ON f.job_id = t.job_id "
                     "LEFT JOIN target_boxes b ON b.job_id = t.job_id AND b.target_id = t.id AND b.frame_id = f.id "
                     "WHERE t.job_id = ? AND t.id = ? AND f.id = ?", (job_id, target_id, frame_id))
     if not rows:

@@ -97,7 +97,7 @@ async def _worker(client: httpx.AsyncClient, url: str, token: str, result: LoadR
     for a in task["assignments"]:
         if a["done"]:
             continue
-        body = submission(a["frame"], a["target"], rng, size)  # type: ignore[arg-type]
+        body = submission(a["frame"], a["target"], rng, size)
         while time.monotonic() < deadline:
             result.sent.add(body["id"])
             t0 = time.perf_counter()

@@ -38,7 +38,8 @@ class ServerProcess:
         out = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 (the child keeps it)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
-             "--port", str(self.port), *self.extra], stdout=subprocess.PIPE, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+             "--port", str(self.port), *self.extra], stdout=subprocess.PIPE, stderr=out,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
         assert self.proc.stdout is not None
         deadline = time.monotonic() + timeout
         for _ in range(3):
