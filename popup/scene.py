@@ -43,7 +43,8 @@ The ``popup.scene/1`` document
                  "present": [true, ...],
                  "x": [...], "y": [...], "z": [...], "yaw": [...],     # null where not present
                  "speed": [...], "yaw_rate": [...],                   # [m/s], [rad/s]
-                 "std": {"x": [...], "y": [...], "yaw": [...]}}],       # 1-sigma, null where unknown
+                 "std": {"x": [...], "y": [...], "yaw": [...]},        # 1-sigma, null where unknown
+                 "heading": "front answers" | "ambiguous"}],          # absent: from its travel
      "road": {"centerline": [[x, y], ...], "lane_width": 3.5, "lanes_left": 1, "lanes_right": 1,
               "source": null | "scene-road.net.xml"},           # a user's .net.xml / .xodr, beside the scene
      "collisions": [{"time": 3.2, "actors": ["car-1", "car-2"], "position": [x, y]}]}
@@ -91,6 +92,12 @@ class Actor(NamedTuple):
     speed: NDArray[np.float64]  # (n,) [m/s]
     yaw_rate: NDArray[np.float64]  # (n,) [rad/s]
     std: NDArray[np.float64]  # (n, 3) x, y [m], yaw [rad]
+    heading: str = "motion"
+    """What fixed which end is the front: ``motion`` (its travel in the world), ``front answers`` (the
+    workers'), or ``ambiguous`` (neither: the yaw may be off by pi; its std counts that in)."""
+
+
+HEADINGS = ("motion", "front answers", "ambiguous")
 
 
 class CameraTrack(NamedTuple):
@@ -186,6 +193,8 @@ def scene_to_json(scene: Scene, relative_to: Path | None = None) -> dict[str, An
         doc["speed"] = _nums(a.speed)
         doc["yaw_rate"] = _nums(a.yaw_rate)
         doc["std"] = {name: _nums(a.std[:, j]) for j, name in enumerate(STD_FIELDS)}
+        if a.heading != "motion":
+            doc["heading"] = a.heading
         actors.append(doc)
     road_source = scene.road.source
     if road_source is not None and relative_to is not None and Path(road_source).is_absolute():
@@ -292,9 +301,13 @@ def _parse_actor(ad: JsonDoc, n: int) -> Actor:
         for j, name in enumerate(STD_FIELDS):
             if sd.get(name) is not None:
                 std[:, j] = _column(sd[name], n)
+    hd = ad.get("heading")
+    heading = hd.str() if hd is not None else "motion"
+    if heading not in HEADINGS:
+        raise hd.fail(f"expected one of {', '.join(HEADINGS)}, found '{heading}'")  # type: ignore[union-attr]
     return Actor(ad["id"].str(), kind, dims, present, np.where(present[:, None], pose, np.nan),
                  np.where(present, speed, np.nan), np.where(present, yaw_rate, np.nan),
-                 np.where(present[:, None], std, np.nan))
+                 np.where(present[:, None], std, np.nan), heading)
 
 
 def _parse_road(r: JsonDoc, source: Path | None) -> Road:

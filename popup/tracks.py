@@ -38,6 +38,7 @@ STATE_FIELDS = ("x", "y", "z", "yaw", "f")
 
 OK, PREDICTED, UNOBSERVED, UNDERDETERMINED = "ok", "predicted", "unobserved", "underdetermined"
 STATUSES = (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED)
+FRONT_ANSWERS = "front answers"
 WITH_POSE = (OK, PREDICTED)
 """Statuses whose state has numbers."""
 
@@ -58,6 +59,9 @@ class Track(NamedTuple):
     std: NDArray[np.float64]
     status: tuple[str, ...]
     lines_used: NDArray[np.int64]
+    heading: str | None = None
+    """What fixed the front/back ambiguity of ``yaw``: ``"front answers"`` (the workers said which end
+    of the length lines is the front), or None (not fixed here: a scene builder resolves it from world motion)."""
 
     @property
     def ok(self) -> NDArray[np.bool_]:
@@ -104,7 +108,7 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
             state["lines_used"] = int(t.lines_used[i])
             states.append(state)
         out_tracks.append({"target": t.target, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions))),
-                           "states": states})
+                           **({"heading": t.heading} if t.heading is not None else {}), "states": states})
     return {
         "format": tracks.format,
         "method": tracks.method,
@@ -164,7 +168,11 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
                         std[i, j] = v.number(nonnegative=True) if v is not None else np.nan
             lu = sd.get("lines_used")
             used[i] = lu.integer() if lu is not None else 0
-        tracks.append(Track(td["target"].str(), dims, frames, times, states, std, tuple(status), used))
+        hd = td.get("heading")
+        heading = hd.str() if hd is not None else None
+        if heading not in (None, FRONT_ANSWERS):
+            raise hd.fail(f"expected '{FRONT_ANSWERS}' or null, found '{heading}'")  # type: ignore[union-attr]
+        tracks.append(Track(td["target"].str(), dims, frames, times, states, std, tuple(status), used, heading))
     params = doc.get("params") or {}
     return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"])
 

@@ -22,9 +22,10 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
-from ..tracks import OK, PREDICTED, UNDERDETERMINED, UNOBSERVED, WITH_POSE, Track, Tracks, save_tracks
+from ..tracks import FRONT_ANSWERS, OK, PREDICTED, UNDERDETERMINED, UNOBSERVED, WITH_POSE, Track, Tracks, save_tracks
 from .baseline import BaselineConfig, fit_frame
 from .engine import Kernels, kernels
+from .heading import answered_lines, apply_front_answers, front_votes
 from .observations import FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
 from .pf import PFConfig, estimate_target, focal_search
@@ -186,12 +187,19 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     tracks = []
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
     times = np.array([fr.time for fr in ann.video.frames])
+    f_est = est.f if est.f is not None else np.nan
     for (target, obs), (states, std, ok) in zip(problem.observations, est.per_target):
         lines = np.array([len(o.entries) for o in obs], dtype=np.int64)
         status = honest_status(ok, lines)
         pose = np.isin(status, WITH_POSE)
-        tracks.append(Track(target.id, target.dimensions, frames, times, np.where(pose[:, None], states, np.nan),
-                            np.where(pose[:, None], std, np.nan), tuple(str(s) for s in status), lines))
+        states = np.where(pose[:, None], states, np.nan)
+        # The front/back ambiguity, where the workers answered which end is the front.
+        cam = Camera(float(f_est), ann.camera.cx, ann.camera.cy, W, H)
+        votes = front_votes(states, target.dimensions, cam,
+                            answered_lines([s for s in clean.submissions if s.target == target.id], frames))
+        states = apply_front_answers(states, votes)
+        tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(pose[:, None], std, np.nan),
+                            tuple(str(s) for s in status), lines, FRONT_ANSWERS if np.any(votes) else None))
     f_shared = est.f
     if f_shared is None:
         # Per-frame estimates of f (baseline, paper-pf, pf without a shared f): report their median.

@@ -13,6 +13,7 @@ from ..errors import InputError
 from ..files import write_text
 from ..study.clips import SAMPLE_STEP, check_sequence, load_clip, simulate_clip
 from ..study.crowd import CrowdModel
+from ..study.front import add_front_answers
 from ..tracks import save_tracks
 
 SAMPLE_SEQUENCE, SAMPLE_TRACKS, SAMPLE_LAST_FRAME = "0001", [4, 5, 6], 30
@@ -42,5 +43,7 @@ def make_sample_scene(kitti_root: str | Path, out: str | Path, seed: int = 0) ->
     clip = load_clip(kitti_root, seq, SAMPLE_TRACKS, sampled)
     clip = clip._replace(frame_images={fr: out / "frames" / f"{fr:06d}.png" for fr in sampled})
     sim = simulate_clip(clip, CrowdModel.paper(), seed)
-    save_annotations(sim.annotations, out / "annotations.json")
+    assert clip.truth is not None
+    # The workers also answer which end of a length line is the front (the task asks since issue 11).
+    save_annotations(add_front_answers(sim.annotations, clip.truth, seed), out / "annotations.json")
     return out / "annotations.json"

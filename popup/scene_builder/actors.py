@@ -8,7 +8,7 @@ from scipy.interpolate import PchipInterpolator
 
 from ..geometry import Dimensions, yaw_world_from_camera
 from ..scene import CAR, EGO, Actor
-from ..tracks import Track
+from ..tracks import FRONT_ANSWERS, Track
 from .placement import ok_states
 
 EGO_DIMENSIONS = Dimensions(4.77, 1.82, 1.52)
@@ -29,14 +29,12 @@ def _pchip(t_key: NDArray, values: NDArray, t_out: NDArray) -> tuple[NDArray, ND
     return f(t_out), f.derivative()(t_out)
 
 
-def _resolve_front(yaw: NDArray, velocity: NDArray) -> NDArray[np.float64]:
-    """Yaw [rad], flipped by pi where needed so the heading points along travel, then unwrapped.
-
-    Where the box barely moves, the end continuous with the nearest moving
-    state is the front.
+def _resolve_front(yaw: NDArray, velocity: NDArray, moving: NDArray) -> NDArray[np.float64]:
+    """Yaw [rad], flipped by pi where needed so the heading points along travel where ``moving``,
+    then unwrapped.  Where the box barely moves, the end continuous with the nearest moving state is
+    the front.
     """
     yaw = np.array(yaw, dtype=float)
-    moving = np.linalg.norm(velocity, axis=1) > MOVING_SPEED
     travel = np.arctan2(velocity[:, 1], velocity[:, 0])
     flip = np.cos(yaw - travel) < 0
     yaw[moving & flip] += np.pi
@@ -67,7 +65,16 @@ def track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scene
     behind, _ = _pchip(t_key, pos[:, :2], np.clip(t_key - TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     span = np.minimum(t_key + TRAVEL_WINDOW / 2, t_key[-1]) - np.maximum(t_key - TRAVEL_WINDOW / 2, t_key[0])
     travel = (ahead - behind) / np.where(span > 0, span, np.inf)[:, None]
-    yaw = _resolve_front(np.asarray(yaw), travel)
+    # Moving: faster than MOVING_SPEED and than three times the speed the states' own noise could fake
+    # (a distant parked car's depth wanders by metres between frames).
+    noise = 3.0 * np.sqrt(2.0) * np.hypot(sd[:, 0], sd[:, 2]) / np.where(span > 0, span, np.inf)
+    moving = np.linalg.norm(travel, axis=1) > np.maximum(MOVING_SPEED, np.nan_to_num(noise))
+    if moving.any():
+        heading = "motion"
+        yaw = _resolve_front(np.asarray(yaw), travel, moving)
+    else:
+        heading = FRONT_ANSWERS if track.heading == FRONT_ANSWERS else "ambiguous"
+        yaw = np.unwrap(np.asarray(yaw, dtype=float))
 
     n = len(scene_times)
     present = (scene_times >= t_key[0] - 1e-9) & (scene_times <= t_key[-1] + 1e-9)
@@ -77,7 +84,9 @@ def track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scene
 
     # World-frame 1-sigma of x, y from the camera-frame covariance diag(sx^2, sy^2, sz^2).
     cov_xy = np.einsum("nij,nj,nij->ni", rot[:, :2], sd[:, :3] ** 2, rot[:, :2])
-    std_key = np.column_stack([np.sqrt(cov_xy), sd[:, 3]])
+    # A yaw that may be turned by pi is reported with its std doubled (and at least 90 degrees).
+    yaw_sd = sd[:, 3] if heading != "ambiguous" else np.maximum(2 * np.nan_to_num(sd[:, 3]), np.pi / 2)
+    std_key = np.column_stack([np.sqrt(cov_xy), yaw_sd])
     std_out = np.column_stack([np.interp(t_out, t_key, std_key[:, j]) for j in range(3)])
 
     pose = np.full((n, 4), np.nan)
@@ -88,7 +97,7 @@ def track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scene
     yaw_rate[present] = w_out
     std = np.full((n, 3), np.nan)
     std[present] = std_out
-    return Actor(track.target, CAR, track.dimensions, present, pose, speed, yaw_rate, std)
+    return Actor(track.target, CAR, track.dimensions, present, pose, speed, yaw_rate, std, heading)
 
 
 def ego_actor(world_from_cam: NDArray, scene_times: NDArray, height: float) -> Actor:

@@ -1,0 +1,68 @@
+"""Which end is the front (issue 11): the workers' answers fix it; world motion fixes it; else it is flagged."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popup.annotations import load_annotations
+from popup.estimators.reconstruct import reconstruct
+from popup.scene_builder import build_scene
+from popup.scene_builder.placement import read_ego_poses
+from popup.tracks import load_tracks
+
+SAMPLE = Path(__file__).resolve().parents[1] / "scenes" / "kitti-0001"
+
+
+@pytest.fixture(scope="module")
+def kitti_0001():
+    poses = read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt")
+    truth = build_scene(load_tracks(SAMPLE / "truth.json", family="popup.truth"), ego_poses=poses)
+    return load_annotations(SAMPLE / "annotations.json"), poses, truth
+
+
+def _heading_errors_deg(scene, truth) -> dict[str, np.ndarray]:
+    out = {}
+    for a in scene.actors:
+        if a.kind == "car":
+            b = truth.actor(a.id)
+            k = a.present & b.present
+            out[a.id] = np.degrees(np.abs(np.angle(np.exp(1j * (a.pose[k, 3] - b.pose[k, 3])))))
+    return out
+
+
+def test_parked_cars_face_the_right_way_with_the_workers_front_answers(kitti_0001):
+    ann, poses, truth = kitti_0001
+    assert all(np.nanmedian(np.abs(truth.actor(a).speed)) < 0.5 for a in ("kitti-4", "kitti-5", "kitti-6"))  # parked
+    rec = reconstruct(ann, "pf", progress=False)
+    assert all(t.heading == "front answers" for t in rec.tracks.tracks)
+    scene = build_scene(rec.tracks, ego_poses=poses)
+    for actor, err in _heading_errors_deg(scene, truth).items():
+        assert scene.actor(actor).heading == "front answers"
+        assert err.max() < 90.0 and np.median(err) < 10.0, (actor, err)
+
+
+def test_without_answers_a_parked_car_keeps_its_ambiguity_visible(kitti_0001):
+    ann, poses, truth = kitti_0001
+    unanswered = ann._replace(submissions=tuple(
+        s._replace(lines=tuple(ln._replace(front_end=None) for ln in s.lines)) for s in ann.submissions))
+    rec = reconstruct(unanswered, "pf", progress=False)
+    assert all(t.heading is None for t in rec.tracks.tracks)
+    scene = build_scene(rec.tracks, ego_poses=poses)
+    for a in scene.actors:
+        if a.kind == "car":  # none of them moves in the world: no claim about its front, and a yaw std that says so
+            assert a.heading == "ambiguous" and np.nanmin(a.std[:, 2]) >= np.pi / 2 - 1e-9
+
+
+def test_a_moving_car_takes_its_front_from_its_travel(clip_0000):
+    from conftest import perfect_annotations
+
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)
+    rec = reconstruct(ann, "baseline", progress=False)
+    # KITTI 0000's target drives; a level camera 1.65 m up, static for this check, sees it travel.
+    scene = build_scene(rec.tracks, camera_height=1.65, pitch=0.0, roll=0.0)
+    truth = build_scene(clip_0000.truth, camera_height=1.65, pitch=0.0, roll=0.0)
+    car = scene.actors[0]
+    assert car.heading == "motion"
+    err = _heading_errors_deg(scene, truth)[car.id]
+    assert err.max() < 20.0, err
