@@ -40,8 +40,8 @@ def add_front_answers(ann: Annotations, truth: Tracks, seed: int,
     subs = []
     for s in ann.submissions:
         track = by_target.get(s.target)
-        rows = np.flatnonzero(track.frames == s.frame) if track is not None else []
-        if not len(rows) or not s.lines:
+        rows = np.flatnonzero(track.frames == s.frame) if track is not None else np.array([], dtype=np.intp)
+        if track is None or not len(rows) or not s.lines:
             subs.append(s)
             continue
         x, y, z, yaw = track.states[rows[0], :4]
