@@ -468,3 +468,53 @@ def test_stored_invalid_submission_is_named_and_left_out(served):
     assert all(s["worker"] != "w02" for s in r.json()["submissions"])
     (lo,) = req(server, "GET", "/api/jobs/j1/left-out").json()["left_out"]
     assert lo["id"] == "oldbadrow1" and "crop" in lo["why"] and "x0 < x1" in lo["why"]
+
+
+def test_box_on_a_video_is_followed_over_its_full_rate_frames(tmp_path, capsys):
+    """A textured block crossing a 10 fps video at 7 px per frame, sampled at 2 fps (35 px between samples).
+
+    The box is drawn on frame 3, which is not a sampled frame: only the video's own frames can carry it.
+    """
+    import cv2
+
+    rng = np.random.default_rng(1)
+    texture = (rng.random((50, 80, 3)) * 255).astype(np.uint8)
+    texture = cv2.resize(cv2.resize(texture, (20, 12)), (80, 50), interpolation=cv2.INTER_CUBIC)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (480, 240))
+    for i in range(30):
+        img = np.full((240, 480, 3), 110, np.uint8)
+        img[100:150, 40 + 7 * i:120 + 7 * i] = texture
+        writer.write(img)
+    writer.release()
+    db = tmp_path / "v.db"
+    x3 = 40 + 21
+    assert main(["job", "create", "--db", str(db), "--video", str(video), "--fps", "2", "--target",
+                 f"car-1=car@3:{x3},100,{x3 + 80},150", "--workers", "1", "--id", "v"]) == 0
+    assert "followed to 6 of 6 sampled frames" in capsys.readouterr().out
+    assert main(["job", "targets", "--db", str(db), "v", "--json"]) == 0
+    (t,) = json.loads(capsys.readouterr().out)["targets"]
+    assert t["anchors"] == {"3": [61.0, 100.0, 141.0, 150.0]}
+    for f in t["frames"]:
+        want = [40 + 7 * f["frame"], 100, 120 + 7 * f["frame"], 150]
+        assert f["state"] == "followed" and np.abs(np.subtract(f["box"], want)).max() <= 3, (f, want)
+
+
+def test_a_version_1_database_is_migrated(tmp_path, monkeypatch):
+    """A database made before schema 2 keeps its jobs and work, and gains boxes, ranges, rejection and revoking."""
+    import popup.annotate.db as dbmod
+
+    path = tmp_path / "old.db"
+    monkeypatch.setattr(dbmod, "MIGRATIONS", dbmod.MIGRATIONS[:1])
+    monkeypatch.setattr(dbmod, "SCHEMA_VERSION", 1)
+    old = dbmod.Database(path)
+    old.create_job({"id": "j", "video_id": "v", "fps": 10.0, "width": 100, "height": 50, "f": None, "cx": None,
+                    "cy": None, "source": "test"}, [{"id": "f0", "index": 0, "time": 0.0, "path": "/x.png"}],
+                   [{"id": "car-1", "label": "car", "dimensions": {"length": 4, "width": 2, "height": 1.5},
+                     "source": "test"}], ["w01"], [(0, 0, "car-1")])
+    old.close()
+    monkeypatch.undo()
+    new = Database(path)
+    assert new.schema_version() == 2
+    assert new.targets("j")[0]["first"] is None and new.workers_detail("j")[0]["revoked"] is None
+    assert new.job("j")["closed"] is None

@@ -567,7 +567,7 @@ def test_external_question_flow_against_a_stand_in(chrome, tmp_path):
     b4 = ",".join(f"{v:g}" for v in kitti_box(4, 0))
     server, tokens, db = scene_job(tmp_path, [f"kitti-4=car@0:{b4}"], extra=("--allow-submit-to", stand_in.url))
     try:
-        ctx = chrome.new_context(viewport={"width": 1360, "height": 900}, bypass_csp=True)
+        ctx = chrome.new_context(viewport={"width": 1360, "height": 900})  # the CSP enforced: form-action allows it
         page = ctx.new_page()
         base = f"{server.url}/task/{tokens['w01']}"
         # preview (the HIT not yet accepted): instructions only, nothing can start, nothing is recorded
@@ -582,9 +582,9 @@ def test_external_question_flow_against_a_stand_in(chrome, tmp_path):
         page.click("#start")
         for _ in range(7):
             page.wait_for_selector("#step1:not(.hidden)")
-            n = page.evaluate("document.querySelector('#progress').textContent")
+            n = page.locator("#progress").inner_text()
             page.click("#not-visible")
-            page.wait_for_function(f"document.querySelector('#progress').textContent !== {n!r}")
+            pw.expect(page.locator("#progress")).not_to_have_text(n)
         page.wait_for_selector("#finish:not(.hidden)")
         code = page.locator("#completion-code").inner_text()
         worker = requester_get(server, "/api/jobs/k/workers")["workers"][0]
