@@ -168,11 +168,14 @@ def _add_scene(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_scene(args: argparse.Namespace) -> int:
+    from .scene import load_scene
     from .scene_builder import build_scene_cli
 
     path = build_scene_cli(args.tracks, out=args.out, camera_height=args.camera_height, ego_poses=args.ego_poses,
                            pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road,
                            calib=args.calib)
+    for warning in load_scene(path).source.get("warnings", []):
+        print(f"popup scene: warning: {warning}", file=sys.stderr)
     print(f"wrote {path}")
     return 0
 

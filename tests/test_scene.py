@@ -215,3 +215,22 @@ def test_cli_scene_and_its_errors(tmp_path):
         run = _cli("scene", str(tracks), *args, "--out", str(bad_out))
         assert run.returncode == 2 and match in run.stderr and len(run.stderr.strip().splitlines()) == 1
         assert not bad_out.exists()
+
+
+def test_a_moving_camera_taken_for_a_static_one_is_named(tmp_path, capsys):
+    """Issue 10: KITTI 0001's parked cars seen by its moving camera, placed as if the camera stood still."""
+    from popup.cli import main
+    from popup.kitti import read_kitti_calib, read_labels
+    from popup.tracks import save_tracks
+
+    calib = read_kitti_calib(KITTI / "calib" / "0001.txt")
+    tracks = truth_tracks(read_labels(KITTI / "label_02" / "0001.txt"), calib, [4, 5, 6], list(range(0, 31, 5)))
+    save_tracks(tracks._replace(format="popup.tracks/1"), tmp_path / "tracks.json")
+    assert main(["scene", str(tmp_path / "tracks.json"), "--camera-height", "1.65", "--out",
+                 str(tmp_path / "scene.json")]) == 0
+    err = capsys.readouterr().err
+    assert "drift together" in err and "--ego-poses" in err and len(err.strip().splitlines()) == 1
+    # With its poses the same cars stand still, and nothing is said.
+    assert main(["scene", str(tmp_path / "tracks.json"), "--ego-poses", str(KITTI / "oxts" / "0001.txt"),
+                 "--calib", str(KITTI / "calib" / "0001.txt"), "--out", str(tmp_path / "scene2.json")]) == 0
+    assert "drift" not in capsys.readouterr().err

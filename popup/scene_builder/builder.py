@@ -54,6 +54,10 @@ from .roads import generated_road, road_from_file
 
 KITTI_CAMERA_HEIGHT = 1.65
 """Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
+DRIFT_SPEED = 2.0
+"""A static camera's vehicles all moving together faster than this [m/s] suggest the camera moved."""
+DRIFT_SPREAD = 0.25
+"""... when their velocities differ from their mean by less than this fraction of it."""
 MAX_STEPS = 1_000_000
 """Most scene times a scene may have (about 28 h at 10 Hz; each actor costs ~100 bytes per step)."""
 
@@ -125,13 +129,30 @@ def moving_placement(poses: EgoPoses, clock: Clock, camera_height: float | None)
     return Placement(at_scene, at_times, ego_actor(at_scene, clock.times, height), info)
 
 
+def common_drift(actors: list[Actor], rate: float) -> str | None:
+    """A one-line warning when every vehicle of a static camera's scene moves the same way at the same
+    speed, faster than :data:`DRIFT_SPEED` (what a camera that moved itself would show); else None."""
+    cars = [a for a in actors if a.kind == "car" and a.present.sum() > 1]
+    if len(cars) < 2:
+        return None
+    velocity = np.array([(a.pose[a.present][-1, :2] - a.pose[a.present][0, :2]) * rate / (a.present.sum() - 1)
+                         for a in cars])  # [m/s], start to end of each car's presence
+    mean = velocity.mean(axis=0)
+    speed = float(np.linalg.norm(mean))
+    if speed <= DRIFT_SPEED or np.any(np.linalg.norm(velocity - mean, axis=1) >= DRIFT_SPREAD * speed):
+        return None
+    return (f"all {len(cars)} vehicles drift together at {speed:.1f} m/s as a static camera sees them: "
+            "if the camera moved, give --ego-poses")
+
+
 def _check_arguments(rate: float, camera_height: float | None, ego_poses: object) -> None:
     if not math.isfinite(rate) or rate <= 0:
         raise InputError(None, "--rate", f"expected a positive rate [Hz], found {rate}")
     if camera_height is not None and (not math.isfinite(camera_height) or camera_height <= 0):
         raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {camera_height}")
     if ego_poses is None and camera_height is None:
-        raise InputError(None, "--camera-height", "a static camera needs its height above the ground")
+        raise InputError(None, "--camera-height", "a static camera needs its height above the ground "
+                                                  "(a moving one needs --ego-poses)")
 
 
 def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: float | None = None,
@@ -186,6 +207,9 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
 
     src = {"tracks": None if tracks_path is None else str(tracks_path), "method": tracks.method,
            "params": tracks.params, "fps": _fps(clock.key_times, clock.key_frames), **place.info, **(source or {})}
+    drift = common_drift(actors, rate) if place.ego is None else None
+    if drift is not None:
+        src["warnings"] = [drift]
     cam = place.world_from_camera
     return Scene(float(rate), clock.times, clock.frames, CameraTrack(intrinsics, cam[:, :3, 3], cam[:, :3, :3]),
                  tuple(actors), the_road, scene_collisions(actors, clock.times), src)
