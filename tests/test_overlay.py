@@ -245,3 +245,37 @@ def test_a_missing_video_extra_is_a_one_line_error(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # as if popup[video] were not installed
     with pytest.raises(InputError, match=r"pip install 'popup\[video\]'"):
         write_video(tmp_path / "o.mp4", [np.zeros((4, 4, 3), np.uint8)], (4, 4), 10.0)
+
+
+def test_boxes_and_residuals_go_through_the_lens(clip_0000):
+    """Issue 10: with camera.distortion, boxes are drawn on the curved image and the residuals are those of
+    the undistorted lines (perfect lines on a distorted image: ~0 px; the same lines taken as pinhole: px off)."""
+    from conftest import perfect_annotations
+
+    from popup.geometry import Camera, cuboid_corners
+    from popup.lens import Distortion, distort_points
+    from popup.render.overlay import _Drops, box_pixels, reprojection, source_lens
+    from popup.render.style import TRACK_COLOURS, draw_box
+
+    ann = perfect_annotations(clip_0000, workers=2, f_known=True)
+    truth = clip_0000.truth._replace(format="popup.tracks/1")
+    cam = Camera(ann.camera.f, ann.camera.cx, ann.camera.cy, *ann.video.image_size)
+    lens = Distortion("opencv", (-0.3, 0.1, 0.0, 0.0, 0.0))
+    bent = ann._replace(camera=ann.camera._replace(distortion=lens), submissions=tuple(
+        s._replace(lines=tuple(ln._replace(points=distort_points(ln.points, cam, lens)) for ln in s.lines))
+        for s in ann.submissions))
+    none = _Drops(frozenset(), frozenset())
+    through = [r.distance for r in reprojection(truth, bent, none)]
+    ignored = [r.distance for r in reprojection(truth, bent._replace(camera=ann.camera), none)]
+    assert max(through) < 0.05 and np.median(ignored) > 1.0
+    # The drawn wireframe passes through the lens image of every corner (OpenCV's own projection).
+    state = truth.tracks[0].states[0]
+    img = np.zeros((cam.height, cam.width, 3), np.uint8)
+    draw_box(img, box_pixels(state, truth.tracks[0].dimensions, truth.camera), TRACK_COLOURS[0], 1,
+             lens=source_lens(bent, truth.camera))
+    corners = cuboid_corners(*state[:4], truth.tracks[0].dimensions)
+    K = np.array([[cam.f, 0, cam.cx], [0, cam.f, cam.cy], [0, 0, 1]])
+    px, _ = cv2.projectPoints(corners, np.zeros(3), np.zeros(3), K, np.array(lens.coefficients))
+    for u, v in px.reshape(-1, 2):
+        if 1 <= u < cam.width - 1 and 1 <= v < cam.height - 1:
+            assert img[int(round(v)) - 1:int(round(v)) + 2, int(round(u)) - 1:int(round(u)) + 2].any()

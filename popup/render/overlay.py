@@ -34,7 +34,7 @@ import csv
 import io
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -44,12 +44,13 @@ from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 from tqdm import tqdm
 
-from ..annotations import Annotations, load_annotations
+from ..annotations import Annotations, load_annotations, undistorted
 from ..errors import InputError
 from ..estimators.likelihood import line_residuals
 from ..files import output_folder, write_text
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import ENTRIES, Camera, Dimensions, cuboid_corners, project_points
+from ..lens import distort_points
 from ..scene import Scene, load_scene
 from ..tracks import Track, Tracks, load_tracks
 from .birdseye import plot_birdseye
@@ -223,17 +224,19 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
     for s in subs:
         if s.crop is not None:
             draw_crop(img, s.crop, colours.get(s.target, DROPPED_COLOUR), (s.frame, s.target, s.worker) in drops.sets)
+    lens = source_lens(ann, tracks.camera)
     if truth is not None:
         for true_corners in projected_boxes(truth, frame).values():
-            draw_box(img, true_corners, TRUTH_COLOUR, 1, front=False)
+            draw_box(img, true_corners, TRUTH_COLOUR, 1, front=False, lens=lens)
     labels = []
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
         corners = box_pixels(s, t.dimensions, tracks.camera)
         if corners is None:
             continue
-        draw_box(img, corners, colours[t.target])
-        labels.append((f"{t.target} {np.hypot(s[0], s[2]):.1f} m", corners, colours[t.target]))
+        draw_box(img, corners, colours[t.target], lens=lens)
+        labels.append((f"{t.target} {np.hypot(s[0], s[2]):.1f} m", corners if lens is None else lens(corners),
+                       colours[t.target]))
     for s in subs:
         set_dropped = (s.frame, s.target, s.worker) in drops.sets
         for k, ln in enumerate(s.lines):
@@ -257,8 +260,21 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
 
 # --- reprojection -----------------------------------------------------------------------
 
+def source_lens(ann: Annotations, camera: Camera) -> Callable[[NDArray], NDArray] | None:
+    """Ideal pinhole pixels to the source image's through the annotations' lens (None: no lens)."""
+    lens = ann.camera.distortion
+    if lens is None:
+        return None
+    f = camera.f if np.isfinite(camera.f) or ann.camera.f is None else ann.camera.f
+    ideal = Camera(float(f), camera.cx, camera.cy, *ann.video.image_size)
+    return lambda px: distort_points(px, ideal, lens)
+
+
 def reprojection(tracks: Tracks, ann: Annotations, drops: _Drops) -> list[LineResidual]:
-    """Each kept annotation line against the projected box of its target's state in that frame."""
+    """Each kept annotation line against the projected box of its target's state in that frame
+    (through the lens: the lines are undistorted as the estimators saw them)."""
+    ann = undistorted(ann._replace(camera=ann.camera._replace(f=tracks.camera.f))) \
+        if ann.camera.distortion is not None else ann
     by_target = tracks.by_target()
     out = []
     for s in ann.submissions:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +23,8 @@ FONT = cv2.FONT_HERSHEY_SIMPLEX
 SHIFT = 4
 """Sub-pixel bits for OpenCV drawing (coordinates scaled by 2**SHIFT)."""
 LABEL_SCALE = 0.45
+LENS_SAMPLES = 16
+"""Points per box edge drawn through a lens."""
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 """Fast lossless PNGs: zlib level 1 with run-length matching (smaller and twice as fast as the default)."""
 
@@ -31,15 +35,24 @@ def fixed_point(p: NDArray) -> tuple[int, int]:
 
 
 def draw_box(img: NDArray, corners: NDArray, colour: tuple[int, int, int], thickness: int = 2,
-             front: bool = True) -> None:
-    """A wireframe of projected corners ``(8, 2)``; the front face gets its two diagonals."""
-    for a, b in EDGES.reshape(-1, 2):
-        cv2.line(img, fixed_point(corners[a]), fixed_point(corners[b]), colour, thickness, cv2.LINE_AA, SHIFT)
+             front: bool = True, lens: Callable[[NDArray], NDArray] | None = None) -> None:
+    """A wireframe of projected corners ``(8, 2)``; the front face gets its two diagonals.
+
+    ``lens`` maps ideal pinhole pixels ``(m, 2)`` to the source image's: each edge is then drawn as the
+    curve it is through the lens (:data:`LENS_SAMPLES` points), not as a straight line.
+    """
+    segments = [(a, b, thickness) for a, b in EDGES.reshape(-1, 2)]
     if front:
         f = FRONT_FACE
-        for a, b in ((f[0], f[2]), (f[1], f[3])):
-            cv2.line(img, fixed_point(corners[a]), fixed_point(corners[b]), colour, max(thickness - 1, 1),
-                     cv2.LINE_AA, SHIFT)
+        segments += [(a, b, max(thickness - 1, 1)) for a, b in ((f[0], f[2]), (f[1], f[3]))]
+    for a, b, width in segments:
+        if lens is None:
+            cv2.line(img, fixed_point(corners[a]), fixed_point(corners[b]), colour, width, cv2.LINE_AA, SHIFT)
+            continue
+        s = np.linspace(0.0, 1.0, LENS_SAMPLES)[:, None]
+        curve = lens(corners[a] + s * (corners[b] - corners[a]))
+        cv2.polylines(img, [np.round(curve * (1 << SHIFT)).astype(np.int32)], False, colour, width, cv2.LINE_AA,
+                      SHIFT)
 
 
 def draw_dashed(img: NDArray, p: NDArray, q: NDArray, colour: tuple[int, int, int], dash: float = 6.0,
