@@ -1,4 +1,5 @@
-"""OpenDRIVE road files for the OpenSCENARIO and CARLA exports: the generated road, with a header that tells the truth.
+"""OpenDRIVE road files for the OpenSCENARIO and CARLA exports: the generated road or junction, with a header
+that tells the truth.
 
 scenariogeneration writes header revMinor 5 and an ``elevationProfile``
 without an ``elevation``, which the 1.5 schema rejects.  The file written here
@@ -17,6 +18,7 @@ import numpy as np
 
 from popup.files import write_text
 from popup.scene import Scene
+from popup.scene_builder.roads import Junction, junction
 
 REV_MAJOR, REV_MINOR = 1, 7
 
@@ -35,6 +37,36 @@ def finish(root: ET.Element) -> ET.Element:
     return root
 
 
+def _write(root: ET.Element, path: Path) -> Path:
+    ET.indent(root)
+    write_text(path, '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, "unicode") + "\n")
+    return path
+
+
+def write_road(scene: Scene, path: Path) -> Path:
+    """The generated road of ``scene`` as OpenDRIVE 1.7: the junction its tracks imply
+    (:func:`popup.scene_builder.roads.junction`), else its straight road."""
+    crossing = junction(scene.actors)
+    return write_generated_road(scene, path) if crossing is None else write_junction(crossing, path)
+
+
+def write_junction(crossing: Junction, path: Path) -> Path:
+    """Two crossing roads and their junction (SUMO's netconvert from the same nodes and edges as the SUMO
+    export, so both networks agree), with the header and profiles of :func:`finish`."""
+    import tempfile
+
+    from .sumo import _write_xml, junction_xml, netconvert
+
+    with tempfile.TemporaryDirectory() as tmp:
+        nodes, edges = junction_xml(crossing)
+        _write_xml(nodes, Path(tmp) / "j.nod.xml")
+        _write_xml(edges, Path(tmp) / "j.edg.xml")
+        netconvert(["--node-files", str(Path(tmp) / "j.nod.xml"), "--edge-files", str(Path(tmp) / "j.edg.xml"),
+                    "--opendrive-output", str(Path(tmp) / "j.xodr")], "road")
+        root = ET.parse(Path(tmp) / "j.xodr").getroot()
+    return _write(finish(root), path)
+
+
 def write_generated_road(scene: Scene, path: Path) -> Path:
     """The scene's generated straight road (centreline ends, lane counts, width) as OpenDRIVE 1.7."""
     from scenariogeneration import xodr
@@ -49,7 +81,4 @@ def write_generated_road(scene: Scene, path: Path) -> Path:
     odr = xodr.OpenDrive("popup_road")
     odr.add_road(odr_road)
     odr.adjust_roads_and_lanes()
-    root = finish(odr.get_element())
-    ET.indent(root)
-    write_text(path, '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, "unicode") + "\n")
-    return path
+    return _write(finish(odr.get_element()), path)

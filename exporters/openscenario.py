@@ -42,10 +42,12 @@ a late vehicle stands at its first pose from the start instead.
 ``FollowTrajectoryAction``, valid against the 1.0, 1.1, 1.2 and 1.3 schemas;
 ``"1.2"`` (default) the same with 1.2's ``override`` and ``greaterOrEqual``.
 
-- **Road**: the scene's OpenDRIVE file when it has one; otherwise the scene's
-  straight road (its centreline, lane counts and width) as OpenDRIVE 1.7
-  (header revMinor 7, valid against the 1.7 schema); a user's SUMO network is
-  converted by netconvert.
+- **Road**: the scene's OpenDRIVE file when it has one; otherwise, where
+  tracks cross at more than 45 degrees, the junction of two roads they imply
+  (:func:`popup.scene_builder.roads.junction`, through netconvert as in the
+  SUMO export), else the scene's straight road (its centreline, lane counts
+  and width), as OpenDRIVE 1.7 (header revMinor 7, valid against the 1.7
+  schema); a user's SUMO network is converted by netconvert.
 
 Files: ``scene.xosc``, ``road.xodr``, ``popup_openscenario.json`` (ids, t0).
 :func:`play` interprets ``scene.xosc`` the way a player does (the start
@@ -108,9 +110,9 @@ def _road(scene: Scene, out: Path) -> None:
 
         netconvert(["--sumo-net-file", str(src), "--opendrive-output", str(out / "road.xodr")], "road.source")
         return
-    from .opendrive import write_generated_road
+    from .opendrive import write_road
 
-    write_generated_road(scene, out / "road.xodr")
+    write_road(scene, out / "road.xodr")
 
 
 # --- writing ---------------------------------------------------------------------------------

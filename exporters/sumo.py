@@ -31,8 +31,19 @@ its one-edge route (SUMO 1.28 sets no arrival position).  So in
 ``replay.fcd.xml`` the last entry of a track that ends before the scene
 carries the speed that takes the vehicle past its route's end within one
 step (it arrives, and is removed, on the next step); its pose is the
-scene's, only that entry's speed is not (vTypes allow ``maxSpeed`` 1000 m/s
-for it).
+scene's, only that entry's speed is not (vTypes allow ``maxSpeed`` 1e5 m/s
+for it).  Each entry also names the lane under the vehicle and its position
+on it (the device builds its route from them and inserts a vehicle there, on
+the lane's centre: a vehicle off its lane's centre is there for its first
+step).  The device keeps a vehicle on its route's normal edges, so one whose
+track ends inside a junction is reported on the lane before it, where SUMO's
+junction collision check does not look; the TraCI replay places vehicles on
+the junction's internal lanes and sees such a crash.
+
+Network: the scene's own network or OpenDRIVE file; otherwise, where tracks
+cross at more than 45 degrees, two roads meeting at a junction node
+(:func:`popup.scene_builder.roads.junction`; netconvert builds the junction
+and every connection), else the scene's straight road.
 
 :func:`replay` runs SUMO headless (libsumo) either commanding every pose with
 ``moveToXY`` (``keepRoute=2``: exact, also off the road) or through the
@@ -60,8 +71,9 @@ from popup.errors import InputError
 from popup.export import Exporter
 from popup.files import read_marker, write_json, write_text
 from popup.geometry import wrap_angle
-from popup.scene import Actor, ActorPoses, Collision, Scene
+from popup.scene import Actor, ActorPoses, Collision, Road, Scene
 from popup.scene_builder.collisions import scene_collisions
+from popup.scene_builder.roads import Junction, junction
 
 NAME = "sumo"
 MARKER = "popup_sumo.json"
@@ -72,7 +84,7 @@ LANE_EXTENSION = 10.0
 """Length of lane added before and after an actor's own path [m]."""
 LANE_WIDTH = 3.5
 """Width of the lane along an actor's own path, at least its width + 1 m [m]."""
-LEAVE_MAX_SPEED = 1000.0
+LEAVE_MAX_SPEED = 1.0e5
 """vType ``maxSpeed`` [m/s], so that a track's last ``fcd-replay`` entry can carry it off its route in one step."""
 
 
@@ -126,17 +138,8 @@ def _write_network(scene: Scene, out: Path) -> None:
         else:
             netconvert(["--opendrive-files", str(src), "-o", str(base)], "road.source")
     else:
-        line = road.centerline
-        nodes = ET.Element("nodes")
-        for nid, p in (("start", line[0]), ("end", line[-1])):
-            ET.SubElement(nodes, "node", id=nid, x=_fmt(p[0]), y=_fmt(p[1]))
-        edges = ET.Element("edges")
-        # Lanes spread to the right of each edge's line: 'road' covers the right side, 'road_back' the left.
-        for eid, count, pts, ends in (("road", road.lanes_right, line, ("start", "end")),
-                                      ("road_back", road.lanes_left, line[::-1], ("end", "start"))):
-            if count:
-                ET.SubElement(edges, "edge", id=eid, attrib={"from": ends[0], "to": ends[1]}, numLanes=str(count),
-                              width=_fmt(road.lane_width), shape=_shape(pts), speed="50")
+        crossing = junction(scene.actors)
+        nodes, edges = road_xml(scene.road) if crossing is None else junction_xml(crossing)
         _write_xml(nodes, out / "road.nod.xml")
         _write_xml(edges, out / "road.edg.xml")
         netconvert(["--node-files", str(out / "road.nod.xml"), "--edge-files", str(out / "road.edg.xml"),
@@ -150,6 +153,42 @@ def _write_network(scene: Scene, out: Path) -> None:
         base.unlink()
     else:
         base.rename(out / "net.net.xml")
+
+
+def road_xml(road: Road) -> tuple[ET.Element, ET.Element]:
+    """Nodes and edges of a straight generated road: ``road`` (its right lanes, along the centreline) and
+    ``road_back`` (its left lanes, the other way); lanes spread to the right of each edge's line."""
+    line = road.centerline
+    nodes = ET.Element("nodes")
+    for nid, p in (("start", line[0]), ("end", line[-1])):
+        ET.SubElement(nodes, "node", id=nid, x=_fmt(p[0]), y=_fmt(p[1]))
+    edges = ET.Element("edges")
+    for eid, count, pts, ends in (("road", road.lanes_right, line, ("start", "end")),
+                                  ("road_back", road.lanes_left, line[::-1], ("end", "start"))):
+        if count:
+            ET.SubElement(edges, "edge", id=eid, attrib={"from": ends[0], "to": ends[1]}, numLanes=str(count),
+                          width=_fmt(road.lane_width), shape=_shape(pts), speed="50")
+    return nodes, edges
+
+
+def junction_xml(crossing: Junction) -> tuple[ET.Element, ET.Element]:
+    """Nodes and edges of two crossing roads meeting at node ``junction``: road ``i`` is ``road<i>_in`` /
+    ``road<i>_out`` (its right lanes, into and out of the junction) and ``road<i>_back_in`` /
+    ``road<i>_back_out`` (its left lanes); netconvert makes the junction and all its connections."""
+    nodes, edges = ET.Element("nodes"), ET.Element("edges")
+    ET.SubElement(nodes, "node", id="junction", x=_fmt(crossing.centre[0]), y=_fmt(crossing.centre[1]))
+    for i, road in enumerate(crossing.roads):
+        a, b = f"road{i}_a", f"road{i}_b"
+        for nid, p in ((a, road.centerline[0]), (b, road.centerline[-1])):
+            ET.SubElement(nodes, "node", id=nid, x=_fmt(p[0]), y=_fmt(p[1]))
+        for eid, count, ends in ((f"road{i}_in", road.lanes_right, (a, "junction")),
+                                 (f"road{i}_out", road.lanes_right, ("junction", b)),
+                                 (f"road{i}_back_in", road.lanes_left, (b, "junction")),
+                                 (f"road{i}_back_out", road.lanes_left, ("junction", a))):
+            if count:
+                ET.SubElement(edges, "edge", id=eid, attrib={"from": ends[0], "to": ends[1]}, numLanes=str(count),
+                              width=_fmt(road.lane_width), speed="50")
+    return nodes, edges
 
 
 def _shape(pts: np.ndarray) -> str:
@@ -214,7 +253,7 @@ def _write_xml(root: ET.Element, path: Path) -> None:
     write_text(path, '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n")
 
 
-def _read_net(net: Path) -> Any:
+def _read_net(net: Path, internal: bool = False) -> Any:
     """The network through sumolib (its warning that rtree is missing is silenced: lane search is small here)."""
     import warnings
 
@@ -222,7 +261,7 @@ def _read_net(net: Path) -> Any:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return sumolib.net.readNet(str(net))
+        return sumolib.net.readNet(str(net), withInternal=internal)
 
 
 def _edges(net: Path) -> list[str]:
@@ -264,7 +303,8 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
                               angle=_fmt(float(sumo_angle(a.pose[k, 3]))), type=f"vt_{ids[a.id]}",
                               speed=_fmt(abs(float(a.speed[k]))))
     _write_xml(fcd, out / "trajectories.fcd.xml")
-    _write_xml(_leaving(fcd, scene, ids, _read_net(out / "net.net.xml")), out / "replay.fcd.xml")
+    _write_xml(_leaving(fcd, scene, ids, _read_net(out / "net.net.xml", internal=True)),
+               out / "replay.fcd.xml")
 
     cfg = ET.Element("configuration")
     inp = ET.SubElement(cfg, "input")
@@ -300,32 +340,61 @@ def export(scene: Scene, out: Path, **opts: Any) -> Path:
     return out / "scene.sumocfg"
 
 
-def _leaving(fcd: ET.Element, scene: Scene, ids: dict[str, str], network: Any) -> ET.Element:
-    """A copy of the scene's FCD whose last entry of each track ending early drives off its route's end.
+def _lane_at(network: Any, x: float, y: float, angle: float, reach: float) -> tuple[str, float] | None:
+    """The lane (internal ones included) nearest the front bumper ``x, y`` whose direction is within 45
+    degrees of the vehicle's SUMO ``angle`` [deg], within ``reach`` [m], and the position on it [m]."""
+    import warnings
 
-    The device routes a vehicle on the edge of the lane nearest its first
-    entry; the speed set is (what is left of that lane + 5 m) per step.
+    best = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        near = network.getNeighboringLanes(x, y, reach, includeJunctions=True)
+    for lane, dist in near:
+        pos = lane.getClosestLanePosAndDist((x, y))[0]
+        p, q = _segment_at(lane.getShape(), pos)
+        lane_angle = float(sumo_angle(np.array(math.atan2(q[1] - p[1], q[0] - p[0]))))
+        if abs((lane_angle - angle + 180.0) % 360.0 - 180.0) < 45.0 and (best is None or dist < best[2]):
+            best = (lane.getID(), pos, dist)
+    return None if best is None else (best[0], best[1])
+
+
+def _segment_at(shape: list, pos: float) -> tuple:
+    """The segment of a polyline ``shape`` that holds the offset ``pos`` [m] (the last one past the end)."""
+    done = 0.0
+    for p, q in zip(shape[:-1], shape[1:]):
+        done += math.dist(p, q)
+        if done >= pos:
+            return p, q
+    return shape[-2], shape[-1]
+
+
+def _leaving(fcd: ET.Element, scene: Scene, ids: dict[str, str], network: Any) -> ET.Element:
+    """The scene's FCD as the ``fcd-replay`` device needs it: each entry names its lane, and the last entry
+    of each track ending early drives the vehicle off its route's end.
+
+    Without lanes the device routes a vehicle on the edge nearest its first
+    entry only and keeps it there; with them its route follows the lanes.  The
+    leaving speed, the network's whole length of lanes per step (at most
+    :data:`LEAVE_MAX_SPEED`), takes it past any route's end within one step.
     """
     import copy
-    import warnings
 
     out = copy.deepcopy(fcd)
     steps = list(out.iter("timestep"))
-    dt = 1.0 / scene.rate
+    for step in steps:
+        for v in step.iter("vehicle"):
+            found = _lane_at(network, float(v.get("x")), float(v.get("y")), float(v.get("angle")), 2 * LANE_WIDTH)
+            if found is not None:  # the device inserts a vehicle at its first entry's lane and position
+                v.set("lane", found[0])
+                v.set("pos", _fmt(found[1]))
+    total = sum(lane.getLength() for edge in network.getEdges() for lane in edge.getLanes())
+    speed = min(LEAVE_MAX_SPEED, (total + 5.0) * scene.rate)
     for a in scene.actors:
-        k = np.flatnonzero(a.present)
-        if k[-1] == len(scene.times) - 1:
+        last = int(np.flatnonzero(a.present)[-1])
+        if last == len(scene.times) - 1:
             continue
-        entries = [next(v for v in steps[j].iter("vehicle") if v.get("id") == ids[a.id]) for j in (k[0], k[-1])]
-        first, last = ((float(v.get("x")), float(v.get("y"))) for v in entries)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            near = network.getNeighboringLanes(*first, 2 * LANE_WIDTH + a.dimensions.width)
-        if not near:
-            continue
-        lane = min(near, key=lambda ld: ld[1])[0]
-        left = lane.getLength() - lane.getClosestLanePosAndDist(last)[0]
-        entries[1].set("speed", _fmt(min(LEAVE_MAX_SPEED, (max(left, 0.0) + 5.0) / dt)))
+        entry = next(v for v in steps[last].iter("vehicle") if v.get("id") == ids[a.id])
+        entry.set("speed", _fmt(speed))
     return out
 
 

@@ -22,7 +22,10 @@ def test_sumo_adds_and_removes_vehicles(mode, tmp_path):
     sumo.export(SCENE, tmp_path)
     sumo.replay(tmp_path, mode)
     back = sumo.read_fcd(tmp_path / f"replay-{mode}" / "fcd.xml", sumo._marker(tmp_path))
-    assert_poses_match(SCENE, back, position_m=0.05, yaw_deg=0.5)
+    # The device inserts a vehicle on its lane's centre, along the lane: car-2, weaving 0.3 m and 9 degrees
+    # off it, is there for its first step.
+    exact = mode == "traci"
+    assert_poses_match(SCENE, back, position_m=0.05 if exact else 0.35, yaw_deg=0.5 if exact else 9.0)
 
 
 def test_sumo_replay_file_keeps_the_scene_fcd(tmp_path):
@@ -35,7 +38,7 @@ def test_sumo_replay_file_keeps_the_scene_fcd(tmp_path):
                  if v.get("id") == "car-1"] for f in ("trajectories.fcd.xml", "replay.fcd.xml")}
     assert speed["trajectories.fcd.xml"][:-1] == speed["replay.fcd.xml"][:-1]
     assert speed["trajectories.fcd.xml"][-1] == pytest.approx(8.0, abs=0.01)
-    assert speed["replay.fcd.xml"][-1] > 100.0
+    assert speed["replay.fcd.xml"][-1] > 1000.0
 
 
 def _overlapping_scene():

@@ -95,7 +95,8 @@ def test_fcd_replay_device_and_sumo_collision_on_a_lane(tmp_path):
         assert err < 0.05
     crash = [ln for ln in lines if ln.startswith("SUMO collision")]
     gap = (12 - (-1.0)) - (a.dimensions.length + b.dimensions.length) / 2  # rear of a minus front of b at t=0
-    assert crash and abs(float(crash[0].split("t=")[1].split()[0]) - gap / 5.0) <= 0.3 + 1e-9  # the late insertion delays it
+    # (the late insertion delays it)
+    assert crash and abs(float(crash[0].split("t=")[1].split()[0]) - gap / 5.0) <= 0.3 + 1e-9
 
 
 def test_user_opendrive_road(scene, tmp_path):

@@ -1,10 +1,12 @@
-"""The road under the actors: a generated straight road, or a user's SUMO network / OpenDRIVE file."""
+"""The road under the actors: a generated straight road (and, where tracks cross, a junction of two),
+or a user's SUMO network / OpenDRIVE file."""
 
 from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -135,3 +137,87 @@ def surface_height(road: Road, xy: NDArray) -> NDArray[np.float64]:
     world's ground plane), NaN on a user's road file (its elevation is not read: keep the estimate)."""
     xy = np.asarray(xy, dtype=float)
     return np.full(len(xy), np.nan if road.source is not None else 0.0)
+
+
+CROSSING_ANGLE = math.radians(45.0)
+"""Tracks whose directions differ by more than this (modulo pi) travel on crossing roads."""
+MIN_TRAVEL = 5.0
+"""An actor that moves less than this [m] over its track gives no direction."""
+
+
+class Junction(NamedTuple):
+    """Two straight roads crossing at ``centre`` ``(2,)`` [m], each a :class:`popup.scene.Road` whose
+    centreline runs through the centre; ``groups`` are the actor ids travelling along each."""
+
+    roads: tuple[Road, Road]
+    centre: NDArray[np.float64]
+    groups: tuple[tuple[str, ...], tuple[str, ...]]
+
+
+def _direction(a: Actor) -> tuple[float, float] | None:
+    """Travel direction [rad] of an actor's path (principal axis, pointed along its motion) and the
+    distance it travels [m]; None when it travels less than :data:`MIN_TRAVEL`."""
+    pts = a.pose[a.present, :2]
+    if len(pts) < 2:
+        return None
+    travel = float(np.linalg.norm(pts[-1] - pts[0]))
+    if travel < MIN_TRAVEL:
+        return None
+    axis = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][0]
+    if axis @ (pts[-1] - pts[0]) < 0:
+        axis = -axis
+    return math.atan2(axis[1], axis[0]), travel
+
+
+def _axis_gap(a: float, b: float) -> float:
+    """Angle [rad] between two undirected lines of directions ``a`` and ``b``, in [0, pi/2]."""
+    return abs(math.remainder(a - b, math.pi))
+
+
+def _group_road(group: list[Actor]) -> Road:
+    """A straight road along the travel-weighted mean direction of ``group`` (see :func:`junction`)."""
+    dirs = [d for a in group if (d := _direction(a)) is not None]
+    w = np.array([t for _, t in dirs])
+    angle = math.atan2(np.sum(w * np.sin([h for h, _ in dirs])), np.sum(w * np.cos([h for h, _ in dirs])))
+    axis = np.array([math.cos(angle), math.sin(angle)])
+    normal = np.array([-axis[1], axis[0]])
+    pts = np.concatenate([a.pose[a.present, :2] for a in group])
+    origin = pts.mean(axis=0) + 0.5 * LANE_WIDTH * normal
+    reach = max(math.hypot(a.dimensions.length, a.dimensions.width) / 2 for a in group)
+    along, lateral = (pts - origin) @ axis, (pts - origin) @ normal
+    line = origin + np.outer([along.min() - ROAD_MARGIN, along.max() + ROAD_MARGIN], axis)
+    lanes_left = max(1, math.ceil((max(lateral.max(), 0.0) + reach) / LANE_WIDTH))
+    lanes_right = max(1, math.ceil((max(-lateral.min(), 0.0) + reach) / LANE_WIDTH))
+    return Road(line, LANE_WIDTH, lanes_left, lanes_right, None)
+
+
+def junction(actors: tuple[Actor, ...] | list[Actor]) -> Junction | None:
+    """The junction the actors' paths imply: the longest-travelling actor's direction is one road,
+    the actors more than :data:`CROSSING_ANGLE` from it the other; None when no track crosses so.
+
+    Each road runs along its group's mean direction with the group's mean path in the middle of its first
+    right-hand lane (right-hand traffic), lanes covering every footprint of the group, and reaches
+    :data:`ROAD_MARGIN` past its group's paths and past the other road's edge, so both meet at the crossing.
+    """
+    moving = [(a, d) for a in actors if (d := _direction(a)) is not None]
+    if len(moving) < 2:
+        return None
+    lead = max(moving, key=lambda ad: ad[1][1])
+    first = [a for a, d in moving if _axis_gap(d[0], lead[1][0]) <= CROSSING_ANGLE]
+    second = [a for a, d in moving if _axis_gap(d[0], lead[1][0]) > CROSSING_ANGLE]
+    if not second:
+        return None
+    roads = [_group_road(group) for group in (first, second)]
+    p, q = (r.centerline for r in roads)
+    u, v = (line[-1] - line[0] for line in (p, q))
+    u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
+    cross = u[0] * v[1] - u[1] * v[0]
+    s = ((q[0] - p[0])[0] * v[1] - (q[0] - p[0])[1] * v[0]) / cross
+    centre = p[0] + s * u
+    out = []
+    for road, axis, other in ((roads[0], u, roads[1]), (roads[1], v, roads[0])):
+        reach = 0.5 * (other.lanes_left + other.lanes_right) * other.lane_width + ROAD_MARGIN
+        along = (road.centerline - centre) @ axis
+        ends = centre + np.outer([min(along[0], -reach), max(along[-1], reach)], axis)
+        out.append(road._replace(centerline=ends))
+    return Junction((out[0], out[1]), centre, (tuple(a.id for a in first), tuple(a.id for a in second)))
