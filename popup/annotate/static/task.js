@@ -177,7 +177,7 @@
     const fit = Math.min(maxW / W(), 640 / H());
     const s = fit * ZOOMS[zoom];
     // zoomed in, a wide picture on a narrow screen gets a taller window (at least 0.6 of its width)
-    const ch = Math.min(Math.max(H() * fit, zoom ? Math.min(0.6 * maxW, 640) : 0), H() * s);
+    const ch = Math.min(Math.max(H() * fit, zoom ? Math.min(0.6 * maxW, 0.5 * window.innerHeight, 640) : 0), H() * s);
     const vw = W() / ZOOMS[zoom], vh = ch / s;
     const [fx, fy] = focusPoint();
     const x0 = clamp(fx - vw / 2, 0, W() - vw), y0 = clamp(fy - vh / 2, 0, H() - vh);
@@ -361,7 +361,7 @@
       const er = document.createElement("button");
       er.type = "button"; er.textContent = "Erase"; er.className = "erase";
       er.addEventListener("click", () => { modalLines.splice(k, 1); renderModal(); });
-      li.append(er);
+      li.prepend(er); // floats at the top right of its own line's questions
       list.append(li);
     });
     if (focused) { const el = list.querySelector(`input[name='${focused}']:checked`); if (el) el.focus(); }
