@@ -79,7 +79,7 @@ def parse_distortion(obj: Any, file: str | Path | None, json_path: str) -> Disto
     extra = sorted(set(obj) - {"model", "coefficients"})
     if extra:
         raise InputError(file, f"{json_path}.{extra[0]}", "unknown field (expected only model and coefficients)")
-    return Distortion(model, tuple(float(c) for c in coefficients))  # type: ignore[arg-type]
+    return Distortion(model, tuple(float(c) for c in coefficients))
 
 
 def _normalised(points_px: NDArray, camera: Camera) -> NDArray[np.float64]:

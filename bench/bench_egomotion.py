@@ -1,0 +1,52 @@
+"""Ego-motion from the video of kitti-0001 (31 frames, 10 fps) against its oxts poses.
+
+    .venv/bin/python bench/bench_egomotion.py [--scene scenes/kitti-0001] [--pitch-known]
+
+Prints the distance travelled, the end-point and mean per-frame translation
+errors relative to it, the rotation errors [deg] and the run time.  The
+issue's pass line: translation error under 3% of the distance travelled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from popup.egomotion import compare_poses, estimate_egomotion, kitti_attitude
+from popup.kitti import read_kitti_calib, read_oxts_poses
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", type=Path, default=Path(__file__).resolve().parent.parent / "scenes" / "kitti-0001")
+    parser.add_argument("--pitch-known", action="store_true",
+                        help="give the estimator the camera's true pitch and roll over the road (from oxts)")
+    args = parser.parse_args()
+    calib = read_kitti_calib(args.scene / "calib.txt")
+    truth = read_oxts_poses(args.scene / "oxts.txt", args.scene / "calib.txt")
+    frames = [(int(p.stem), p) for p in sorted((args.scene / "frames").glob("*.png"))]
+    pitch = roll = None
+    if args.pitch_known:
+        pitch, roll = kitti_attitude(truth.world_from_camera[0])
+    start = time.perf_counter()
+    motion = estimate_egomotion(frames, calib.camera, camera_height_m=1.65, pitch=pitch, roll=roll, progress=False)
+    seconds = time.perf_counter() - start
+    err = compare_poses(motion.world_from_camera, truth.world_from_camera[motion.frames])
+    print(f"frames: {len(frames)} ({frames[0][0]}..{frames[-1][0]}), camera f={calib.camera.f:.1f} px")
+    print(f"attitude over the road: pitch {motion.pitch * 57.29578:.2f} deg, roll {motion.roll * 57.29578:.2f} deg "
+          f"({'given' if args.pitch_known else 'estimated'})")
+    print(f"distance travelled (oxts): {err.distance_m:.2f} m, estimated {motion.step_m.sum():.2f} m")
+    print(f"end-point translation error: {err.end_error_m:.3f} m = {100 * err.end_ratio:.2f}% of the distance "
+          f"({err.end_along_m:+.3f} m along the path, {err.end_across_m:.3f} m across it)")
+    print(f"mean per-frame translation error: {err.mean_error_m:.3f} m = {100 * err.mean_ratio:.2f}% of the distance")
+    print(f"per-step length error: median {100 * err.step_median_ratio:.2f}%, max {100 * err.step_max_ratio:.2f}%")
+    print(f"rotation error: end {err.end_rotation_deg:.3f} deg, max {err.max_rotation_deg:.3f} deg")
+    print(f"first guess: {motion.scale_interpolated} of {len(motion.step_m)} steps without their own scale; "
+          f"road observations for the scale: {motion.ground_points}; "
+          f"bundle adjustment RMS {motion.rms_px:.3f} px")
+    print(f"run time: {seconds:.2f} s ({1000 * seconds / (len(frames) - 1):.0f} ms per step)")
+
+
+if __name__ == "__main__":
+    main()
