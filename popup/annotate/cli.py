@@ -264,10 +264,16 @@ def _run_status(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(st, indent=1))
         return 0
-    print(f"job {st['job']} ({st['video']}): {st['done']}/{st['assigned']} assignments done "
-          f"({st['frames']} frames x {st['workers']} workers, targets {', '.join(st['targets'])})")
+    import time
+
+    print(f"job {st['job']} ({st['video']}){' [closed]' if st['closed'] else ''}: {st['done']}/{st['assigned']} "
+          f"assignments done ({st['frames']} frames x {st['workers']} workers, targets {', '.join(st['targets'])}; "
+          f"{st['not_asked_absent']} not asked: the vehicle is not in the frame)")
     for name, w in st["per_worker"].items():
-        print(f"  {name}: {w['done']}/{w['assigned']}")
+        seen = "never" if w["last_seen"] is None else f"{(time.time() - w['last_seen']) / 60:.0f} min ago"
+        print(f"  {name}: {w['done']}/{w['assigned']}, last active {seen}" + (" (revoked)" if w["revoked"] else ""))
+    if st["rejected"]:
+        print(f"  rejected (left out of the export): {len(st['rejected'])}")
     print("  lines: " + ", ".join(f"{e} {n}" for e, n in st["lines"].items())
           + f"; skipped entries: {len(st['skips'])}")
     for e, t in st["time_per_entry"].items():
