@@ -259,9 +259,12 @@ def test_board_never_found(tmp_path):
     assert not (tmp_path / "c.json").exists()
 
 
-def test_wrong_board_size_is_never_found(png_folder, tmp_path):
-    with pytest.raises(InputError, match=f"read {N_VIEWS} images, board 7x5 found in 0"):
-        calibrate_cli(png_folder, "7x5", 0.025, tmp_path / "c.json", progress=False)
+def test_wrong_board_size_is_never_found(views, tmp_path):
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), views[k])
+    with pytest.raises(InputError, match="read 3 images, board 7x5 found in 0"):
+        calibrate_cli(tmp_path, "7x5", 0.025, tmp_path / "c.json", progress=False)
+    assert not (tmp_path / "c.json").exists()
 
 
 def test_too_few_views(views, tmp_path):
