@@ -99,7 +99,7 @@ def test_worker_isolation(served):
 @pytest.mark.parametrize("case,expect", [
     ("malformed", 400), ("nan", 400), ("oversized", 413), ("outside", 422), ("crop-outside", 422),
     ("missing-entry", 422), ("zero-length", 422), ("no-reason", 422), ("extra-field", 422), ("wrong-type", 415),
-    ("string-number", 422),
+    ("string-number", 422), ("json-in-a-parameter", 415),
 ])
 def test_bad_bodies_store_nothing(served, case, expect):
     server, tokens, db = served
@@ -116,6 +116,8 @@ def test_bad_bodies_store_nothing(served, case, expect):
         content = json.dumps(b).encode()
     elif case == "wrong-type":
         content, headers = json.dumps(b).encode(), {"Content-Type": "text/plain"}
+    elif case == "json-in-a-parameter":
+        content, headers = json.dumps(b).encode(), {"Content-Type": "text/plain; x=json"}
     else:
         if case == "outside":
             b["lines"][0]["points"][1] = [1300, 240]
@@ -416,6 +418,17 @@ def test_links_from_the_configured_url_only(fresh, capsys):
     assert capsys.readouterr().out.splitlines()[0] == f"w01: https://popup.example.org/task/{tokens['w01']}"
     assert main(["job", "links", "--db", str(db), "k", "--url", "http://10.0.0.5:9000/"]) == 0
     assert capsys.readouterr().out.splitlines()[1] == f"w02: http://10.0.0.5:9000/task/{tokens['w02']}"
+
+
+def test_security_headers_on_every_response(served):
+    server, tokens, _ = served
+    frame = frames_of(server, tokens["w01"])[0]["frame"]
+    for path in ("/static/task.js", "/static/app.css", "/static/img/crop-good.jpg", f"/task/{tokens['w01']}",
+                 f"/task/{tokens['w01']}/api/frames/{frame}", "/healthz", "/nosuchpath"):
+        r = httpx.get(server.url + path)
+        assert r.headers["x-content-type-options"] == "nosniff", path
+        assert "frame-ancestors 'none'" in r.headers["content-security-policy"], path
+        assert r.headers["referrer-policy"] == "no-referrer", path
 
 
 def test_bad_link_is_a_page_for_a_person(served):

@@ -42,13 +42,38 @@ from pathlib import Path
 
 from starlette.applications import Starlette
 from starlette.exceptions import HTTPException
+from starlette.middleware import Middleware
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from . import handlers as h
 from .db import open_db
+
+
+class SecurityHeaders:
+    """ASGI middleware: every response (static files and frames too) gets the security headers it lacks."""
+
+    HEADERS = [(k.lower().encode(), v.encode()) for k, v in h.SECURITY_HEADERS.items() if k != "Cache-Control"]
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                present = {k.lower() for k, _ in message.get("headers", [])}
+                message["headers"] = list(message.get("headers", [])) + [
+                    (k, v) for k, v in self.HEADERS if k not in present]
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 async def _not_found(request: Request, exc: Exception) -> Response:
@@ -92,7 +117,8 @@ def create_app(db_target: str | Path, public_url: str | None = None,
     its final submit to (besides MTurk's two).
     """
     db = open_db(db_target)
-    app = Starlette(routes=ROUTES, exception_handlers={HTTPException: _not_found})
+    app = Starlette(routes=ROUTES, exception_handlers={HTTPException: _not_found},
+                    middleware=[Middleware(SecurityHeaders)])
     app.state.db = db
     app.state.requester_token = db.requester_token()
     app.state.public_url = public_url.rstrip("/") if public_url else None

@@ -100,7 +100,7 @@ async def json_body(request: Request) -> Any:
                 raise ClientError(413, f"request body larger than {MAX_BODY} bytes")
         except ValueError:
             raise ClientError(400, "bad Content-Length") from None
-    if "json" not in request.headers.get("content-type", ""):
+    if request.headers.get("content-type", "").split(";")[0].strip().lower() != "application/json":
         raise ClientError(415, "expected Content-Type: application/json")
     chunks, size = [], 0
     async for chunk in request.stream():
