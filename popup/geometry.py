@@ -26,6 +26,27 @@ Vehicle state
     and ``height``, metres.  Corners are ordered exactly as the KITTI devkit
     builds them (see :func:`cuboid_corners`).
 
+Ground frame and ground attitude
+    Vehicles stand upright on one ground plane shared by every target of a
+    video.  The *ground frame* has the camera's centre as origin, y along the
+    ground's downward normal, z the optical axis projected onto the ground and
+    x = y cross z (to the right, along the ground); for a level camera it is the
+    camera frame itself.  The camera's attitude over the ground is
+    ``(pitch, roll)`` [rad], exactly as :func:`world_from_camera_rotation`
+    defines them (pitch positive looking down, roll turning the image
+    clockwise), and :func:`camera_from_ground_rotation` maps ground-frame
+    vectors to camera-frame ones.  The camera's ``height`` [m] above the ground
+    is the ground-frame y of every bottom centre.
+    Tracks stay in the camera frame: ``(x, y, z)`` is the box's bottom centre
+    in camera coordinates, and ``yaw`` is the heading about the ground normal,
+    measured in the ground frame exactly as KITTI's ``rotation_y`` is in the
+    camera frame (heading ``(cos yaw, 0, -sin yaw)`` in ground coordinates,
+    ``yaw = 0`` along the ground x axis).  For a level camera this is KITTI's
+    ``rotation_y``; with roll = 0 the ground x axis is the camera's x axis
+    projected onto the ground (with roll, it is the ground direction square
+    to the optical axis's projection).  :func:`ground_cuboid_corners` builds
+    such boxes.
+
 World frame (scenes and exporters)
     Right-handed, z up, metres; origin on the ground under the camera at the
     first frame; +x the camera's forward direction projected on the ground,
@@ -161,6 +182,63 @@ def visible_faces(
     half = 0.5 * np.array([length, length, width, width, height, height])
     dot = np.stack([along, -along, side, -side, yc, -yc], axis=-1)
     return dot + half < 0
+
+
+def camera_from_ground_rotation(pitch: float = 0.0, roll: float = 0.0) -> NDArray[np.float64]:
+    """Rotation taking ground-frame vectors to the camera frame, shape ``(3, 3)`` (see the module docstring).
+
+    ``pitch`` and ``roll`` [rad] are those of :func:`world_from_camera_rotation`; ``(0, 0)`` is the identity.
+    """
+    return world_from_camera_rotation(pitch, roll).T @ world_from_camera_rotation()
+
+
+def ground_cuboid_corners(
+    x: NDArray | float,
+    y: NDArray | float,
+    z: NDArray | float,
+    yaw: NDArray | float,
+    dims: Dimensions,
+    ground: NDArray | None = None,
+) -> NDArray[np.float64]:
+    """The 8 corners [m] in the camera frame of boxes standing upright on the ground, shape ``(..., 8, 3)``.
+
+    ``x, y, z`` is the bottom centre in the camera frame, ``yaw`` the heading about the ground normal
+    (module docstring) and ``ground`` the :func:`camera_from_ground_rotation` (None: a level camera,
+    exactly :func:`cuboid_corners`).  Corner order as :func:`cuboid_corners`.
+    """
+    if ground is None:
+        return cuboid_corners(x, y, z, yaw, dims)
+    r = np.asarray(ground, dtype=float)
+    bottom = np.stack(np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, z))), axis=-1) @ r
+    level = cuboid_corners(bottom[..., 0], bottom[..., 1], bottom[..., 2], yaw, dims)  # in the ground frame
+    return level @ r.T
+
+
+def project_ground_cuboid(
+    x: NDArray | float, y: NDArray | float, z: NDArray | float, yaw: NDArray | float, dims: Dimensions,
+    f: NDArray | float, cx: float, cy: float, ground: NDArray | None = None,
+) -> NDArray[np.float64]:
+    """The 8 projected corners [px] of boxes upright on the ground (:func:`ground_cuboid_corners`), ``(..., 8, 2)``."""
+    if ground is None:
+        return project_cuboid(x, y, z, yaw, dims, f, cx, cy)
+    corners = ground_cuboid_corners(x, y, z, yaw, dims, ground)
+    return project_points(corners, np.asarray(f, dtype=float)[..., None], cx, cy)
+
+
+def ground_visible_faces(
+    x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, dims: Dimensions, ground: NDArray | None = None
+) -> NDArray[np.bool_]:
+    """:func:`visible_faces` of boxes upright on the ground: the same test in the ground frame, ``(..., 6)``."""
+    if ground is None:
+        return visible_faces(x, y, z, yaw, dims)
+    b = np.stack(np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, z))), axis=-1) @ np.asarray(ground)
+    return visible_faces(b[..., 0], b[..., 1], b[..., 2], np.asarray(yaw, dtype=float), dims)
+
+
+def ground_from_camera_points(points: NDArray, ground: NDArray | None = None) -> NDArray[np.float64]:
+    """Camera-frame points ``(..., 3)`` [m] in the ground frame (their y is the depth below the camera)."""
+    points = np.asarray(points, dtype=float)
+    return points if ground is None else points @ np.asarray(ground)
 
 
 def entry_edges(corners_px: NDArray, entry: int) -> NDArray[np.float64]:

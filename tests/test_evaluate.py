@@ -11,7 +11,8 @@ import pytest
 from popup.cli import main
 from popup.errors import InputError
 from popup.study.clips import load_clip, simulate_kitti_sequence
-from popup.study.evaluate import evaluate, parse_conditions
+from popup.study.clips import VIEWPOINTS, seen_from
+from popup.study.evaluate import evaluate, parse_conditions, parse_viewpoints
 from popup.study.stats import compare, iqr_keep
 from popup.tracks import load_tracks
 
@@ -59,11 +60,17 @@ def test_iqr_drop_and_rank_sum():
 def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
     out = tmp_path / "report"
     path = evaluate(KITTI, out, sequences=["0000", "0012"], conditions=["paper-pf:w1", "pf"], quick=True,
-                    particles=500, seed=0)
+                    particles=500, seed=0, viewpoints=["level", "pole-30deg"])
     assert path == out / "REPORT.md"
     results = json.loads((out / "results.json").read_text())
     runs = results["runs"]
-    assert {r["condition"] for r in runs} == {"paper-pf:w1", "pf"}
+    assert {r["condition"] for r in runs} == {"paper-pf:w1", "pf", "pf:no-shared-ground", "pf@pole-30deg",
+                                              "pf:no-shared-ground@pole-30deg"}
+    views = results["viewpoints"]
+    assert set(views) == {"level", "pole-30deg"} and set(views["pole-30deg"]) == {"pf", "pf:no-shared-ground"}
+    # The ground search finds the pole camera's pitch (measured: within 1 deg on both clips).
+    assert views["pole-30deg"]["pf"]["pitch_error_median_rad"] < np.radians(3.0)
+    assert views["pole-30deg"]["pf:no-shared-ground"]["pitch_error_median_rad"] == pytest.approx(np.radians(30.0))
     assert {r["self_filter"] for r in runs} == {None, 0.5}
     for r in runs:
         assert len(r["position_error_m"]) == 10
@@ -104,6 +111,20 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
     with pytest.raises(InputError, match="--self-filter"):
         simulate_kitti_sequence(KITTI, "0000", tmp_path / "a.json", self_filter=1.5)
+
+
+def test_a_pole_camera_sees_the_same_vehicles_from_above():
+    clip = load_clip(KITTI, "0000")
+    pole = seen_from(clip, VIEWPOINTS[2])
+    assert pole.attitude == pytest.approx((np.radians(30.0), 0.0)) and pole.camera.height == 1000
+    level, high = clip.truth.tracks[0].states, pole.truth.tracks[0].states
+    # Same distances from the camera's centre once raised 4.35 m, same yaw about the ground normal.
+    raised = level[:, :3] - [0.0, -(6.0 - 1.65), 0.0]
+    np.testing.assert_allclose(np.linalg.norm(high[:, :3], axis=1), np.linalg.norm(raised, axis=1), rtol=1e-12)
+    np.testing.assert_array_equal(high[:, 3], level[:, 3])
+    assert seen_from(clip, VIEWPOINTS[0]) is clip
+    with pytest.raises(InputError, match="--viewpoints"):
+        parse_viewpoints(["level", "drone"])
 
 
 def test_parse_conditions_defaults():

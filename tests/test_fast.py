@@ -11,7 +11,7 @@ from popup.estimators.fast import line_residuals_numba, robust_frame_loglik_numb
 from popup.estimators.likelihood import line_residuals, robust_frame_loglik  # noqa: E402
 from popup.estimators.pf import PFConfig  # noqa: E402
 from popup.estimators.reconstruct import reconstruct  # noqa: E402
-from popup.geometry import Camera, Dimensions  # noqa: E402
+from popup.geometry import Camera, Dimensions, camera_from_ground_rotation  # noqa: E402
 from popup.study.crowd import CrowdModel, simulate_crowd  # noqa: E402
 from popup.tracks import OK, Track, Tracks  # noqa: E402
 
@@ -27,25 +27,42 @@ def _states(n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
 @pytest.mark.parametrize("present", [(0, 1, 2), (0, 2), (1,), ()])
 @pytest.mark.parametrize("hidden_px2", [0.0, 295.0])
 @pytest.mark.parametrize("per_particle_f", [False, True])
-def test_numba_matches_numpy(present, hidden_px2, per_particle_f):
+@pytest.mark.parametrize("attitude", [None, (0.5, -0.1)])
+def test_numba_matches_numpy(present, hidden_px2, per_particle_f, attitude):
     rng = np.random.default_rng([len(present), int(hidden_px2), per_particle_f])
+    ground = None if attitude is None else camera_from_ground_rotation(*attitude)
     n = 3001  # not a multiple of the kernel's block
     x, y, z, yaw = _states(n, rng)
     f = rng.uniform(350, 1400, n) if per_particle_f else 721.5377
     entries = np.repeat(np.array(present, dtype=np.int64), 4)
     points = rng.uniform([-50, -50], [1300, 420], (len(entries), 2, 2))
-    fast = line_residuals_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2)
-    ref = line_residuals(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2)
+    fast = line_residuals_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, ground=ground)
+    ref = line_residuals(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, ground=ground)
     for a, b in zip(fast, ref):
         assert a.shape == b.shape == (n, len(entries))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
-    r2_only = line_residuals_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, lengths=False)
+    r2_only = line_residuals_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, lengths=False,
+                                   ground=ground)
     np.testing.assert_array_equal(r2_only[0], fast[0])
     assert r2_only[1] is None
     fused = robust_frame_loglik_numba(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, 8.0, 0.15,
-                                      60.0)
-    plain = robust_frame_loglik(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, 8.0, 0.15, 60.0)
+                                      60.0, ground)
+    plain = robust_frame_loglik(x, y, z, yaw, f, DIMS, CAM.cx, CAM.cy, points, entries, hidden_px2, 8.0, 0.15, 60.0,
+                                ground)
     np.testing.assert_allclose(fused, plain, rtol=1e-12, atol=1e-9)
+
+
+def test_a_level_ground_is_the_camera_upright_box():
+    """The identity attitude gives exactly today's numbers (the unrotated branch), and so does pitch = roll = 0."""
+    rng = np.random.default_rng(7)
+    x, y, z, yaw = _states(500, rng)
+    entries = np.array([0, 1, 2, 2])
+    points = rng.uniform([-50, -50], [1300, 420], (4, 2, 2))
+    plain = line_residuals_numba(x, y, z, yaw, 700.0, DIMS, CAM.cx, CAM.cy, points, entries, 295.0)
+    level = line_residuals_numba(x, y, z, yaw, 700.0, DIMS, CAM.cx, CAM.cy, points, entries, 295.0,
+                                 ground=camera_from_ground_rotation(0.0, 0.0))
+    for a, b in zip(plain, level):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_ties_go_to_the_first_edge():

@@ -8,7 +8,11 @@ from popup.geometry import (
     EDGE_FACES,
     EDGES,
     Dimensions,
+    camera_from_ground_rotation,
     cuboid_corners,
+    ground_cuboid_corners,
+    ground_from_camera_points,
+    ground_visible_faces,
     orientation_error,
     paper_angular_diff,
     project_cuboid,
@@ -98,3 +102,43 @@ def test_orientation_error_is_modulo_pi():
     e = orientation_error(np.linspace(-4, 4, 101), 0.3)
     assert e.min() >= 0 and e.max() <= np.pi / 2
     assert paper_angular_diff(0.0, np.pi / 2 + 0.1) == pytest.approx(np.pi / 2 - 0.1)
+
+
+def test_ground_attitude_is_a_camera_turned_about_its_centre():
+    """A box upright in a level camera's frame, seen by the same camera pitched and rolled: the ground
+    corner builder puts it exactly where rotating the level corners does, with the same yaw."""
+    dims = Dimensions(4.2, 1.7, 1.5)
+    rng = np.random.default_rng(3)
+    level = np.stack([rng.uniform(-8, 8, 20), np.full(20, 6.0), rng.uniform(8, 40, 20)], axis=1)
+    yaw = rng.uniform(-np.pi, np.pi, 20)
+    for pitch, roll in ((np.radians(30), 0.0), (np.radians(15), np.radians(-4)), (-0.1, 0.2)):
+        r = camera_from_ground_rotation(pitch, roll)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        seen = level @ r.T  # bottom centres in the pitched camera's frame
+        expected = cuboid_corners(*level.T, yaw, dims) @ r.T
+        np.testing.assert_allclose(ground_cuboid_corners(*seen.T, yaw, dims, r), expected, atol=1e-12)
+        np.testing.assert_allclose(ground_from_camera_points(seen, r), level, atol=1e-12)
+        np.testing.assert_array_equal(ground_visible_faces(*seen.T, yaw, dims, r),
+                                      visible_faces(*level.T, yaw, dims))
+    # Pitch positive looking down: the ground normal (down) leans towards the optical axis; a point
+    # straight ahead on the ground of a level camera moves up the image when the camera pitches down.
+    r = camera_from_ground_rotation(np.radians(30), 0.0)
+    np.testing.assert_allclose(r @ [0, 1, 0], [0, np.cos(np.radians(30)), np.sin(np.radians(30))], atol=1e-12)
+    assert (r @ [0.0, 6.0, 20.0])[1] < 6.0
+    # The ground's downward normal is the world's down seen from the camera (world_from_camera_rotation).
+    for pitch, roll in ((0.3, 0.0), (0.0, 0.1), (0.2, -0.05)):
+        np.testing.assert_allclose(camera_from_ground_rotation(pitch, roll) @ [0, 1, 0],
+                                   world_from_camera_rotation(pitch, roll).T @ [0, 0, -1], atol=1e-12)
+    np.testing.assert_array_equal(camera_from_ground_rotation(0.0, 0.0), np.eye(3))
+    np.testing.assert_array_equal(ground_cuboid_corners(*level.T, yaw, dims), cuboid_corners(*level.T, yaw, dims))
+
+
+def test_a_camera_looking_down_sees_the_roof():
+    dims = Dimensions(4.2, 1.7, 1.5)
+    ground = np.array([0.0, 6.0, 12.0])  # 6 m below a camera, 12 m ahead
+    r = camera_from_ground_rotation(np.radians(30), 0.0)
+    x, y, z = r @ ground
+    top = ground_visible_faces(np.array(x), np.array(y), np.array(z), np.array(0.3), dims, r)[..., 5]
+    assert bool(top)
+    # A level camera 1 m over the ground does not see a 1.5 m high roof.
+    assert not bool(visible_faces(np.array(0.0), np.array(1.0), np.array(12.0), np.array(0.3), dims)[..., 5])

@@ -6,7 +6,9 @@ float64, no fast-math, ties in the edge choice go to the first edge as
 (``prange``); each particle's 8 projected corners live in a small per-block
 buffer, so nothing of size ``(N, 8, 2)`` is ever stored.  The first call
 compiles the kernel (a few seconds) and caches it on disk (``cache=True``);
-later processes load it from the cache.
+later processes load it from the cache.  With a ground attitude each particle's
+bottom centre is turned into the ground frame, its corners built there and
+turned back (:func:`popup.geometry.ground_cuboid_corners`).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ RESIDUALS, SQUARED_ONLY, ROBUST = 0, 1, 2
 
 @numba.njit(parallel=True, cache=True, fastmath=False)
 def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, line_len, hidden_px2,
-            mode, robust, r2, dlen, loglik):
+            mode, robust, rot, r2, dlen, loglik):
     n, m = len(x), len(entries)
     base, c_ratio, k_in, k_out = robust[0], robust[1], robust[2], robust[3]
     sx = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])  # KITTI devkit corner order
@@ -50,21 +52,31 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
         for i in range(blk * BLOCK, min(n, (blk + 1) * BLOCK)):
             c = math.cos(yaw[i])
             s = math.sin(yaw[i])
+            # The bottom centre in the ground frame, rot.T @ b (exactly b for the identity of a level camera).
+            bx = rot[0, 0] * x[i] + rot[1, 0] * y[i] + rot[2, 0] * z[i]
+            by = rot[0, 1] * x[i] + rot[1, 1] * y[i] + rot[2, 1] * z[i]
+            bz = rot[0, 2] * x[i] + rot[1, 2] * y[i] + rot[2, 2] * z[i]
             for k in range(8):
                 xc = 0.5 * length * sx[k]
                 zc = 0.5 * width * sz[k]
-                zk = -s * xc + c * zc + z[i]
+                gx = c * xc + s * zc + bx
+                gy = -height * top[k] + by
+                gz = -s * xc + c * zc + bz
+                # The corner back in the camera frame, rot @ g.
+                xk = rot[0, 0] * gx + rot[0, 1] * gy + rot[0, 2] * gz
+                yk = rot[1, 0] * gx + rot[1, 1] * gy + rot[1, 2] * gz
+                zk = rot[2, 0] * gx + rot[2, 1] * gy + rot[2, 2] * gz
                 if zk > 0.0:
                     inv = f[i] / zk
-                    u[k] = (c * xc + s * zc + x[i]) * inv + cx
-                    v[k] = (-height * top[k] + y[i]) * inv + cy
+                    u[k] = xk * inv + cx
+                    v[k] = yk * inv + cy
                 else:
                     u[k] = BEHIND_CAMERA_PX
                     v[k] = BEHIND_CAMERA_PX
             if hidden_px2:
-                along = x[i] * c - z[i] * s
-                side = x[i] * s + z[i] * c
-                yc = y[i] - 0.5 * height
+                along = bx * c - bz * s
+                side = bx * s + bz * c
+                yc = by - 0.5 * height
                 dot = (along, -along, side, -side, yc, -yc)
                 for e in range(3):
                     for g in range(4):
@@ -100,7 +112,8 @@ def _kernel(x, y, z, yaw, f, length, width, height, cx, cy, points, entries, lin
                 loglik[i] = total
 
 
-def _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, mode, robust=(0.0, 0.0, 0.0, 0.0)):
+def _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, mode, robust=(0.0, 0.0, 0.0, 0.0),
+         ground=None):
     x, y, z, yaw = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z, yaw))
     n, m = len(x), len(entries)
     f = np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=np.float64), (n,)))
@@ -110,25 +123,28 @@ def _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, mode, robus
     r2, dlen, loglik = np.empty(shape), np.empty(shape if mode == RESIDUALS else (0, 0)), np.empty(n)
     _kernel(x, y, z, yaw, f, float(dims.length), float(dims.width), float(dims.height), float(cx), float(cy),
             points, np.ascontiguousarray(entries, dtype=np.int64), line_len, float(hidden_px2), mode,
-            np.asarray(robust, dtype=np.float64), r2, dlen, loglik)
+            np.asarray(robust, dtype=np.float64),
+            np.ascontiguousarray(np.eye(3) if ground is None else ground, dtype=np.float64), r2, dlen, loglik)
     return r2, dlen, loglik
 
 
 def line_residuals_numba(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
     dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
-    lengths: bool = True,
+    lengths: bool = True, ground: NDArray | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """``(r2 [px^2], dlen [px])``, each ``(N, M)``: :func:`popup.likelihood.line_residuals` in numba."""
     r2, dlen, _ = _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2,
-                       RESIDUALS if lengths else SQUARED_ONLY)
+                       RESIDUALS if lengths else SQUARED_ONLY, ground=ground)
     return r2, (dlen if lengths else None)
 
 
 def robust_frame_loglik_numba(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float, dims: Dimensions, cx: float, cy: float,
     points: NDArray, entries: NDArray, hidden_px2: float, sigma: float, eps: float, sigma_out: float,
+    ground: NDArray | None = None,
 ) -> NDArray[np.float64]:
     """:func:`popup.likelihood.robust_frame_loglik` fused into one pass, shape ``(N,)``: no ``(N, M)`` arrays."""
     base, c_ratio, k_in, k_out = robust_terms(sigma, eps, sigma_out)
-    return _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, ROBUST, (base, c_ratio, k_in, k_out))[2]
+    return _run(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, ROBUST, (base, c_ratio, k_in, k_out),
+                ground)[2]

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..geometry import EDGE_FACES, EDGES, Dimensions, project_cuboid, visible_faces
+from ..geometry import EDGE_FACES, EDGES, Dimensions, ground_visible_faces, project_ground_cuboid
 
 CHUNK = 4096
 BEHIND_CAMERA_PX = 1e5
@@ -33,9 +33,12 @@ BEHIND_CAMERA_PX = 1e5
 def line_residuals(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float,
     dims: Dimensions, cx: float, cy: float, points: NDArray, entries: NDArray, hidden_px2: float = 0.0,
-    lengths: bool = True,
+    lengths: bool = True, ground: NDArray | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """``(r2, dlen)``, each ``(N, M)``, for N hypotheses and M lines (numpy reference).
+
+    ``x, y, z`` is each box's bottom centre in the camera frame; the boxes stand upright on the
+    ground of attitude ``ground`` (:func:`popup.geometry.camera_from_ground_rotation`; None: level camera).
 
     ``hidden_px2`` [px^2] is added to the squared distance of edges the
     camera cannot see (people draw the edges they see), which breaks the
@@ -50,10 +53,10 @@ def line_residuals(
     by_entry = [(e, np.flatnonzero(entries == e)) for e in range(3)]
     for lo in range(0, n, CHUNK):
         hi = min(lo + CHUNK, n)
-        px = project_cuboid(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims, f[lo:hi], cx, cy)
+        px = project_ground_cuboid(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims, f[lo:hi], cx, cy, ground)
         px = np.nan_to_num(px, nan=BEHIND_CAMERA_PX)
         if hidden_px2:
-            faces = visible_faces(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims)
+            faces = ground_visible_faces(x[lo:hi], y[lo:hi], z[lo:hi], yaw[lo:hi], dims, ground)
             hidden = hidden_px2 * ~(faces[:, EDGE_FACES].any(-1))  # (C, 3, 4)
         for e, cols in by_entry:
             if not len(cols):
@@ -108,7 +111,9 @@ def robust_loglik(r2: NDArray, sigma: float, eps: float, sigma_out: float) -> ND
 def robust_frame_loglik(
     x: NDArray, y: NDArray, z: NDArray, yaw: NDArray, f: NDArray | float, dims: Dimensions, cx: float, cy: float,
     points: NDArray, entries: NDArray, hidden_px2: float, sigma: float, eps: float, sigma_out: float,
+    ground: NDArray | None = None,
 ) -> NDArray[np.float64]:
     """The robust log-likelihood of a frame's lines for N hypotheses, shape ``(N,)`` (numpy reference)."""
-    r2, _ = line_residuals(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, lengths=False)
+    r2, _ = line_residuals(x, y, z, yaw, f, dims, cx, cy, points, entries, hidden_px2, lengths=False,
+                           ground=ground)
     return robust_loglik(r2, sigma, eps, sigma_out)

@@ -34,6 +34,15 @@ measure its worth:
     pointing along the motion (relative to the camera: right for a static
     camera; the scene builder re-resolves with ego motion when it is known).
 
+``shared_ground``
+    Vehicles stand upright on one ground plane shared by all targets, seen by
+    the camera at an attitude ``(pitch, roll)`` (:mod:`popup.geometry`'s ground
+    frame).  Unless given, the attitude is estimated once for the whole video
+    from every line of every target (:func:`ground_search`: the filter's own
+    marginal likelihood, f integrated out as in :func:`focal_search`), and the
+    particles live in the ground frame, so the motion model's "vertical" is the
+    ground normal.  Off: boxes upright in the camera frame (a level camera).
+
 Other fixed choices: each frame's likelihood is taken by adaptive tempering
 (at most ``temper`` stages, each as large as keeps half the particles
 effective, with resampling and kernel roughening of the pose between them);
@@ -52,7 +61,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from ..geometry import Dimensions
+from ..geometry import Dimensions, camera_from_ground_rotation
 from .engine import Kernels
 from .likelihood import paper_err
 from .observations import BOUNDS, FrameLines, check_config
@@ -102,10 +111,22 @@ class PFConfig(NamedTuple):
     uniform_fraction: float = 0.05
     min_speed: float = 1.5
     """[m/s] below this yaw is not resolved from motion."""
+    shared_ground: bool = True
+    pitch_grid_deg: tuple[float, ...] = (-5.0, 0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
+    """Coarse pitch grid of the ground search [deg]; refined around its best point."""
+    local_pitch_deg: tuple[float, ...] = (-2.0, -1.0, 0.0, 1.0, 2.0)
+    """Fine pitch offsets of the ground search [deg], around the coarse estimate."""
+    roll_grid_deg: tuple[float, ...] = (-4.0, -2.0, 0.0, 2.0, 4.0)
+    """Roll grid of the ground search [deg], at the pitch found."""
+    ground_particles: int = 5_000
+    """Particles of each attitude's filter in the ground search."""
+    height_sigma: float = 0.15
+    """Spread of a bottom centre's depth below a camera of known height [m]."""
 
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first field out of its range."""
-        check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1},
+        check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1,
+                            "ground_particles": 1},
                      positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma"))
         if self.motion not in ("cv", "random-walk"):
             raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
@@ -129,12 +150,15 @@ class ForwardPass(NamedTuple):
     argmax: NDArray[np.float64]  # (K, 8): x, y, z, vx, vy, vz, yaw, f of the best particle
     f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
     clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
+    log_evidence: float = 0.0  # log p(all lines of the target | camera), the filter's estimate
 
 
 class TargetEstimate(NamedTuple):
     states: NDArray[np.float64]  # (K, 5) x, y, z, yaw, f
     std: NDArray[np.float64]  # (K, 5)
     ok: NDArray[np.bool_]
+    ground_y: NDArray[np.float64]  # (K,) depth of the bottom centre below the camera, along the ground normal [m]
+    ground_y_std: NDArray[np.float64]  # (K,)
 
 
 def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -160,18 +184,31 @@ def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArra
 
 
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
-                  config: PFConfig, kernels: Kernels) -> NDArray:
+                  config: PFConfig, kernels: Kernels, ground: NDArray | None = None,
+                  height: float | None = None) -> NDArray:
+    """Log-likelihood of a frame's lines for particles ``p`` (ground frame; ``ground`` the camera-from-ground
+    rotation, None for a level camera); ``height`` [m], when known, ties every bottom centre to the ground."""
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
+    x, y, z = p[X], p[Y], p[Z]
+    extra = {}
+    if ground is not None:
+        x, y, z = ground @ p[[X, Y, Z]]
+        extra = {"ground": ground}
     if config.robust:
-        return kernels.robust(p[X], p[Y], p[Z], p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden,
-                              config.sigma_px, config.outlier_prob, config.outlier_px)
-    r2, dlen = kernels.residuals(p[X], p[Y], p[Z], p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden)
-    return np.log(paper_err(r2, dlen) + 1e-300)
+        ll = kernels.robust(x, y, z, p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden,
+                            config.sigma_px, config.outlier_prob, config.outlier_px, **extra)
+    else:
+        r2, dlen = kernels.residuals(x, y, z, p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden, **extra)
+        ll = np.log(paper_err(r2, dlen) + 1e-300)
+    if height is not None:
+        ll = ll - 0.5 * ((p[Y] - height) / config.height_sigma) ** 2
+    return ll
 
 
 def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy: float, n: int,
-                   config: PFConfig, rng: np.random.Generator) -> NDArray:
-    """Rows as :data:`X` ... :data:`YAW`; a mix of the bounds-uniform prior and a height-line proposal."""
+                   config: PFConfig, rng: np.random.Generator, ground: NDArray | None = None) -> NDArray:
+    """Rows as :data:`X` ... :data:`YAW`; a mix of the bounds-uniform prior (ground frame) and a height-line
+    proposal (made in the camera frame, then turned into the ground frame)."""
     bounds = np.array(config.bounds)
     lo, hi = bounds.T
     p = np.empty((7, n))
@@ -189,6 +226,8 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
         p[Z, :k] = z
         p[X, :k] = np.clip((bottom[:, 0] - cx) * z / fk + dims.width * rng.standard_normal(k), *bounds[0])
         p[Y, :k] = np.clip((bottom[:, 1] - cy) * z / fk + 0.2 * rng.standard_normal(k), *bounds[1])
+        if ground is not None:
+            p[[X, Y, Z], :k] = ground.T @ p[[X, Y, Z], :k]
     return p
 
 
@@ -211,12 +250,14 @@ def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
 
 
 class Cloud(NamedTuple):
-    """A weighted particle cloud: states ``(7, n)`` (rows :data:`X` .. :data:`YAW`), focal lengths ``(n,)`` [px],
-    log-weights ``(n,)``."""
+    """A weighted particle cloud: states ``(7, n)`` (rows :data:`X` .. :data:`YAW`; positions and velocities in
+    the ground frame, which is the camera frame for a level camera), focal lengths ``(n,)`` [px], log-weights
+    ``(n,)``, and the log marginal likelihood of the lines weighed in so far."""
 
     p: NDArray[np.float64]
     fs: NDArray[np.float64]
     log_w: NDArray[np.float64]
+    log_z: float = 0.0
 
 
 class Summary(NamedTuple):
@@ -232,7 +273,7 @@ class Summary(NamedTuple):
 
 def roughened_resample(cloud: Cloud, rng: np.random.Generator) -> Cloud:
     """Systematic resampling, then Gaussian roughening of the pose (not the velocities); weights reset."""
-    p, fs, log_w = cloud
+    p, fs, log_w, _ = cloud
     n = len(log_w)
     w = normalised_weights(log_w)
     idx = systematic_resample(log_w, rng)
@@ -243,13 +284,13 @@ def roughened_resample(cloud: Cloud, rng: np.random.Generator) -> Cloud:
     std[[VX, VY, VZ]] = 0.0
     p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
     p[YAW] = np.mod(p[YAW], np.pi)
-    return Cloud(p, fs[idx], np.zeros(n))
+    return Cloud(p, fs[idx], np.zeros(n), cloud.log_z)
 
 
 def predict(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, float] | None,
             rng: np.random.Generator) -> Cloud:
     """Move every particle ``dt`` [s] by the motion model; ``f_walk`` (bounds [px]) when f is in the state."""
-    p, fs, log_w = cloud
+    p, fs, log_w, log_z = cloud
     n = len(log_w)
     F, Q = transition(dt, config)
     L = np.linalg.cholesky(Q + 1e-12 * np.eye(LINEAR))
@@ -257,19 +298,21 @@ def predict(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, floa
     p[YAW] = np.mod(p[YAW] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
     if f_walk is not None:
         fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), *f_walk)
-    return Cloud(p, fs, log_w)
+    return Cloud(p, fs, log_w, log_z)
 
 
 def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, cy: float, config: PFConfig,
-                    kernels: Kernels, rng: np.random.Generator) -> Cloud:
+                    kernels: Kernels, rng: np.random.Generator, ground: NDArray | None = None,
+                    height: float | None = None) -> Cloud:
     """Weight by the frame's lines in the largest powers that keep half the particles effective,
-    resampling and roughening between the stages (adaptive tempering)."""
+    resampling and roughening between the stages (adaptive tempering); each stage adds its
+    normalising constant to ``log_z``."""
     n = len(cloud.log_w)
     done = 0.0
     for stage in range(config.temper):
         if stage:
             cloud = roughened_resample(cloud, rng)
-        ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels)
+        ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels, ground, height)
         phi = 1.0 - done
         if stage < config.temper - 1 and effective_sample_size(cloud.log_w + phi * ll) < n / 2:
             lo_phi, hi_phi = 0.0, phi
@@ -278,7 +321,9 @@ def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, 
                 lo_phi, hi_phi = (mid, hi_phi) if effective_sample_size(cloud.log_w + mid * ll) >= n / 2 \
                     else (lo_phi, mid)
             phi = max(lo_phi, 1e-3)
-        cloud = cloud._replace(log_w=cloud.log_w + phi * ll)
+        norm = cloud.log_w - np.logaddexp.reduce(cloud.log_w)
+        cloud = cloud._replace(log_w=cloud.log_w + phi * ll,
+                               log_z=cloud.log_z + float(np.logaddexp.reduce(norm + phi * ll)))
         done += phi
         if done >= 1.0 - 1e-9:
             break
@@ -288,7 +333,7 @@ def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, 
 def summarise(cloud: Cloud) -> Summary:
     """The frame's summary of the mode that holds the best particle: the cloud can keep a second
     mode (another depth, the mirrored yaw) and its plain mean would fall between."""
-    p, fs, log_w = cloud
+    p, fs, log_w, _ = cloud
     w = normalised_weights(log_w)
     i = int(np.argmax(w))
     wl = w * _near(p, i)
@@ -303,12 +348,15 @@ def summarise(cloud: Cloud) -> Summary:
 
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
-            kernels: Kernels, keep: int = 0) -> ForwardPass:
-    """Filter one target through its frames.
+            kernels: Kernels, keep: int = 0, ground: NDArray | None = None,
+            height: float | None = None) -> ForwardPass:
+    """Filter one target through its frames (states in the ground frame of ``ground``, the
+    camera-from-ground rotation; None: a level camera, the camera frame).
 
     ``f`` is a known focal length [px] or ``"walk"`` (a per-particle random
     walk, as in the paper).  ``keep`` > 0 also returns that many posterior
-    draws per frame with lines (for :func:`focal_search`).
+    draws per frame with lines (for :func:`focal_search`).  ``height`` [m],
+    when known, ties the bottom centres to the ground below the camera.
     """
     K = len(obs)
     lo, hi = np.array(BOUNDS).T  # the paper's focal bounds
@@ -316,7 +364,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
     clouds = []
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
-    cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng), fs, np.zeros(n))
+    cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng, ground), fs, np.zeros(n))
     mean = np.zeros((K, LINEAR))
     cov = np.zeros((K, LINEAR, LINEAR))
     yaw = np.zeros(K)
@@ -333,7 +381,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             cloud = predict(cloud, max(obs[k].time - obs[k - 1].time, 1e-3), config,
                             (lo[4], hi[4]) if in_state else None, rng)
         if len(obs[k].entries):
-            cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng)
+            cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng, ground, height)
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
@@ -347,7 +395,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             cloud = roughened_resample(cloud, rng)
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
-    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds))
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z)
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -388,25 +436,35 @@ def resolve_yaw(yaw: NDArray, velocity: NDArray, min_speed: float) -> NDArray:
 
 def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
                     config: PFConfig, rng: np.random.Generator,
-                    kernels: Kernels, f_std: float = np.nan) -> TargetEstimate:
-    """States for one target's frames with a known (or per-particle, if None) focal length."""
+                    kernels: Kernels, f_std: float = np.nan, ground: NDArray | None = None,
+                    height: float | None = None) -> TargetEstimate:
+    """States for one target's frames with a known (or per-particle, if None) focal length.
+
+    ``ground`` is the camera-from-ground rotation (None: level camera) and ``height`` [m] the camera's
+    known height over the ground, if any.  States are bottom centres in the camera frame and the yaw
+    about the ground normal (:mod:`popup.geometry`); ``ground_y`` is each frame's ground-frame depth of
+    the bottom centre below the camera [m] (the camera height it implies) and ``ground_y_std`` its std.
+    """
     K = len(obs)
     if not any(len(o.entries) for o in obs):
-        return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool))
+        return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool),
+                              np.full(K, np.nan), np.full(K, np.nan))
     times = np.array([o.time for o in obs])
     fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, config, rng,
-                 kernels)
+                 kernels, ground=ground, height=height)
     states = np.zeros((K, 5))
     std = np.zeros((K, 5))
     if config.smoother:
         m, P, yaw, yv = rts_smooth(fp, times, config)
         states[:, :3] = m[:, :3]
+        pos_cov = P[:, :3, :3]
         std[:, :3] = np.sqrt(np.maximum(np.diagonal(P, axis1=1, axis2=2)[:, :3], 0.0))
         velocity = m[:, [VX, VZ]]
         states[:, 3] = yaw
         std[:, 3] = np.sqrt(yv)
     else:
         states[:, :3] = fp.argmax[:, :3]
+        pos_cov = fp.cov[:, :3, :3]
         std[:, :3] = np.sqrt(np.maximum(np.diagonal(fp.cov, axis1=1, axis2=2)[:, :3], 0.0))
         velocity = fp.argmax[:, [VX, VZ]]
         states[:, 3] = fp.argmax[:, YAW]
@@ -414,6 +472,11 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
     if config.yaw_from_motion and config.motion == "cv":
         states[:, 3] = resolve_yaw(states[:, 3], velocity, config.min_speed)
     states[:, 3] = np.mod(states[:, 3] + np.pi, 2 * np.pi) - np.pi
+    ground_y, ground_y_std = states[:, 1].copy(), std[:, 1].copy()
+    if ground is not None:
+        # Ground frame -> camera frame, the covariance's diagonal with it.
+        states[:, :3] = states[:, :3] @ ground.T
+        std[:, :3] = np.sqrt(np.maximum(np.einsum("ij,kjl,il->ki", ground, pos_cov, ground), 0.0))
     if f is None:
         states[:, 4] = fp.f[:, 0] if config.smoother else fp.argmax[:, 7]
         std[:, 4] = fp.f[:, 1]
@@ -423,12 +486,29 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
         if np.isfinite(f_std):
             # Positions scale with f for a box of known size: carry f's uncertainty over.
             std[:, :3] = np.hypot(std[:, :3], states[:, :3] * f_std / f)
-    return TargetEstimate(states, std, np.ones(K, dtype=bool))
+            ground_y_std = np.hypot(ground_y_std, ground_y * f_std / f)
+    return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std)
+
+
+def _focal_log_bf(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
+                  cx: float, cy: float, config: PFConfig, kernels: Kernels, ground: NDArray | None) -> NDArray:
+    """``log p(lines | f) / p(lines | f0)`` of one target on ``grid`` [px], from ``fp``'s posterior draws at ``f0``."""
+    log_bf = np.zeros(len(grid))
+    informative = [o for o in obs if len(o.entries)]
+    for o, cloud in zip(informative, fp.clouds):
+        m = cloud.shape[1]
+        ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels, ground)
+        for g, fg in enumerate(grid):
+            scaled = cloud.copy()
+            scaled[:LINEAR] *= fg / f0
+            ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels, ground)
+            log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
+    return log_bf
 
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
                  config: PFConfig, seed: int,
-                 kernels: Kernels) -> tuple[float, float, NDArray, NDArray]:
+                 kernels: Kernels, ground: NDArray | None = None) -> tuple[float, float, NDArray, NDArray]:
     """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
     For a box of known size, ``(x, y, z, f) -> a (x, y, z, f)`` changes the
@@ -439,6 +519,7 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     all frames and all targets (they share the camera) are multiplied with a
     log-uniform prior over the paper's bounds; the likelihood is often nearly
     flat in f, and then the posterior mean stays near the prior's centre.
+    ``ground`` is the camera-from-ground rotation of the ground the boxes stand on (None: level).
     """
     lo, hi = BOUNDS[4]
     f0 = float(np.sqrt(lo * hi))
@@ -447,16 +528,8 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     for i, (obs, dims) in enumerate(observations):
         rng = np.random.default_rng([seed, i, 1])
         fp = forward(obs, dims, f0, cx, cy, config.search_particles, config, rng, kernels,
-                     keep=config.focal_draws)
-        informative = [o for o in obs if len(o.entries)]
-        for o, cloud in zip(informative, fp.clouds):
-            m = cloud.shape[1]
-            ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels)
-            for g, fg in enumerate(grid):
-                scaled = cloud.copy()
-                scaled[:LINEAR] *= fg / f0
-                ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels)
-                log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
+                     keep=config.focal_draws, ground=ground)
+        log_bf += _focal_log_bf(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
     fine = np.geomspace(lo, hi, 400)
     log_post = np.interp(np.log(fine), np.log(grid), log_bf)  # log-uniform prior: flat in log f
     post = np.exp(log_post - log_post.max())
@@ -464,3 +537,164 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     f_best = float(np.exp(np.log(fine) @ post))
     f_std = float(np.sqrt(((fine - f_best) ** 2) @ post))
     return f_best, f_std, fine, log_post
+
+
+class GroundSearch(NamedTuple):
+    """The shared ground attitude [rad] with its std, and what the search scored: the coarse pitch grid,
+    the fine pitch grid and the roll grid [rad], each with its log marginal likelihoods (empty where the
+    value was given)."""
+
+    pitch: float
+    pitch_std: float
+    roll: float
+    roll_std: float
+    coarse_grid: NDArray[np.float64]
+    coarse_log_evidence: NDArray[np.float64]
+    pitch_grid: NDArray[np.float64]
+    pitch_log_evidence: NDArray[np.float64]
+    roll_grid: NDArray[np.float64]
+    roll_log_evidence: NDArray[np.float64]
+
+
+def attitude_log_evidence(observations: list[tuple[list[FrameLines], Dimensions]], pitch: float, roll: float,
+                          f: float | None, cx: float, cy: float, config: PFConfig, seed: int,
+                          kernels: Kernels) -> float:
+    """``log p(all lines | pitch, roll)`` [rad]: the filters' marginal likelihoods of every target
+    (``ground_particles`` each), an unknown ``f`` integrated out over its log-uniform prior with
+    :func:`focal_search`'s Bayes factors on a coarse grid.  Every attitude is scored with the same
+    random numbers."""
+    ground = camera_from_ground_rotation(pitch, roll)
+    lo, hi = BOUNDS[4]
+    f0 = float(np.sqrt(lo * hi)) if f is None else float(f)
+    grid = np.geomspace(lo, hi, 11)
+    total = 0.0
+    for i, (obs, dims) in enumerate(observations):
+        rng = np.random.default_rng([seed, i, 2])
+        fp = forward(obs, dims, f0, cx, cy, config.ground_particles, config, rng, kernels,
+                     keep=config.focal_draws if f is None else 0, ground=ground)
+        total += fp.log_evidence
+        if f is None:
+            log_bf = _focal_log_bf(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
+            total += float(np.logaddexp.reduce(log_bf) - np.log(len(grid)))
+    return total
+
+
+def _parabola(grid: NDArray, ll: NDArray, points: int) -> tuple[float, float]:
+    """Mean and std of the Gaussian fitted (least squares) to ``ll`` at the ``points`` grid values around
+    its best; the best grid value with half a step when those are not concave."""
+    best = int(np.argmax(ll))
+    if len(grid) < 3:
+        return float(grid[best]), float("nan")
+    lo = int(np.clip(best - points // 2, 0, max(len(grid) - points, 0)))
+    x, y = grid[lo : lo + points], ll[lo : lo + points]
+    c2, c1, _ = np.polyfit(x - grid[best], y, 2)
+    if c2 >= 0:
+        return float(grid[best]), float(np.ptp(grid) / (len(grid) - 1) / 2)
+    mean = float(np.clip(grid[best] - c1 / (2 * c2), x[0], x[-1]))
+    return mean, float(1.0 / np.sqrt(-2.0 * c2))
+
+
+def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
+                  config: PFConfig, seed: int, kernels: Kernels, f: float | None = None,
+                  pitch: float | None = None, roll: float | None = None) -> GroundSearch:
+    """The camera's attitude over the shared ground [rad], by its marginal likelihood given all targets' lines.
+
+    Coarse: pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
+    ``ground_particles`` per filter), estimated by the vertex of a parabola through the best three.
+    Fine: with f at :func:`focal_search`'s estimate there and ``search_particles`` per filter, pitch on
+    :attr:`PFConfig.local_pitch_deg` around that vertex, then roll on :attr:`PFConfig.roll_grid_deg` at the
+    pitch found, each by a least-squares parabola (the best point when it is not concave).  The std is
+    the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
+    ``roll`` is kept (std 0).
+    """
+    fine = config._replace(ground_particles=config.search_particles)
+    r0 = 0.0 if roll is None else float(roll)
+    coarse = np.radians(np.asarray(config.pitch_grid_deg, dtype=float))
+    coarse_ll = np.array([])
+    p_std = r_std = 0.0
+    if pitch is None:
+        coarse_ll = np.array([attitude_log_evidence(observations, a, r0, f, cx, cy, config, seed, kernels)
+                              for a in coarse])
+        pitch, _ = _parabola(coarse, coarse_ll, 3)
+    f_ref = f
+    if f_ref is None:
+        f_ref = focal_search(observations, cx, cy, config, seed, kernels, camera_from_ground_rotation(pitch, r0))[0]
+    pitches, pitch_ll = np.array([pitch]), np.array([])
+    if not len(coarse_ll) == 0:
+        pitches = pitch + np.radians(np.asarray(config.local_pitch_deg, dtype=float))
+        pitch_ll = np.array([attitude_log_evidence(observations, a, r0, f_ref, cx, cy, fine, seed, kernels)
+                             for a in pitches])
+        pitch, p_std = _parabola(pitches, pitch_ll, len(pitches))
+    rolls = np.radians(np.asarray(config.roll_grid_deg, dtype=float))
+    roll_ll = np.array([])
+    if roll is None:
+        roll_ll = np.array([attitude_log_evidence(observations, float(pitch), a, f_ref, cx, cy, fine, seed, kernels)
+                            for a in rolls])
+        roll, r_std = _parabola(rolls, roll_ll, len(rolls))
+    return GroundSearch(float(pitch), float(p_std), float(roll), float(r_std), coarse, coarse_ll, pitches, pitch_ll,
+                        rolls, roll_ll)
+
+
+class CameraEstimate(NamedTuple):
+    """The camera shared by every target: ``f`` [px], attitude over the ground [rad], height over it [m],
+    each with its std (0 when given, NaN when unknown and not estimated)."""
+
+    f: float | None
+    f_std: float
+    pitch: float
+    pitch_std: float
+    roll: float
+    roll_std: float
+    height: float
+    height_std: float
+
+
+class VideoEstimate(NamedTuple):
+    targets: list[TargetEstimate]
+    camera: CameraEstimate
+    ground: GroundSearch | None
+
+
+def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
+    """The camera's height over the shared ground [m] and its std: the median depth of every estimated
+    bottom centre below the camera along the ground normal; the std combines their spread (over the
+    number of targets) with their typical own std."""
+    ys = [e.ground_y[e.ok] for e in estimates if e.ok.any()]
+    if not ys:
+        return float("nan"), float("nan")
+    own = np.concatenate([e.ground_y_std[e.ok] for e in estimates if e.ok.any()])
+    per_target = np.array([np.median(y) for y in ys])
+    allv = np.concatenate(ys)
+    spread = 1.4826 * np.median(np.abs(allv - np.median(allv)))
+    return float(np.median(allv)), float(np.hypot(spread / np.sqrt(len(per_target)), np.nanmedian(own)))
+
+
+def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
+                   config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
+                   roll: float | None = None, height: float | None = None) -> VideoEstimate:
+    """Every target of one video with the camera they share: the ground attitude (unless given, or
+    ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
+    ``shared_focal`` is off: per particle), then each target (seeded ``[seed, i]``).
+
+    ``observations`` lists each target's lines by frame and dimensions (targets without lines get no
+    estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera.
+    """
+    usable = [(obs, dims) for obs, dims in observations if any(len(o.entries) for o in obs)]
+    search = None
+    if config.shared_ground or pitch is not None or roll is not None:
+        if usable and (pitch is None or roll is None) and config.shared_ground:
+            search = ground_search(usable, cx, cy, config, seed, kernels, f, pitch, roll)
+            pitch_, p_std, roll_, r_std = search.pitch, search.pitch_std, search.roll, search.roll_std
+        else:
+            pitch_, p_std = (0.0, float("nan")) if pitch is None else (float(pitch), 0.0)
+            roll_, r_std = (0.0, float("nan")) if roll is None else (float(roll), 0.0)
+        ground: NDArray | None = camera_from_ground_rotation(pitch_, roll_)
+    else:
+        pitch_, p_std, roll_, r_std, ground = 0.0, float("nan"), 0.0, float("nan"), None
+    f_use, f_std = f, (0.0 if f is not None else float("nan"))
+    if f is None and config.shared_focal and usable:
+        f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground)
+    targets = [estimate_target(obs, dims, f_use, cx, cy, config, np.random.default_rng([seed, i]), kernels,
+                               f_std, ground, height) for i, (obs, dims) in enumerate(observations)]
+    h, h_std = (float(height), 0.0) if height is not None else camera_height(targets)
+    return VideoEstimate(targets, CameraEstimate(f_use, f_std, pitch_, p_std, roll_, r_std, h, h_std), search)

@@ -21,7 +21,10 @@ from ..errors import InputError
 from ..geometry import (
     Camera,
     Dimensions,
+    camera_from_ground_rotation,
     cuboid_corners,
+    ground_cuboid_corners,
+    project_points,
 )
 from ..kitti import KittiLabels, read_kitti_calib, read_labels, read_oxts_poses, sequence_paths, truth_tracks
 from ..tracks import Tracks, save_tracks
@@ -49,8 +52,30 @@ class TargetChoice(NamedTuple):
     excluded: tuple[tuple[int, str], ...]
 
 
+class Viewpoint(NamedTuple):
+    """Where the study's virtual camera sees a clip from: ``height`` [m] over the ground, ``pitch`` and
+    ``roll`` [rad] (:mod:`popup.geometry`'s ground attitude).  ``None`` height: KITTI's own camera."""
+
+    name: str
+    height: float | None = None
+    pitch: float = 0.0
+    roll: float = 0.0
+
+
+KITTI_CAMERA_HEIGHT = 1.65
+"""Height of KITTI's cameras over the road [m] (the KITTI setup description)."""
+VIRTUAL_IMAGE_SIZE = (1242, 1000)
+"""The virtual camera's image [px]: KITTI's width and focal length, taller so a pitched view keeps the
+vehicles a level 375-px-high image would hold (principal point in the middle of its height)."""
+LEVEL = Viewpoint("level")
+VIEWPOINTS = (LEVEL, Viewpoint("pole-15deg", 6.0, float(np.radians(15.0))),
+              Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))))
+"""KITTI's camera, and a camera raised to 6 m and pitched down 15 and 30 degrees."""
+
+
 class KittiClip(NamedTuple):
-    """Everything the simulator needs about one clip, read once."""
+    """Everything the simulator needs about one clip, read once (``attitude``: the camera's true
+    ``(pitch, roll)`` over the ground [rad], None for KITTI's own level camera)."""
 
     sequence: str
     camera: Camera
@@ -59,6 +84,8 @@ class KittiClip(NamedTuple):
     visibility: dict[tuple[str, int], Visibility]
     distractors: dict[int, tuple[Distractor, ...]]
     frame_images: dict[int, Path]
+    attitude: tuple[float, float] | None = None
+    viewpoint: str = "level"
 
 
 def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
@@ -80,7 +107,8 @@ def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) 
         starts = [s for s in sorted(labelled) if all(s + k * SAMPLE_STEP in labelled for k in range(SAMPLED_FRAMES))]
         if not starts:
             excluded.append((int(tid), f"not labelled in {SAMPLED_FRAMES} frames at 2 fps "
-                                       f"(labelled frames {rows.frame.min()}-{rows.frame.max()}, {len(labelled)} in all)"))
+                                       f"(labelled frames {rows.frame.min()}-{rows.frame.max()}, "
+                                       f"{len(labelled)} in all)"))
             continue
         frames = tuple(starts[0] + k * SAMPLE_STEP for k in range(SAMPLED_FRAMES))
         ends = [int(np.flatnonzero(rows.frame == fr)[0]) for fr in (frames[0], frames[-1])]
@@ -155,6 +183,50 @@ def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None
     return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images)
 
 
+def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
+    """The clip's vehicles re-seen by a virtual camera ``view.height`` [m] over the road, pitched and rolled.
+
+    The virtual camera rides where KITTI's camera does (same place on the ego vehicle, raised), so the
+    vehicles keep their distances and motion and only the viewpoint changes.  KITTI's boxes are upright
+    in KITTI's camera frame, which is therefore the ground frame (KITTI's camera is level by
+    construction of its labels).  Truth states and distractors are moved into the virtual camera's
+    frame (yaw about the ground normal is unchanged); truncation is recomputed for the virtual image;
+    occlusion keeps KITTI's label (a higher camera sees over more, so this errs towards harder); no
+    frame images (KITTI's pictures are not of this view).  ``LEVEL`` returns the clip as it is.
+    """
+    if view.height is None or clip.truth is None:
+        return clip
+    rot = camera_from_ground_rotation(view.pitch, view.roll)
+    centre = np.array([0.0, -(view.height - KITTI_CAMERA_HEIGHT), 0.0])  # in KITTI's camera frame (y down)
+    W, H = VIRTUAL_IMAGE_SIZE
+    cam = Camera(clip.camera.f, clip.camera.cx, H / 2.0, W, H)
+
+    def move(state: NDArray) -> NDArray:
+        out = np.array(state, dtype=float)
+        out[..., :3] = (out[..., :3] - centre) @ rot.T
+        return out
+
+    tracks = tuple(t._replace(states=move(t.states)) for t in clip.truth.tracks)
+    truth = clip.truth._replace(camera=cam, tracks=tracks)
+    visibility = {}
+    for t in tracks:
+        for fr, state in zip(t.frames, t.states):
+            px = project_points(ground_cuboid_corners(*state[:4], t.dimensions, rot), cam.f, cam.cx, cam.cy)
+            lo, hi = px.min(0), px.max(0)
+            inside = np.clip(hi, 0, (W, H)) - np.clip(lo, 0, (W, H))
+            area = float(np.prod(hi - lo)) if np.all(np.isfinite(px)) else np.inf
+            kept = float(np.prod(np.maximum(inside, 0.0))) / area if area > 0 else 0.0
+            old = clip.visibility.get((t.target, int(fr)), Visibility(0.0, 0))
+            visibility[(t.target, int(fr))] = Visibility(float(np.clip(1.0 - kept, 0.0, 1.0)), old.occluded)
+    distractors = {}
+    for fr, others in clip.distractors.items():
+        moved = [Distractor(move(d.state), d.dimensions) for d in others]
+        distractors[fr] = tuple(d for d in moved
+                                if np.all(ground_cuboid_corners(*d.state, d.dimensions, rot)[:, 2] > 0.5))
+    return clip._replace(camera=cam, truth=truth, visibility=visibility, distractors=distractors, frame_images={},
+                         attitude=(view.pitch, view.roll), viewpoint=view.name)
+
+
 def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:
     """Simulated crowd work on a loaded clip (its target must have been found)."""
     if clip.truth is None:
@@ -162,7 +234,8 @@ def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulat
     cam = clip.truth.camera
     return simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
                                  frame_images=clip.frame_images, visibility=clip.visibility,
-                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}")
+                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}",
+                                 attitude=clip.attitude)
 
 
 def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Path, *, seed: int = 0,

@@ -62,10 +62,11 @@ from ..geometry import (
     EDGES,
     ENTRIES,
     Dimensions,
-    cuboid_corners,
-    project_cuboid,
+    camera_from_ground_rotation,
+    ground_cuboid_corners,
+    ground_visible_faces,
+    project_ground_cuboid,
     project_points,
-    visible_faces,
 )
 from ..tracks import Tracks
 
@@ -121,12 +122,14 @@ class CrowdModel:
     closer_end_correct: float = 0.7
     seconds_median: float = 8.0
     self_filter: float | None = None
-    """When set, exactly this fraction of all entries is self-filtered (hardest-weighted), replacing the natural rate."""
+    """When set, exactly this fraction of all entries is self-filtered (hardest-weighted), replacing the
+    natural rate."""
 
     @classmethod
     def perfect(cls) -> CrowdModel:
         """Zero-noise workers: every line exactly on a visible projected edge, no skips or mistakes."""
-        return cls(endpoint_px=0.0, endpoint_rel=0.0, skill_spread=0.0, shared_px=0.0, shared_rel=0.0, crop_rel=0.0, sloppy_crop=0.0,
+        return cls(endpoint_px=0.0, endpoint_rel=0.0, skill_spread=0.0, shared_px=0.0, shared_rel=0.0, crop_rel=0.0,
+                   sloppy_crop=0.0,
                    wrong_vehicle=0.0, hidden_edge=0.0, skip_base=0.0, skip_truncated=0.0, skip_occluded=0.0,
                    skip_short=0.0, entry_swap=0.0, stray_line=0.0, second_line=0.0, closer_end_correct=1.0)
 
@@ -176,19 +179,24 @@ def simulate_crowd(truth: Tracks, image_size: tuple[int, int], *, model: CrowdMo
                    frame_images: dict[int, Path] | None = None,
                    visibility: dict[tuple[str, int], Visibility] | None = None,
                    distractors: dict[int, tuple[Distractor, ...]] | None = None,
-                   fps: float = KITTI_FPS, video_id: str = "simulated") -> Annotations:
+                   fps: float = KITTI_FPS, video_id: str = "simulated",
+                   attitude: tuple[float, float] | None = None) -> Annotations:
     """Simulated crowd annotations of every ``ok`` truth state (see :func:`simulate_crowd_detail`)."""
     return simulate_crowd_detail(truth, image_size, model=model, seed=seed, frame_images=frame_images,
                                  visibility=visibility, distractors=distractors, fps=fps,
-                                 video_id=video_id).annotations
+                                 video_id=video_id, attitude=attitude).annotations
 
 
 def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: CrowdModel, seed: int,
                           frame_images: dict[int, Path] | None = None,
                           visibility: dict[tuple[str, int], Visibility] | None = None,
                           distractors: dict[int, tuple[Distractor, ...]] | None = None,
-                          fps: float = KITTI_FPS, video_id: str = "simulated") -> CrowdSimulation:
+                          fps: float = KITTI_FPS, video_id: str = "simulated",
+                          attitude: tuple[float, float] | None = None) -> CrowdSimulation:
     """Simulate the study protocol on ``truth`` (camera frame, true ``truth.camera.f``).
+
+    ``attitude`` is the camera's true ``(pitch, roll)`` [rad] over the ground the vehicles stand on
+    (:mod:`popup.geometry`'s ground frame; default level); the annotations do not say it.
 
     ``image_size`` is ``(width, height)`` [px]; ``visibility`` maps ``(target,
     frame)`` to KITTI truncation/occlusion (default: fully visible);
@@ -197,6 +205,7 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
     """
     draw_rng, skip_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     cam = truth.camera
+    ground = None if attitude is None else camera_from_ground_rotation(*attitude)
     frames = np.unique(np.concatenate([t.frames for t in truth.tracks]))
     slot = {int(fr): i for i, fr in enumerate(frames)}
     workers = [f"w{k + 1:02d}" for k in range(model.workers)]
@@ -212,7 +221,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
         for i in np.flatnonzero(track.ok):
             frame = int(track.frames[i])
             vis = visibility.get((track.target, frame), Visibility(0.0, 0))
-            true_corners = project_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy)
+            true_corners = project_ground_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy,
+                                                 ground)
             box_height = np.ptp(true_corners[:, 1])
             shared = (model.shared_px + model.shared_rel * box_height) * draw_rng.standard_normal((8, 2))
             for k, worker in enumerate(workers):
@@ -223,13 +233,14 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                 if others and draw_rng.random() < model.wrong_vehicle:
                     other = others[draw_rng.integers(len(others))]
                     state, dims, offset = other.state, other.dimensions, np.zeros((8, 2))
-                corners_cam = cuboid_corners(*state, dims)
+                corners_cam = ground_cuboid_corners(*state, dims, ground)
                 corners = project_points(corners_cam, cam.f, cam.cx, cam.cy)
-                visible = visible_faces(*state, dims)[EDGE_FACES].any(-1)  # (3, 4): edges the worker sees
+                # (3, 4): the edges the worker sees.
+                visible = ground_visible_faces(*state, dims, ground)[EDGE_FACES].any(-1)
                 crop = _crop(corners, image_size, model, draw_rng)
                 for entry in range(3):
-                    entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, visible, crop, vis, image_size,
-                                               model, skill[k], propensity[k], draw_rng))
+                    entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, visible, crop, vis,
+                                               image_size, model, skill[k], propensity[k], draw_rng))
                 sets.append((worker, frame, track.target, crop))
 
     skipped = _decide_skips(np.array([e.skip_p for e in entries]), model, skip_rng)

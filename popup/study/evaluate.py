@@ -16,7 +16,11 @@ with Wilcoxon rank-sum p-values (:func:`scipy.stats.ranksums`) and the
 relative error reduction against the baseline, for the tuning clips
 0000-0010, the held-out clips 0011-0020 and all clips.  The
 missing-annotation study repeats the headline conditions with 10, 30 and
-50% of entries self-filtered.  :func:`evaluate` is the entry point.
+50% of entries self-filtered.  The viewpoint study re-sees every clip's
+vehicles from a camera on a pole (:data:`popup.study.clips.VIEWPOINTS`: raised
+to 6 m, pitched down 15 and 30 degrees) and compares ``pf`` there, with the
+shared ground estimated, switched off, and given, against KITTI's own level
+camera.  :func:`evaluate` is the entry point.
 """
 
 from __future__ import annotations
@@ -35,12 +39,15 @@ from tqdm import tqdm
 
 from ..annotations import Annotations
 from ..errors import InputError
-from ..estimators.pf import PFConfig
-from ..estimators.reconstruct import reconstruct
+from ..estimators.engine import kernels
+from ..estimators.observations import frame_lines
+from ..estimators.pf import PFConfig, VideoEstimate, estimate_video
+from ..estimators.reconstruct import method_config, reconstruct
 from ..files import output_folder, write_json, write_text
+from ..filtering import filter_outliers
 from ..geometry import orientation_error, paper_angular_diff
 from ..tracks import Tracks
-from .clips import load_clip, simulate_clip
+from .clips import LEVEL, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
 from .crowd import CrowdModel
 from .stats import Run, compare, crowd_statistics, pooled, statistics_table, summarise
 
@@ -55,9 +62,15 @@ ABLATIONS = {
     "pf:no-robust": {"robust": False},
     "pf:no-yaw-from-motion": {"yaw_from_motion": False},
     "pf:no-visibility": {"visibility": False},
+    "pf:no-shared-ground": {"shared_ground": False},
 }
 """Each ablation switches off one of ``pf``'s improvements (:class:`popup.pf.PFConfig`)."""
-CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "paper-pf:w5", "paper-pf:w10", "pf", *ABLATIONS)
+KNOWN_GROUND = "pf:known-ground"
+"""``pf`` given the camera's true pitch and roll over the ground (and no height)."""
+CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "paper-pf:w5", "paper-pf:w10", "pf", *ABLATIONS, KNOWN_GROUND)
+VIEWPOINT_CONDITIONS = ("pf", "pf:no-shared-ground", KNOWN_GROUND)
+QUICK_VIEWPOINT_CONDITIONS = ("pf", "pf:no-shared-ground")
+"""Run on every viewpoint; a pitched viewpoint's runs are named ``condition@viewpoint``."""
 QUICK_CONDITIONS = ("baseline", "paper-pf:w1", "paper-pf:w3", "pf")
 MISSING_LEVELS = (0.1, 0.3, 0.5)
 MISSING_CONDITIONS = ("baseline", "paper-pf:w3", "pf")
@@ -81,6 +94,9 @@ def parse_conditions(names: list[str] | None, quick: bool) -> tuple[str, ...]:
 
 
 def _method(condition: str) -> tuple[str, int, PFConfig | None]:
+    condition = condition.split("@")[0]
+    if condition == KNOWN_GROUND:
+        return "pf", 3, PFConfig()
     if condition.startswith("paper-pf:w"):
         return "paper-pf", int(condition.removeprefix("paper-pf:w")), None
     if condition in ABLATIONS:
@@ -92,26 +108,75 @@ def _clip_seed(seed: int, sequence: str) -> int:
     return int(np.random.SeedSequence([seed, int(sequence)]).generate_state(1)[0])
 
 
+def _pf_video(annotations: Annotations, config: PFConfig, particles: int, seed: int,
+              attitude: tuple[float, float] | None) -> VideoEstimate:
+    """``pf`` as :func:`popup.estimators.reconstruct.reconstruct` runs it (outlier filter, then every target
+    with the shared camera), with the camera's attitude given when ``attitude`` is."""
+    cfg = method_config("pf", config, particles=particles)
+    clean, _ = filter_outliers(annotations)
+    obs = [(frame_lines(clean, t.id), t.dimensions) for t in annotations.targets]
+    pitch, roll = attitude if attitude is not None else (None, None)
+    return estimate_video(obs, annotations.camera.f, annotations.camera.cx, annotations.camera.cy, cfg, seed,
+                          kernels("auto"), pitch=pitch, roll=roll)
+
+
 def run_condition(sequence: str, condition: str, self_filter: float | None, annotations: Annotations,
-                  truth_tracks: Tracks, particles: int, seed: int) -> Run:
-    """Reconstruct one clip's simulated crowd work with one condition and score it against the truth."""
+                  truth_tracks: Tracks, particles: int, seed: int,
+                  attitude: tuple[float, float] | None = None) -> tuple[Run, dict[str, float]]:
+    """Reconstruct one clip's simulated crowd work with one condition and score it against the truth.
+
+    ``pf`` conditions run :func:`popup.estimators.pf.estimate_video` (the shared ground and focal length);
+    ``attitude`` is the camera's true ``(pitch, roll)`` [rad], given to ``pf:known-ground``.  Returns the
+    run and the camera it estimated (f [px], pitch and roll [rad], height [m], NaN where not estimated).
+    """
     method, window, options = _method(condition)
     start = time.perf_counter()
-    rec = reconstruct(annotations, method, window=window, particles=particles, seed=seed, progress=False,
-                      options=options)
+    truth = truth_tracks.tracks[0]
+    camera = {"f": float("nan"), "pitch": float("nan"), "roll": float("nan"), "height": float("nan")}
+    if method == "pf":
+        known = (attitude or (0.0, 0.0)) if condition.split("@")[0] == KNOWN_GROUND else None
+        video = _pf_video(annotations, options or PFConfig(), particles, seed, known)
+        est_t = video.targets[0]
+        cam = video.camera
+        ok, states = est_t.ok, est_t.states
+        f_est = cam.f if cam.f is not None else (float(np.median(states[ok, 4])) if ok.any() else None)
+        camera = {"f": float(cam.f if cam.f is not None else np.nan), "pitch": cam.pitch, "roll": cam.roll,
+                  "height": cam.height}
+    else:
+        rec = reconstruct(annotations, method, window=window, particles=particles, seed=seed, progress=False,
+                          options=options)
+        est = rec.tracks.tracks[0]
+        ok, states, f_est = est.ok, est.states, rec.tracks.camera.f
     seconds = time.perf_counter() - start
-    truth, est = truth_tracks.tracks[0], rec.tracks.tracks[0]
-    ok = est.ok
-    est_states = np.where(ok[:, None], est.states, np.nan)
-    return Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
-               np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
-               np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
-               np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
-               float(abs(rec.tracks.camera.f - truth_tracks.camera.f)), seconds)
+    est_states = np.where(ok[:, None], states, np.nan)
+    run = Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
+              np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
+              np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
+              np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
+              float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan"), seconds)
+    return run, camera
 
 
-def _run_job(job: tuple) -> Run:
+def _run_job(job: tuple) -> tuple[Run, dict[str, float]]:
     return run_condition(*job)
+
+
+def parse_viewpoints(names: list[str] | None) -> tuple[str, ...]:
+    """Validate ``viewpoints`` (names of :data:`popup.study.clips.VIEWPOINTS`); default all of them."""
+    known = {v.name: v for v in VIEWPOINTS}
+    if names is None:
+        return tuple(known)
+    names = [n.strip() for n in names if n.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise InputError(None, "--viewpoints", f"unknown viewpoint '{unknown[0] if unknown else ''}' "
+                                               f"(expected a comma list of {', '.join(known)})")
+    return tuple(dict.fromkeys(names))
+
+
+def viewpoint_name(condition: str, view: str) -> str:
+    """A run's condition name on a viewpoint: the plain name on KITTI's own camera."""
+    return condition if view == LEVEL.name else f"{condition}@{view}"
 
 
 def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[str, tuple[str, ...]],
@@ -124,7 +189,8 @@ def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[st
             pos = pooled(runs, c, seqs, self_filter, "position")
             if len(pos) == 0:
                 continue
-            f_err = [r.f_error for r in runs if r.condition == c and r.sequence in seqs and r.self_filter == self_filter]
+            f_err = [r.f_error for r in runs
+                     if r.condition == c and r.sequence in seqs and r.self_filter == self_filter]
             per[c] = {"coverage": float(np.mean(np.isfinite(pos))), "frames": int(len(pos)),
                       "f_error_median_px": float(np.nanmedian(f_err)) if np.isfinite(f_err).any() else float("nan")}
             for drop in (False, True):
@@ -145,18 +211,24 @@ def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[st
 
 def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | None = None,
              conditions: list[str] | None = None, quick: bool = False, particles: int | None = None,
-             seed: int = 0, force: bool = False, workers: int | None = None) -> Path:
+             seed: int = 0, force: bool = False, workers: int | None = None,
+             viewpoints: list[str] | None = None) -> Path:
     """Run the study and write ``results.json``, ``REPORT.md`` and the figures into ``out``.
 
     ``sequences`` are KITTI tracking sequence numbers (default 0000-0020);
     ``--quick`` uses :data:`QUICK_PARTICLES` and at most :data:`QUICK_CLIPS`
-    clips (one tuning, one held-out where possible).  Returns the report path.
+    clips (one tuning, one held-out where possible).  ``viewpoints`` names
+    :data:`popup.study.clips.VIEWPOINTS` (default all): each runs
+    :data:`VIEWPOINT_CONDITIONS` (quick: :data:`QUICK_VIEWPOINT_CONDITIONS`)
+    on the same clips and crowd model.  Returns the report path.
     """
     root = Path(kitti_root)
     if not root.is_dir():
         raise InputError(root, "--kitti", "no such KITTI tracking folder")
     wanted = tuple(f"{int(s):04d}" for s in (sequences or range(21)))
     conds = parse_conditions(conditions, quick)
+    views = [v for v in VIEWPOINTS if v.name in parse_viewpoints(viewpoints)]
+    view_conds = QUICK_VIEWPOINT_CONDITIONS if quick else VIEWPOINT_CONDITIONS
     particles = particles or (QUICK_PARTICLES if quick else FULL_PARTICLES)
     if particles < 100:
         raise InputError(None, "--particles", f"expected at least 100 particles, found {particles}")
@@ -175,22 +247,39 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     sims = {(c.sequence, lvl): simulate_clip(c, replace(CrowdModel.paper(), self_filter=lvl),
                                              _clip_seed(seed, c.sequence))
             for c in chosen for lvl in levels}
-    jobs = [(c.sequence, cond, lvl, sims[c.sequence, lvl].annotations, c.truth, particles, seed) for c in chosen
+    jobs: list[tuple] = [(c.sequence, cond, lvl, sims[c.sequence, lvl].annotations, c.truth, particles, seed) for c in chosen
             for lvl in levels for cond in (conds if lvl is None else missing_conds)]
-    jobs.sort(key=lambda j: -cost.get(j[1], 2))
+    # The viewpoint study: the same clips re-seen from each viewpoint, the crowd simulated with the clip's seed.
+    seen: dict[tuple[str, str], KittiClip] = {}
+    for view in views:
+        for c in chosen:
+            clip = seen_from(c, view)
+            seen[c.sequence, view.name] = clip
+            sim = sims[c.sequence, None] if view.name == LEVEL.name else simulate_clip(
+                clip, CrowdModel.paper(), _clip_seed(seed, c.sequence))
+            for cond in view_conds:
+                if view.name == LEVEL.name and cond in conds:
+                    continue  # already run
+                jobs.append((c.sequence, viewpoint_name(cond, view.name), None, sim.annotations, clip.truth, particles,
+                             seed, clip.attitude or (0.0, 0.0)))
+    jobs.sort(key=lambda j: -cost.get(j[1], 8 if j[1].split("@")[0] in ("pf", "pf:no-shared-focal") else 2))
     workers = workers or min(2, os.cpu_count() or 1)
     started = time.perf_counter()
     runs: list[Run] = []
+    cameras: list[dict[str, float]] = []
     with tqdm(total=len(jobs), desc="popup evaluate", unit="run") as bar:
         if workers > 1:
             # Spawned, not forked: numba's OpenMP runtime in this process must not be forked.
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                for run in pool.map(_run_job, jobs):
+                for run, cam in pool.map(_run_job, jobs):
                     runs.append(run)
+                    cameras.append(cam)
                     bar.update()
         else:
             for job in jobs:
-                runs.append(_run_job(job))
+                run, cam = _run_job(job)
+                runs.append(run)
+                cameras.append(cam)
                 bar.update()
     wall = time.perf_counter() - started
 
@@ -199,7 +288,9 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     splits = {k: v for k, v in splits.items() if v}
     summary = summary_tables(runs, conds, splits)
     missing = {str(lvl): summary_tables(runs, missing_conds, {"all": splits["all"]}, lvl)["all"] for lvl in levels}
+    viewpoint = viewpoint_tables(runs, cameras, [v.name for v in views], view_conds, seen, splits["all"])
     params = {"particles": particles, "seed": seed, "quick": quick, "conditions": list(conds),
+              "viewpoints": [v.name for v in views], "viewpoint_conditions": list(view_conds),
               "sequences": list(wanted), "workers": workers, "wall_seconds": round(wall, 1)}
     results = {
         "format": "popup.evaluation/1", "params": params,
@@ -208,12 +299,13 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
                    "excluded_tracks": [{"track": t, "reason": r} for t, r in c.choice.excluded]} for c in clips],
         "crowd": {"figures": stats.figures(), "counts": {k: getattr(stats, k) for k in
                   ("sets", "sets_dropped", "entries", "entries_self_filtered", "lines", "lines_dropped")}},
-        "summary": summary, "missing_annotation": missing,
+        "summary": summary, "missing_annotation": missing, "viewpoints": viewpoint,
         "runs": [{"sequence": r.sequence, "condition": r.condition, "self_filter": r.self_filter,
                   "frames": r.frames.tolist(), "distance_m": _list(r.distance), "position_error_m": _list(r.position),
                   "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
-                  "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2)}
-                 for r in runs],
+                  "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2),
+                  "camera": {k: _num(v) for k, v in cam.items()}}
+                 for r, cam in zip(runs, cameras)],
     }
     from .figures import draw_figures
 
@@ -222,6 +314,39 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
         figures = draw_figures(tmp, runs, conds, stats, missing_conds, levels)
         write_text(tmp / "REPORT.md", report_markdown(results, runs, statistics_table(stats), figures))
     return Path(out) / "REPORT.md"
+
+
+def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: list[str],
+                     conditions: tuple[str, ...], seen: dict[tuple[str, str], KittiClip],
+                     sequences: tuple[str, ...]) -> dict[str, Any]:
+    """Per viewpoint and condition: pooled median position [m] and orientation [rad] errors, their ratio to
+    ``pf`` on KITTI's level camera, and the estimated attitude's median error [rad] against the truth."""
+    def pool(name: str, field: str) -> NDArray:
+        return pooled(runs, name, sequences, None, field)
+
+    level_pos, level_ori = np.nanmedian(pool("pf", "position")), np.nanmedian(pool("pf", "orientation"))
+    out: dict[str, Any] = {}
+    for view in views:
+        per: dict[str, Any] = {}
+        for cond in conditions:
+            name = viewpoint_name(cond, view)
+            pos, ori = pool(name, "position"), pool(name, "orientation")
+            if not len(pos):
+                continue
+            pitch_err, roll_err = [], []
+            for r, cam in zip(runs, cameras):
+                if r.condition == name and r.self_filter is None and r.sequence in sequences:
+                    true = seen[r.sequence, view].attitude or (0.0, 0.0)
+                    pitch_err.append(cam["pitch"] - true[0])
+                    roll_err.append(cam["roll"] - true[1])
+            per[cond] = {"frames": int(len(pos)), "position_median_m": float(np.nanmedian(pos)),
+                         "orientation_median_rad": float(np.nanmedian(ori)),
+                         "position_ratio_to_level_pf": float(np.nanmedian(pos) / level_pos),
+                         "orientation_ratio_to_level_pf": float(np.nanmedian(ori) / level_ori),
+                         "pitch_error_median_rad": float(np.nanmedian(np.abs(pitch_err))) if pitch_err else np.nan,
+                         "roll_error_median_rad": float(np.nanmedian(np.abs(roll_err))) if roll_err else np.nan}
+        out[view] = per
+    return out
 
 
 def _num(v: float) -> float | None:
@@ -248,11 +373,15 @@ def _clean(doc: Any) -> Any:
 
 # --- REPORT.md -----------------------------------------------------------------
 
-REGENERATE = "make evaluation-docs   # popup evaluate --kitti ../shared/data/kitti_tracking --out docs/evaluation --force, then docs/EVALUATION.md"
+REGENERATE = "make evaluation-docs   # popup evaluate --kitti ../shared/data/kitti_tracking --out docs/evaluation --force, then docs/EVALUATION.md"  # noqa: E501
 
 
 def _f(v: float | None, digits: int = 2) -> str:
     return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _deg(v: float | None) -> float | None:
+    return None if v is None else float(np.degrees(v))
 
 
 def _p(v: float | None) -> str:
@@ -337,6 +466,22 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                 a = st["all_points"]
                 lines.append(f"| {label} | {c} | {100 * st['coverage']:.0f}% | {_f(a['position']['median'])} | "
                              f"{_f(np.degrees(a['orientation']['median']) if a['orientation']['n'] else None, 1)} |")
+    if results.get("viewpoints"):
+        lines += ["", "## Viewpoints: a camera on a pole", "",
+                  "The same clips' vehicles re-seen by a virtual camera riding where KITTI's does, raised to 6 m "
+                  "and pitched down (`popup.study.clips.seen_from`; 1242 x 1000 px, KITTI's focal length), the "
+                  "crowd simulated on them with the clip's seed.  `pf` estimates the ground (pitch, roll) and f "
+                  "jointly from all lines; `pf:no-shared-ground` keeps boxes upright in the camera frame (a level "
+                  "camera); `pf:known-ground` is given the true pitch and roll.  Ratios are to `pf` on KITTI's "
+                  "level camera; the pass line is 1.25x (position) and 1.5x (orientation) with the pitch unknown.",
+                  "", "| viewpoint | condition | position median [m] | x level | orientation median [deg] | "
+                  "x level | pitch error [deg] | roll error [deg] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for view, per in results["viewpoints"].items():
+            for cond, st in per.items():
+                lines.append(
+                    f"| {view} | {cond} | {_f(st['position_median_m'])} | {_f(st['position_ratio_to_level_pf'])} | "
+                    f"{_f(np.degrees(st['orientation_median_rad']), 1)} | {_f(st['orientation_ratio_to_level_pf'])} | "
+                    f"{_f(_deg(st['pitch_error_median_rad']), 1)} | {_f(_deg(st['roll_error_median_rad']), 1)} |")
     conds = list(results["params"]["conditions"])
     lines += ["", "## Per clip (crowd's own self-filtering)", "",
               "Median position error [m] (coverage when below 100%).", "",

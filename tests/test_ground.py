@@ -1,0 +1,84 @@
+"""pf's shared ground: the camera's pitch and roll over the road, estimated from every target's lines."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from popup.estimators.engine import kernels
+from popup.estimators.observations import frame_lines
+from popup.estimators.pf import PFConfig, estimate_video
+from popup.filtering import filter_outliers
+from popup.geometry import Camera, Dimensions, camera_from_ground_rotation, orientation_error
+from popup.study.crowd import CrowdModel, simulate_crowd
+from popup.tracks import OK, Track, Tracks
+
+DIMS = Dimensions(4.2, 1.7, 1.5)
+CAM = Camera(721.5377, 621.0, 500.0, 1242, 1000)
+FAST = PFConfig(particles=3000, search_particles=3000, ground_particles=3000, focal_draws=500)
+
+
+def _cars(pitch: float, height: float) -> Tracks:
+    """Two cars on the road under a camera ``height`` [m] up and pitched ``pitch`` [rad], 2 fps."""
+    rot = camera_from_ground_rotation(pitch, 0.0)
+    t = np.arange(8) / 2.0
+    tracks = []
+    for name, start, speed, depth, yaw in (("a", -6.0, 4.0, 14.0, 0.05), ("b", 5.0, -3.0, 22.0, np.pi - 0.1)):
+        ground = np.stack([start + speed * t, np.full(len(t), height), depth + 0.3 * t], axis=1)
+        states = np.column_stack([ground @ rot.T, np.full(len(t), yaw), np.full(len(t), CAM.f)])
+        tracks.append(Track(name, DIMS, np.arange(len(t), dtype=np.int64) * 5, t, states,
+                            np.full_like(states, np.nan), (OK,) * len(t), np.zeros(len(t), dtype=np.int64)))
+    return Tracks("synthetic", {}, CAM, tuple(tracks), format="popup.truth/1")
+
+
+def _observations(truth: Tracks, pitch: float, seed: int):
+    ann = simulate_crowd(truth, (CAM.width, CAM.height), model=CrowdModel.paper(), seed=seed,
+                         attitude=(pitch, 0.0), fps=10.0)
+    clean, _ = filter_outliers(ann)
+    return [(frame_lines(clean, t.id), t.dimensions) for t in clean.targets]
+
+
+def _errors(video, truth: Tracks) -> tuple[float, float]:
+    pos = np.concatenate([np.linalg.norm(e.states[:, :3] - t.states[:, :3], axis=1)
+                          for e, t in zip(video.targets, truth.tracks)])
+    ori = np.concatenate([orientation_error(t.states[:, 3], e.states[:, 3])
+                          for e, t in zip(video.targets, truth.tracks)])
+    return float(np.median(pos)), float(np.degrees(np.median(ori)))
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, 25.0])
+def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
+    pitch = np.radians(pitch_deg)
+    truth = _cars(pitch, 6.0 if pitch_deg else 1.65)
+    obs = _observations(truth, pitch, seed=4)
+    k = kernels()
+    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, k)
+    cam = video.camera
+    # Measured: pitch 2.6 / 1.8 deg off, roll 1.0 / 2.0 deg, height 0.9 / 0.7 m off (two cars, 8 frames of
+    # the paper's crowd: the pitch's log-likelihood is flat to a few nats over +-2 deg; a perfect crowd's
+    # peaks at the truth).
+    assert abs(np.degrees(cam.pitch) - pitch_deg) < 3.5 and abs(np.degrees(cam.roll)) < 3.0, cam
+    assert 0 < cam.pitch_std < np.radians(3.0) and 0 < cam.roll_std < np.radians(3.0)
+    assert cam.height == pytest.approx(6.0 if pitch_deg else 1.65, abs=1.2)
+    pos, ori = _errors(video, truth)
+    assert pos < 0.6 and ori < 5.0, (pos, ori)
+    if pitch_deg:
+        # Without the shared ground every box leans by the pitch and the filter bends positions for it.
+        level = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST._replace(shared_ground=False), 0, k)
+        assert level.ground is None and level.camera.pitch == 0.0
+        pos_level, ori_level = _errors(level, truth)
+        assert pos_level > 1.5 * pos or ori_level > 2 * ori, (pos, ori, pos_level, ori_level)
+
+
+def test_a_known_attitude_and_height_are_used_not_searched():
+    pitch = np.radians(25.0)
+    truth = _cars(pitch, 6.0)
+    obs = _observations(truth, pitch, seed=5)
+    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, kernels(), pitch=pitch, roll=0.0, height=6.0)
+    assert video.ground is None
+    cam = video.camera
+    assert (cam.pitch, cam.pitch_std, cam.roll, cam.height) == (pitch, 0.0, 0.0, 6.0)
+    pos, ori = _errors(video, truth)
+    assert pos < 0.5 and ori < 5.0, (pos, ori)
+    for e in video.targets:
+        assert np.all(np.abs(e.ground_y - 6.0) < 0.3)
