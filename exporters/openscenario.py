@@ -143,44 +143,77 @@ def _time_trigger(parent: ET.Element, tag: str, name: str, threshold: float, rul
     _el(_el(cond, "ByValueCondition"), "SimulationTimeCondition", value=threshold, rule=rule)
 
 
-def _unique(p: NDArray, q: NDArray, radius: float, heading: float) -> bool:
-    """esmini's ``VerticesUnique``: apart by ``radius`` [m] or turned by ``heading`` [rad]."""
-    return bool(math.hypot(p[0] - q[0], p[1] - q[1]) >= radius or abs(p[3] - q[3]) >= heading)
+SMOOTHING = (1, 3, 5, 9)
+"""Centred moving-average widths [steps] whose poses :func:`path_vertices` may write instead of a scene pose."""
 
 
-def keep_vertices(pose: NDArray, times: NDArray, radius: float = FILTER_RADIUS + FILTER_MARGIN,
-                  heading: float = FILTER_HEADING + FILTER_MARGIN, window: int = 30) -> NDArray[np.int64]:
-    """Indices of the vertices ``(m, 4)`` to write so that esmini's filter keeps them all.
+def path_vertices(pose: NDArray, times: NDArray, lever: float = 0.0, radius: float = FILTER_RADIUS + FILTER_MARGIN,
+                  heading: float = FILTER_HEADING + FILTER_MARGIN, window: int = 30) -> tuple[NDArray, NDArray]:
+    """The vertices to write for poses ``(n, 4)`` at ``times`` so that esmini's filter keeps them all:
+    indices ``(m,)`` into ``times`` and their poses ``(m, 4)``.
 
-    The first and the last are kept; every kept vertex is ``radius`` [m] or
-    ``heading`` [rad] from the one before.  Among such choices (each skipping
-    at most ``window`` vertices, the last reachable from any) the one whose
-    linear interpolation in time strays least from the dropped vertices (in
-    x, y) is taken (minimax, by dynamic programming), then the one with fewest
+    Every vertex is ``radius`` [m] or ``heading`` [rad] from the one before (the
+    last may be nearer); its pose is the scene's or a centred moving average of
+    it (:data:`SMOOTHING`: a parked car's jitter cannot be kept, its mean can).
+    Among such paths (each skipping at most ``window`` steps, the last step
+    reachable from any) the one whose linear interpolation in time strays least
+    from the scene's poses is taken (least squares, by dynamic programming; the
+    stray of a pose is its x, y distance plus ``lever`` [m] times its heading
+    error [rad], about how far a corner moves), then the one with fewest
     vertices.
     """
     n = len(pose)
     if n <= 2:
-        return np.arange(n)
-    best = np.full(n, np.inf)
-    count = np.zeros(n, int)
-    prev = np.full(n, -1)
-    best[0] = 0.0
+        return np.arange(n), pose.copy()
+    cand = np.stack([_smoothed(pose, w) for w in SMOOTHING])  # (c, n, 4)
+    c = len(cand)
+    best = np.full((n, c), np.inf)
+    count = np.zeros((n, c), int)
+    prev = np.full((n, c, 2), -1)
+    d0 = pose[0] - cand[:, 0]
+    best[0] = (np.hypot(d0[:, 0], d0[:, 1]) + lever * np.abs(d0[:, 3])) ** 2
     for j in range(1, n):
         lo = 0 if j == n - 1 else max(0, j - window)
-        for i in range(j - 1, lo - 1, -1):
-            if not np.isfinite(best[i]) or (j < n - 1 and not _unique(pose[i], pose[j], radius, heading)):
-                continue
-            m = slice(i + 1, j)
-            w = ((times[m] - times[i]) / (times[j] - times[i]))[:, None]
-            lerp = (1 - w) * pose[i, :2] + w * pose[j, :2]
-            cost = max(best[i], float(np.linalg.norm(pose[m, :2] - lerp, axis=1).max(initial=0.0)))
-            if cost < best[j] - 1e-9 or (abs(cost - best[j]) <= 1e-9 and count[i] + 1 < count[j]):
-                best[j], count[j], prev[j] = cost, count[i] + 1, i
-    keep = [n - 1]
-    while keep[-1] > 0:
-        keep.append(int(prev[keep[-1]]))
-    return np.array(keep[::-1])
+        for cj in range(c):
+            q = cand[cj, j]
+            for i in range(j - 1, lo - 1, -1):
+                p = cand[:, i]  # (c, 4): every candidate at step i
+                ok = np.isfinite(best[i])
+                if j < n - 1:
+                    ok &= ((np.hypot(*(p[:, :2] - q[:2]).T) >= radius) | (np.abs(p[:, 3] - q[3]) >= heading))
+                if not ok.any():
+                    continue
+                w = ((times[i:j + 1] - times[i]) / (times[j] - times[i]))[None, :, None]
+                path = (1 - w) * p[:, None, :] + w * q  # (c, m, 4)
+                d = pose[i + 1:j + 1] - path[:, 1:]
+                stray = ((np.hypot(d[..., 0], d[..., 1]) + lever * np.abs(d[..., 3])) ** 2).sum(axis=1)
+                cost = np.where(ok, best[i] + stray, np.inf)
+                ci = int(np.argmin(cost + 1e-12 * count[i]))
+                if cost[ci] < best[j, cj] - 1e-9 or (abs(cost[ci] - best[j, cj]) <= 1e-9
+                                                     and count[i, ci] + 1 < count[j, cj]):
+                    best[j, cj], count[j, cj], prev[j, cj] = cost[ci], count[i, ci] + 1, (i, ci)
+                if best[j, cj] <= 1e-12:
+                    break  # nothing beats exact
+            if cj == 0 and best[j, 0] <= 1e-12:
+                break  # the scene's own pose, exactly: no need for a smoothed one
+    k, ck = n - 1, int(np.argmin(best[n - 1]))
+    keep = [(k, ck)]
+    while keep[-1][0] > 0:
+        keep.append(tuple(int(v) for v in prev[keep[-1]]))
+    keep.reverse()
+    idx = np.array([k for k, _ in keep])
+    return idx, np.array([cand[ci, k] for k, ci in keep])
+
+
+def _smoothed(pose: NDArray, width: int) -> NDArray:
+    """Centred moving average of ``width`` steps (shrinking at the ends), heading unwrapped."""
+    if width <= 1:
+        return pose.copy()
+    half = width // 2
+    cs = np.cumsum(np.vstack([np.zeros((1, pose.shape[1])), pose]), axis=0)
+    lo = np.clip(np.arange(len(pose)) - half, 0, len(pose))
+    hi = np.clip(np.arange(len(pose)) + half + 1, 0, len(pose))
+    return (cs[hi] - cs[lo]) / (hi - lo)[:, None]
 
 
 def reference_poses(scene: Scene, a: Actor) -> NDArray[np.float64]:
@@ -277,15 +310,15 @@ def export(scene: Scene, out: Path, *, osc_version: str = "1.2", late_entry: str
             _world(_el(_el(action, "EntityAction", entityRef=name), "AddEntityAction"), ref[0])
             _time_trigger(event, "StartTrigger", f"{name}_enter_time", start, "greaterThan")
         if len(k) > 1:
-            keep = keep_vertices(ref, rel[k])
+            keep, vertices = path_vertices(ref, rel[k], lever=0.5 * math.hypot(a.dimensions.length, a.dimensions.width))
             priority = "overwrite" if minor == 0 else "override"
             event = _el(maneuver, "Event", name=f"{name}_event", priority=priority, maximumExecutionCount=1)
             routing = _el(_el(_el(event, "Action", name=f"{name}_follow"), "PrivateAction"), "RoutingAction")
             follow = _el(routing, "FollowTrajectoryAction")
             trajectory = _el(follow, "Trajectory", name=f"{name}_trajectory", closed=False)
             polyline = _el(_el(trajectory, "Shape"), "Polyline")
-            for j in keep:
-                _world(_el(polyline, "Vertex", time=float(rel[k[j]])), ref[j])
+            for j, vertex in zip(keep, vertices):
+                _world(_el(polyline, "Vertex", time=float(rel[k[j]])), vertex)
             _el(_el(follow, "TimeReference"), "Timing", domainAbsoluteRelative="absolute", scale=1.0, offset=0.0)
             _el(follow, "TrajectoryFollowingMode", followingMode="position")
             _time_trigger(event, "StartTrigger", f"{name}_start", *(ge(0.0) if first == 0 else
