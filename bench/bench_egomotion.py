@@ -13,8 +13,23 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
+
 from popup.egomotion import compare_poses, estimate_egomotion, kitti_attitude
 from popup.kitti import read_kitti_calib, read_oxts_poses
+from popup.tracks import load_tracks
+
+
+def parked_car_errors(world_from_camera: np.ndarray, truth_path: Path) -> list[tuple[str, np.ndarray]]:
+    """Where each labelled (parked) car of ``truth_path`` should be at its last frame if it stood still,
+    carried from its first frame through the poses, minus where KITTI labels it [m, camera frame]:
+    a check of the poses independent of the oxts and of the IMU-to-camera calibration."""
+    out = []
+    for track in load_tracks(truth_path, family="popup.truth").tracks:
+        rel = np.linalg.inv(world_from_camera[track.frames[-1]]) @ world_from_camera[track.frames[0]]
+        moved = rel @ np.append(track.states[0, :3], 1.0)
+        out.append((track.target, moved[:3] - track.states[-1, :3]))
+    return out
 
 
 def main() -> None:
@@ -45,6 +60,12 @@ def main() -> None:
     print(f"first guess: {motion.scale_interpolated} of {len(motion.step_m)} steps without their own scale; "
           f"road observations for the scale: {motion.ground_points}; "
           f"bundle adjustment RMS {motion.rms_px:.3f} px")
+    if (args.scene / "truth.json").exists():
+        print("parked cars carried from their first to their last frame, minus their KITTI label "
+              "[m; x right, z ahead]:")
+        for name, poses in (("estimated", motion.world_from_camera), ("oxts", truth.world_from_camera)):
+            errors = parked_car_errors(poses, args.scene / "truth.json")
+            print(f"  {name:9s} " + "; ".join(f"{t}: x {e[0]:+.2f} z {e[2]:+.2f}" for t, e in errors))
     print(f"run time: {seconds:.2f} s ({1000 * seconds / (len(frames) - 1):.0f} ms per step)")
 
 

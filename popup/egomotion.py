@@ -21,18 +21,24 @@ Method:
    obey the homography ``H = R + t n^T / h`` of the ground plane, normal
    ``n`` (camera frame, pointing down) at the camera height ``h``; the
    length ``|t|`` is fitted robustly (Cauchy loss on the pixel error).
-3. *Bundle adjustment with the ground.*  All poses, all tracked points and
-   (unless given) the camera's pitch and roll over the road are refined
-   together (``scipy.optimize.least_squares``, sparse, Cauchy loss): every
-   observation's reprojection error [px], and for points seen in the ground
-   region their height over the road in that camera's frame against ``h``
-   (:data:`GROUND_SIGMA_M`).  The ground fixes the metric scale over the
-   whole clip at once, instead of step by step.
-4. The first camera is placed in the world frame of :mod:`popup.geometry`:
-   at ``(0, 0, h)`` over the origin, yaw 0, with the estimated pitch and roll.
+3. *Bundle adjustment.*  All poses and the points of tracks seen in at least
+   :data:`MIN_TRACK_LENGTH` frames are refined together on their pixel
+   errors (Levenberg-Marquardt with the Schur complement, Cauchy-robust).
+   This makes the steps' lengths consistent with each other over the clip.
+4. *Scale from the road.*  Every track, short ones too, is triangulated
+   again with the adjusted poses; those seen on the lane ahead
+   (:data:`ROAD_HALF_WIDTH_M`, :data:`ROAD_NEAR_M` to :data:`ROAD_FAR_M`) give
+   a robust plane (its normal held perpendicular to the direction of travel,
+   which fixes the pitch) whose distance from the camera is set to ``h``.
+   Pitch and roll over the road come out of the same fit unless given.
+5. The first camera is placed in the world frame of :mod:`popup.geometry`:
+   at ``(0, 0, h)`` over the origin, yaw 0, with that pitch and roll.
 
 The camera height is the one number the metric scale rests on: an error of
-x% in it is an error of x% in every distance.
+x% in it is an error of x% in every distance.  The annotated vehicles only
+mask features; their known sizes do not (yet) enter the scale.  A camera
+that stands still for the whole clip has no direction of travel and no
+parallax: its poses are not measurable this way.
 """
 
 from __future__ import annotations
@@ -475,12 +481,29 @@ def _bundle_adjust(obs: _Observations, rays: NDArray, poses: NDArray, points: ND
     return homogeneous(R, t), X, np.hypot(r[:, 0], r[:, 1])
 
 
-def _ground_scale(X: NDArray, normal: NDArray | None, source: str | None) -> tuple[float, NDArray[np.float64], int]:
+def _travel_direction(poses: NDArray) -> NDArray[np.float64] | None:
+    """The mean unit direction of travel in the camera frame (the mounting is fixed), or ``None``
+    when the steps do not agree on one (a camera standing still)."""
+    centres = -np.einsum("nji,nj->ni", poses[:, :3, :3], poses[:, :3, 3])
+    steps = np.einsum("nij,nj->ni", poses[:-1, :3, :3], np.diff(centres, axis=0))
+    length = np.linalg.norm(steps, axis=1)
+    if not np.any(length > 0):
+        return None
+    unit = steps[length > 0] / length[length > 0, None]
+    mean = np.average(unit, axis=0, weights=length[length > 0])
+    return mean / np.linalg.norm(mean) if np.linalg.norm(mean) > 0.9 else None
+
+
+def _ground_scale(X: NDArray, normal: NDArray | None, travel: NDArray | None, source: str | None
+                  ) -> tuple[float, NDArray[np.float64], int]:
     """The camera's height over the road in the trajectory's units, the road's normal and the points used.
 
     ``X`` ``(k, 3)`` are road points, each in the frame of a camera that saw it; a plane through them,
-    robust (Cauchy, :data:`GROUND_SIGMA` of the height) and weighting far points down by their depth
-    squared (their triangulation error), is the road.  With ``normal`` given only the distance is fitted.
+    robust (Cauchy, :data:`GROUND_SIGMA` of the height: it seeks the densest plane, so curbs and the
+    feet of things standing on the road do not lift it) and weighting far points down by their depth
+    squared (their triangulation error), is the road.  A car drives along its road, so the normal is
+    held perpendicular to the direction of ``travel`` (this fixes the pitch far better than points a
+    few metres ahead can); with ``normal`` given only the distance is fitted.
     """
     if len(X) < MIN_GROUND_POINTS:
         raise InputError(source, "frames", f"only {len(X)} points tracked on the road ahead; "
@@ -495,8 +518,15 @@ def _ground_scale(X: NDArray, normal: NDArray | None, source: str | None) -> tup
         w = prior / (1 + r ** 2)
         if normal is None:
             c = np.average(X, axis=0, weights=w)
-            _, _, vt = np.linalg.svd((X - c) * np.sqrt(w)[:, None], full_matrices=False)
-            nrm = vt[-1] * np.sign(vt[-1] @ start)
+            spread = (X - c) * np.sqrt(w)[:, None]
+            if travel is None:
+                _, _, vt = np.linalg.svd(spread, full_matrices=False)
+                nrm = vt[-1]
+            else:  # the plane's normal within the plane perpendicular to travel
+                basis = np.linalg.svd(np.eye(3) - np.outer(travel, travel))[0][:, :2]
+                _, _, vt = np.linalg.svd(spread @ basis, full_matrices=False)
+                nrm = basis @ vt[-1]
+            nrm = nrm * np.sign(nrm @ start)
             d = float(nrm @ c)
         else:
             d = float(np.average(X @ nrm, weights=w))
@@ -583,7 +613,8 @@ def estimate_from_images(images: Iterable[tuple[int, NDArray]], camera: Camera, 
     fits = good & (worst < ROAD_FIT_PX)
     road = _ground_region(camera, normal, camera_height_m, ROAD_HALF_WIDTH_M, ROAD_NEAR_M, ROAD_FAR_M)
     on_road = fits[obs.track] & _in_region(road, obs.px) & (cam[:, 2] > 0)
-    height, normal, ground_count = _ground_scale(cam[on_road], None if fit_attitude else normal, source)
+    height, normal, ground_count = _ground_scale(cam[on_road], None if fit_attitude else normal,
+                                                 _travel_direction(poses), source)
     poses[:, :3, 3] *= camera_height_m / height
     p, r = attitude_from_normal(normal)
     world = homogeneous(world_from_camera_rotation(p, r), np.array([0.0, 0.0, camera_height_m])) @ np.linalg.inv(poses)

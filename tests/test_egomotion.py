@@ -50,10 +50,12 @@ def motion(kitti):
 def test_translation_error_on_kitti_0001(kitti, motion):
     """The issue's pass line: translation error under 3% of the distance travelled.
 
-    Measured (bench/bench_egomotion.py): end point 2.6% (0.50 m along the path, 0.67 m across it),
-    mean over the frames 1.1%, rotation 0.25 degrees.  The method is deterministic (OpenCV's RANSAC
-    is seeded), so the margin below the 3% line is the margin of the method, not of luck; the mean
-    over frames is held tighter, at 2%.
+    Measured (bench/bench_egomotion.py): end point 2.56% (0.52 m short along the path, 0.65 m across
+    it), mean over the frames 1.2%, rotation 0.25 degrees; sub-clips of 11 and 16 frames put the
+    scale within -2.1..+0.6%.  Most of the across-track part is the oxts' own: carried through the
+    oxts poses, the three parked cars miss their KITTI labels by 0.5-0.7 m sideways, through these
+    poses by 0.06-0.23 m.  The method is deterministic, so the margin below the 3% line is the
+    method's; the mean over frames is held at 2%.
     """
     _, truth, frames = kitti
     assert list(motion.frames) == [i for i, _ in frames]
@@ -72,9 +74,10 @@ def test_world_frame_convention(motion):
     optical_axis = first[:3, :3] @ [0, 0, 1]
     assert optical_axis[0] > 0.999 and abs(optical_axis[1]) < 1e-9
     assert abs(motion.pitch) < math.radians(1.0) and abs(motion.roll) < math.radians(1.0)
-    # The car drives forward: along +x, staying on the road (camera height within 10 cm).
+    # The car drives forward along +x and stays near the first frame's road plane (measured 16 cm
+    # lower after 32 m, a 0.3-degree change of slope; the oxts put it 20 cm lower in the first camera's frame).
     last = motion.world_from_camera[-1, :3, 3]
-    assert last[0] > 30 and abs(last[2] - 1.65) < 0.1
+    assert last[0] > 30 and abs(last[1]) < 0.5 and abs(last[2] - 1.65) < 0.3
     assert motion.rms_px < 1.5
 
 
@@ -132,7 +135,7 @@ def test_cli_writes_the_pose_csv(short_clip, kitti, tmp_path):
     assert list(poses.frames) == list(range(11))
     np.testing.assert_allclose(poses.world_from_camera, motion.world_from_camera, atol=1e-6)
     err = compare_poses(poses.world_from_camera, truth.world_from_camera[:11])
-    assert err.end_ratio < 0.06  # measured 4.4%: in a 1-second clip the road is seen over fewer frames
+    assert err.end_ratio < 0.03  # measured 1.2% on this 1-second clip
     out_video = tmp_path / "ego-video.csv"
     from_video = egomotion_cli(video, None, out_video, camera_file=video_camera, progress=False)
     assert list(read_pose_csv(out_video).frames) == list(range(11))
