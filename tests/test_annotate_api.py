@@ -338,9 +338,9 @@ def test_not_visible_and_front_end(fresh):
     doc = req(server, "GET", "/api/jobs/k/annotations").json()
     ann = parse_annotations(doc)
     nv = next(s for s in ann.submissions if s.frame == a[0]["index"] and s.target == a[0]["target"])
-    assert nv.crop is None and nv.lines == () and [(k.entry, k.reason) for k in nv.skips] == [
-        (0, "not visible"), (1, "not visible"), (2, "not visible")]
-    assert not any("front_end" in ln for s in doc["submissions"] for ln in s["lines"])
+    assert nv.visible is False and nv.crop is None and nv.lines == () and nv.skips == ()
+    drawn_ann = next(s for s in ann.submissions if s.frame == a[1]["index"] and s.target == a[1]["target"])
+    assert [ln.front_end for ln in drawn_ann.lines] == [1, None]
     stored = req(server, "GET", "/api/jobs/k/submissions").json()["submissions"]
     assert [s["not_visible"] for s in stored if s["target"] == a[0]["target"] and s["frame"] == a[0]["index"]] == [True]
     drawn = next(s for s in stored if s["id"] == b["id"])

@@ -198,9 +198,7 @@ def test_worker_flow(chrome, tmp_path):
         assert all(ln["seconds"] > 0 for ln in s["lines"])
         skips = [ln for ln in s["lines"] if ln.get("skipped")]
         assert skips == [{"entry": "height", "skipped": True, "reason": reason, "seconds": skips[0]["seconds"]}]
-        assert not any("front_end" in ln for ln in s["lines"])  # not in popup.annotations/1 (yet)
-        stored = requester_get(server, "/api/jobs/kitti/submissions")["submissions"][0]["lines"]
-        assert [ln.get("front_end") for ln in stored if ln["entry"] == "length"] == [1, None]
+        assert [ln.get("front_end") for ln in s["lines"] if ln["entry"] == "length"] == [1, None]
 
         # The requester sees progress and the reason as text, never as markup.
         req = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
@@ -424,7 +422,9 @@ def test_worker_sees_the_hint_zooms_and_says_not_visible(chrome, tmp_path):
 
         ann = parse_annotations(requester_get(server, "/api/jobs/k/annotations"))
         nv = next(s for s in ann.submissions if s.target == "kitti-6")
-        assert nv.crop is None and {sk.reason for sk in nv.skips} == {"not visible"} and len(nv.skips) == 3
+        assert nv.visible is False and nv.crop is None and nv.lines == () and nv.skips == ()
+        assert [ln.front_end for ln in next(s for s in ann.submissions if s.target == "kitti-4").lines
+                if ln.entry == 0] == [0]
     finally:
         server.stop()
 

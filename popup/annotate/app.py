@@ -25,10 +25,9 @@ Routes
     .../api/frames/{frame id}`` (only frames assigned to that worker) and ``POST .../api/submissions``.
     A closed job or a withdrawn link answers 410.
 
-A stored length line may carry ``front_end`` (0 or 1: which endpoint is at the vehicle's front, the
-worker's answer; absent: not sure).  ``popup.annotations/1`` has no such field yet, so the export
-leaves it out; "not visible in this frame" is exported as the format allows: no crop and every entry
-skipped with reason ``not visible``.
+A length line may carry ``front_end`` (0 or 1: which endpoint is at the vehicle's front, the worker's
+answer; absent: not sure), exported as is; "not visible in this frame" is exported as the format's
+``"visible": false`` with no crop and no lines.
 
 A rejected request stores nothing and gets a 4xx with ``{"error": message}``
 (:mod:`popup.annotate.validation` says what is accepted).  A submission

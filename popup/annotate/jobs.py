@@ -333,10 +333,11 @@ def targets_report(db: Database, job_id: str) -> dict[str, Any]:
 
 
 def _export_entry(s: dict[str, Any]) -> dict[str, Any]:
-    """A stored submission as ``popup.annotations/1`` (the worker's front answers stay in the database)."""
-    lines = [{k: v for k, v in ln.items() if k != "front_end"} for ln in s["body"]["lines"]]
-    return {"worker": s["worker"], "frame": s["frame"], "target": s["target"], "crop": s["body"]["crop"],
-            "lines": lines}
+    """A stored submission as ``popup.annotations/1``: "not visible" is ``visible: false`` without lines."""
+    who = {"worker": s["worker"], "frame": s["frame"], "target": s["target"]}
+    if s["body"].get("not_visible"):
+        return {**who, "visible": False, "crop": None, "lines": []}
+    return {**who, "crop": s["body"]["crop"], "lines": s["body"]["lines"]}
 
 
 def export_job(db: Database, job_id: str, relative_to: Path | None = None) -> tuple[dict[str, Any], list[dict]]:

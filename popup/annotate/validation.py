@@ -164,10 +164,11 @@ def _entry_lines(e: str, group: list[LineIn], width: int, height: int) -> list[d
 def check_submission(sub: SubmissionIn, width: int, height: int) -> dict[str, Any]:
     """Check a validated submission against a ``width`` x ``height`` image; return the body to store.
 
-    The body is ``{"crop", "lines"}`` in ``popup.annotations/1`` terms (plus
-    ``front_end`` on length lines, which the export leaves out).  "Not
-    visible" is stored the way the format allows it: no crop, every entry
-    skipped with reason :data:`NOT_VISIBLE`.
+    The body is ``{"crop", "lines"}`` in ``popup.annotations/1`` terms
+    (``front_end`` on length lines).  "Not visible" is stored with
+    ``not_visible: true``, no crop and every entry skipped with reason
+    :data:`NOT_VISIBLE` (so the status counts it); the export writes it as the
+    format's ``visible: false`` without lines.
     """
     if sub.not_visible:
         sec = None if sub.seconds is None else _r(sub.seconds)
