@@ -650,10 +650,18 @@ def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
         worker = chrome.new_page(viewport={"width": 800, "height": 600})
         worker.goto(f"{server.url}/task/{tokens['w02']}")
         assert "withdrawn" in worker.locator("#page-title").inner_text()
-        # close the job: the other worker is told, not left guessing
+        # close the job: the other worker, mid-frame, is told within a minute, not left guessing
+        busy = chrome.new_page(viewport={"width": 1360, "height": 900}, bypass_csp=True)
+        busy.clock.install()
+        busy.goto(f"{server.url}/task/{tokens['w01']}")
+        busy.click("#start")
+        busy.wait_for_selector("#step1:not(.hidden)")
         page.once("dialog", lambda d: d.accept())
         page.click("button.close-job")
         page.wait_for_selector(".status-pill.closed >> text=closed")
+        busy.clock.fast_forward(61_000)
+        busy.wait_for_selector("#message.error:not(.hidden)")
+        assert "closed this job" in busy.locator("#message").inner_text()
         worker.goto(f"{server.url}/task/{tokens['w01']}")
         worker.wait_for_selector("#finish:not(.hidden)")
         assert worker.locator("#finish-title").inner_text() == "This job is closed"

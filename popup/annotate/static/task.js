@@ -540,6 +540,17 @@
     body: () => body(),
   };
 
+  // Once a minute: tells the requester this worker is still at it, and tells the worker if the job was closed.
+  setInterval(async () => {
+    if (document.hidden || !task || task.preview || task.closed) return;
+    try {
+      const now = await fetchTask();
+      if (now.closed) { task.closed = true; showMessage("The requester has closed this job: no more work can be submitted. Thank you.", true); }
+    } catch (e) {
+      if (!(e instanceof TypeError)) showMessage(e.message, true); // a withdrawn link says so; a network blip does not
+    }
+  }, 60000);
+
   wire();
   load();
 })();
