@@ -248,3 +248,32 @@ def test_camera_sizes_must_match(tmp_path):
     frames = folder_frames(SCENE / "frames")[:2]
     with pytest.raises(InputError, match="image is 1242x375, the camera's is 640x480"):
         estimate_egomotion(frames, Camera(500.0, 320.0, 240.0, 640, 480), progress=False)
+
+
+def test_through_a_distorting_lens(kitti, tmp_path):
+    """The issue's pass line for lenses: frames 0-10 re-imaged through a strong barrel lens (the
+    image's sides bow in by up to 70 px) and the lens given: accuracy within 1.1x of the rectified
+    frames' (measured 0.89% against 1.21% end-point error).
+
+    Ignoring the lens costs little on this clip (0.91%): a radial lens centred on the principal point
+    bends the flow of a camera driving straight ahead only along its radial lines, which is where it
+    already points; a turn or a decentred lens would show it.  So this is no test that the lens matters.
+    """
+    from popup.lens import Distortion, image_grid, max_displacement_px, undistort_points
+
+    camera, truth, frames = kitti
+    lens = Distortion("opencv", (-0.12, 0.03, 0.0, 0.0, 0.0))
+    assert max_displacement_px(camera, lens) > 60
+    source = image_grid(camera._replace(width=camera.width - 1, height=camera.height - 1), 1.0)
+    ideal = undistort_points(source, camera, lens).astype(np.float32).reshape(camera.height, camera.width, 2)
+    warped = []
+    for i, path in frames[:11]:
+        image = cv2.remap(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR)
+        cv2.imwrite(str(tmp_path / f"{i:06d}.png"), image)
+        warped.append((i, tmp_path / f"{i:06d}.png"))
+    with_lens = estimate_egomotion(warped, camera, lens, progress=False)
+    rectified = estimate_egomotion(frames[:11], camera, progress=False)
+    err_lens = compare_poses(with_lens.world_from_camera, truth.world_from_camera[:11])
+    err_rect = compare_poses(rectified.world_from_camera, truth.world_from_camera[:11])
+    assert err_lens.end_ratio < 1.1 * err_rect.end_ratio
+    assert err_lens.max_rotation_deg < 0.3
