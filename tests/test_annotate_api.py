@@ -483,12 +483,18 @@ def test_stored_invalid_submission_is_named_and_left_out(served):
     assert lo["id"] == "oldbadrow1" and "crop" in lo["why"] and "x0 < x1" in lo["why"]
 
 
-def test_box_on_a_video_is_followed_over_its_full_rate_frames(tmp_path, capsys):
+@pytest.mark.parametrize("max_frames", [900, 4])
+def test_box_on_a_video_is_followed_over_its_full_rate_frames(tmp_path, capsys, monkeypatch, max_frames):
     """A textured block crossing a 10 fps video at 7 px per frame, sampled at 2 fps (35 px between samples).
 
     The box is drawn on frame 3, which is not a sampled frame: only the video's own frames can carry it.
+    With a cap of 4 full-rate frames the span is thinned, but the sampled frames and the box's frame stay.
     """
     import cv2
+
+    import popup.annotate.jobs as jobs
+
+    monkeypatch.setattr(jobs, "MAX_FOLLOW_FRAMES", max_frames)
 
     rng = np.random.default_rng(1)
     texture = (rng.random((50, 80, 3)) * 255).astype(np.uint8)

@@ -201,18 +201,18 @@ def check_box(box: Any, size: tuple[int, int], where: str) -> Box:
 
 # --- following -----------------------------------------------------------------------------
 
-def _full_rate(job: dict[str, Any], lo: int, hi: int) -> tuple[list[int], list[Any]]:
+def _full_rate(job: dict[str, Any], lo: int, hi: int, keep: set[int]) -> tuple[list[int], list[Any]]:
     """Source frame numbers ``lo..hi`` and their greyscale images, from where the job's frames came.
 
-    Falls back to the sampled frames when the source is unknown or gone; more
-    than :data:`MAX_FOLLOW_FRAMES` are thinned to every n-th frame.
+    More than :data:`MAX_FOLLOW_FRAMES` are thinned to every n-th frame, always
+    keeping the frame numbers in ``keep``.  Empty when the source is unknown or gone.
     """
     import cv2
 
     src = job.get("follow_source") or {}
     path = Path(src.get("path", ""))
     stride = max(math.ceil((hi - lo + 1) / MAX_FOLLOW_FRAMES), 1)
-    wanted = set(range(lo, hi + 1, stride)) | {hi}
+    wanted = set(range(lo, hi + 1, stride)) | {hi} | keep
     indices: list[int] = []
     images: list[Any] = []
     if src.get("kind") == "folder" and path.is_dir():
@@ -250,12 +250,15 @@ def refollow(db: Database, job_id: str, target_id: str) -> None:
         return
     lo = min(min(anchors), frames[0]["index"])
     hi = max(max(anchors), frames[-1]["index"])
-    indices, images = _full_rate(job, lo, hi)
     sampled = {fr["index"] for fr in frames} | set(anchors)
+    indices, images = _full_rate(job, lo, hi, sampled)
     if not set(indices) >= sampled:  # no usable source: follow over the sampled frames alone
         by_index = {fr["index"]: fr["path"] for fr in frames}
         indices = sorted(i for i in by_index)
-        images = read_gray([by_index[i] for i in indices])
+        try:
+            images = read_gray([by_index[i] for i in indices])
+        except ValueError as exc:
+            raise InputError(None, "frames", f"cannot follow {target_id}: {exc}") from None
         anchors = {i: b for i, b in anchors.items() if i in by_index}
         if not anchors:
             db.set_target_boxes(job_id, target_id, {})
