@@ -51,7 +51,8 @@ def main() -> None:
     print(f"frames: {len(frames)} ({frames[0][0]}..{frames[-1][0]}), camera f={calib.camera.f:.1f} px")
     print(f"attitude over the road: pitch {motion.pitch * 57.29578:.2f} deg, roll {motion.roll * 57.29578:.2f} deg "
           f"({'given' if args.pitch_known else 'estimated'})")
-    print(f"distance travelled (oxts): {err.distance_m:.2f} m, estimated {motion.step_m.sum():.2f} m")
+    print(f"distance travelled (oxts): {err.distance_m:.2f} m, estimated {motion.step_m.sum():.2f} m "
+          f"(scale 1-sigma from the road: {100 * motion.scale_std:.2f}%)")
     print(f"end-point translation error: {err.end_error_m:.3f} m = {100 * err.end_ratio:.2f}% of the distance "
           f"({err.end_along_m:+.3f} m along the path, {err.end_across_m:.3f} m across it)")
     print(f"mean per-frame translation error: {err.mean_error_m:.3f} m = {100 * err.mean_ratio:.2f}% of the distance")

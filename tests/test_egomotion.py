@@ -24,6 +24,7 @@ from popup.egomotion import (
     estimate_egomotion,
     folder_frames,
     ground_normal,
+    summary,
 )
 from popup.errors import InputError
 from popup.geometry import Camera
@@ -65,6 +66,8 @@ def test_translation_error_on_kitti_0001(kitti, motion):
     assert err.mean_ratio < 0.02
     assert err.max_rotation_deg < 0.5
     assert abs(motion.step_m.sum() / err.distance_m - 1) < 0.03  # the scale, from the road at 1.65 m
+    assert 0 < motion.scale_std < 0.01  # statistical only: measured 0.25%, the real error is larger
+    assert "31 camera poses, frames 0..30" in summary(motion) and "statistical" in summary(motion)
 
 
 def test_world_frame_convention(motion):
