@@ -1,6 +1,7 @@
 """Ego-motion from the video of kitti-0001 (31 frames, 10 fps) against its oxts poses.
 
     .venv/bin/python bench/bench_egomotion.py [--scene scenes/kitti-0001] [--pitch-known]
+    .venv/bin/python bench/bench_egomotion.py --kitti ../shared/data/kitti_tracking --sequence 0000
 
 Prints the distance travelled, the end-point and mean per-frame translation
 errors relative to it, the rotation errors [deg] and the run time.  The
@@ -35,12 +36,21 @@ def parked_car_errors(world_from_camera: np.ndarray, truth_path: Path) -> list[t
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", type=Path, default=Path(__file__).resolve().parent.parent / "scenes" / "kitti-0001")
+    parser.add_argument("--kitti", type=Path, help="a KITTI tracking folder (calib/, oxts/, image_02/) instead")
+    parser.add_argument("--sequence", default="0000", help="the sequence of --kitti")
     parser.add_argument("--pitch-known", action="store_true",
                         help="give the estimator the camera's true pitch and roll over the road (from oxts)")
     args = parser.parse_args()
-    calib = read_kitti_calib(args.scene / "calib.txt")
-    truth = read_oxts_poses(args.scene / "oxts.txt", args.scene / "calib.txt")
-    frames = [(int(p.stem), p) for p in sorted((args.scene / "frames").glob("*.png"))]
+    if args.kitti:
+        calib_path = args.kitti / "calib" / f"{args.sequence}.txt"
+        oxts_path = args.kitti / "oxts" / f"{args.sequence}.txt"
+        frames_dir = args.kitti / "image_02" / args.sequence
+        args.scene = frames_dir  # no truth.json there
+    else:
+        calib_path, oxts_path, frames_dir = args.scene / "calib.txt", args.scene / "oxts.txt", args.scene / "frames"
+    calib = read_kitti_calib(calib_path)
+    truth = read_oxts_poses(oxts_path, calib_path)
+    frames = [(int(p.stem), p) for p in sorted(frames_dir.glob("*.png"))]
     pitch = roll = None
     if args.pitch_known:
         pitch, roll = kitti_attitude(truth.world_from_camera[0])
