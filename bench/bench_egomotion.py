@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from popup.egomotion import compare_poses, estimate_egomotion, kitti_attitude
-from popup.kitti import read_kitti_calib, read_oxts_poses
+from popup.kitti import read_kitti_calib, read_labels, read_oxts_poses, truth_tracks
 from popup.tracks import load_tracks
 
 
@@ -38,6 +38,8 @@ def main() -> None:
     parser.add_argument("--scene", type=Path, default=Path(__file__).resolve().parent.parent / "scenes" / "kitti-0001")
     parser.add_argument("--kitti", type=Path, help="a KITTI tracking folder (calib/, oxts/, image_02/) instead")
     parser.add_argument("--sequence", default="0000", help="the sequence of --kitti")
+    parser.add_argument("--mask-labels", action="store_true",
+                        help="mask KITTI's labelled objects, as annotated vehicles' tracks would be (with --kitti)")
     parser.add_argument("--pitch-known", action="store_true",
                         help="give the estimator the camera's true pitch and roll over the road (from oxts)")
     args = parser.parse_args()
@@ -54,8 +56,16 @@ def main() -> None:
     pitch = roll = None
     if args.pitch_known:
         pitch, roll = kitti_attitude(truth.world_from_camera[0])
+    tracks = None
+    if args.mask_labels and args.kitti:
+        labels = read_labels(args.kitti / "label_02" / f"{args.sequence}.txt")
+        index = [i for i, _ in frames]
+        seen = (labels.frame >= index[0]) & (labels.frame <= index[-1]) & (labels.track_id >= 0)
+        tracks = truth_tracks(labels, calib, sorted({int(t) for t in labels.track_id[seen]}), index)
+        print(f"masking {len(tracks.tracks)} labelled objects")
     start = time.perf_counter()
-    motion = estimate_egomotion(frames, calib.camera, camera_height_m=1.65, pitch=pitch, roll=roll, progress=False)
+    motion = estimate_egomotion(frames, calib.camera, camera_height_m=1.65, pitch=pitch, roll=roll, tracks=tracks,
+                                progress=False)
     seconds = time.perf_counter() - start
     err = compare_poses(motion.world_from_camera, truth.world_from_camera[motion.frames])
     print(f"frames: {len(frames)} ({frames[0][0]}..{frames[-1][0]}), camera f={calib.camera.f:.1f} px")
