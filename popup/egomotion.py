@@ -82,6 +82,8 @@ GROUND_SIGMA = 0.03
 """Scale of the Cauchy loss of the road-plane fit, as a fraction of the camera height."""
 GROUND_LOSS_PX = 1.0
 """Scale of the Cauchy loss of the ground-homography fit [px]."""
+MIN_MASK_DEPTH_M = 0.3
+"""Box corners nearer than this ahead of the camera [m] are left out of a vehicle's mask."""
 VEHICLE_MARGIN = 0.15
 """Masked vehicle boxes grow by this fraction of their size on each side."""
 MAX_CORNERS = 1500
@@ -148,21 +150,26 @@ class _VehicleBoxes:
     """
 
     def __init__(self, tracks: Tracks | None, camera: Camera):
-        from .geometry import project_cuboid
+        from .geometry import cuboid_corners, project_points
 
         self._items: list[tuple[NDArray, NDArray, NDArray, float]] = []
+        size = np.array([camera.width, camera.height], dtype=float)
         for track in tracks.tracks if tracks is not None else ():
             ok = track.ok & np.all(np.isfinite(track.states[:, :4]), axis=1)
-            if not np.any(ok):
-                continue
             s = track.states[ok]
-            corners = project_cuboid(s[:, 0], s[:, 1], np.maximum(s[:, 2], 0.5), s[:, 3], track.dimensions,
-                                     camera.f, camera.cx, camera.cy)
-            lo, hi = np.nanmin(corners, axis=1), np.nanmax(corners, axis=1)
+            corners = cuboid_corners(s[:, 0], s[:, 1], s[:, 2], s[:, 3], track.dimensions)
+            # Corners behind the camera do not project; a box wholly behind it masks nothing.
+            corners[corners[..., 2] < MIN_MASK_DEPTH_M] = np.nan
+            px = project_points(corners, camera.f, camera.cx, camera.cy)
+            seen = np.any(np.isfinite(px[..., 0]), axis=1)
+            if not np.any(seen):
+                continue
+            lo, hi = np.nanmin(px[seen], axis=1), np.nanmax(px[seen], axis=1)
             grow = VEHICLE_MARGIN * (hi - lo)
-            key = track.frames[ok].astype(float)
+            lo, hi = np.clip(lo - grow, 0, size), np.clip(hi + grow, 0, size)
+            key = track.frames[ok][seen].astype(float)
             gap = float(np.median(np.diff(key))) if len(key) > 1 else 1.0
-            self._items.append((key, lo - grow, hi + grow, gap))
+            self._items.append((key, lo, hi, gap))
 
     def at(self, frame: int) -> list[tuple[int, int, int, int]]:
         out = []

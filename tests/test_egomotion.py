@@ -280,3 +280,17 @@ def test_through_a_distorting_lens(kitti, tmp_path):
     err_rect = compare_poses(rectified.world_from_camera, truth.world_from_camera[:11])
     assert err_lens.end_ratio < 1.1 * err_rect.end_ratio
     assert err_lens.max_rotation_deg < 0.3
+
+
+def test_vehicle_behind_the_camera_masks_nothing(kitti):
+    """A labelled car behind the camera (KITTI labels some) must not mask the image; one beside it masks
+    only what it covers, inside the image."""
+    camera, _, _ = kitti
+    truth = load_tracks(SCENE / "truth.json", family="popup.truth")
+    car = truth.tracks[0]
+    behind = car._replace(states=car.states * np.array([1, 1, -1, 1, 1]))  # z -> -z: behind the camera
+    beside = car._replace(states=np.tile([2.0, 1.65, 1.0, 0.0, camera.f], (len(car.frames), 1)))
+    assert _VehicleBoxes(truth._replace(tracks=(behind,)), camera).at(5) == []
+    (u0, v0, u1, v1), = _VehicleBoxes(truth._replace(tracks=(beside,)), camera).at(5)
+    assert 0 <= u0 < u1 <= camera.width and 0 <= v0 < v1 <= camera.height
+    assert (u1 - u0) * (v1 - v0) < 0.5 * camera.width * camera.height
