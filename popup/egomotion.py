@@ -67,9 +67,10 @@ MIN_INLIERS = 30
 MIN_GROUND_POINTS = 12
 """Fewest ground-region tracks for a step's own scale."""
 GROUND_HALF_WIDTH_M = 3.0
-"""Half-width of the ground region used for scale, about the optical axis [m] (about one lane each side)."""
+"""Half-width of the ground region about the optical axis [m] (about a lane each side): the sensitive
+corner detection and the first guess's step lengths use it."""
 GROUND_NEAR_M, GROUND_FAR_M = 3.0, 25.0
-"""Nearest and farthest distance ahead of the ground region used for scale [m]."""
+"""Nearest and farthest distance ahead of that ground region [m]."""
 ROAD_HALF_WIDTH_M, ROAD_NEAR_M, ROAD_FAR_M = 2.0, 4.0, 15.0
 """The narrower region whose points measure the camera's height (the scale): the lane ahead [m]."""
 ROAD_FIT_PX = 2.0
@@ -107,16 +108,18 @@ class EgoMotion(NamedTuple):
 
     ``world_from_camera`` ``(n, 4, 4)`` maps the camera frame of
     :mod:`popup.geometry` (x right, y down, z forward, metres) to a z-up world
-    whose origin is on the ground under the first frame's camera;
-    ``step_m`` ``(n - 1,)`` the length of each step [m]; ``inliers``
-    ``(n - 1,)`` the essential-matrix inliers per step; ``ground_points``
-    the observations of the road that measured the scale; ``scale_interpolated`` how
-    many steps of the first guess took their length from their neighbours;
-    ``pitch``, ``roll`` [rad] the camera's attitude over the road (estimated
-    unless given); ``scale_std`` the relative 1-sigma of the metric scale
-    from the road (bootstrap over the road's tracks; it does not include an
-    error of the camera height itself); ``rms_px`` the bundle adjustment's RMS reprojection error
-    of its inliers (under 3 px) [px].
+    whose origin is on the road under the first frame's camera, +x its
+    optical axis on the road; ``step_m`` ``(n - 1,)`` the length of each step
+    [m]; ``inliers`` ``(n - 1,)`` the essential-matrix inliers per step;
+    ``ground_points`` the observations of the road that measured the scale;
+    ``scale_interpolated`` how many steps of the first guess took their
+    length from their neighbours; ``pitch``, ``roll`` [rad] the camera's
+    attitude over the road (estimated unless given); ``scale_std`` the
+    relative 1-sigma of the metric scale, statistical only (bootstrap over
+    the road's tracks: no error of the camera height, no bias of the road
+    fit; on KITTI's clips the scale was off by -2.1..+1.2% against 0.2-0.6%
+    here); ``rms_px`` the bundle adjustment's RMS reprojection error of its
+    inliers (under 3 px) [px].
     """
 
     frames: NDArray[np.int64]
@@ -187,7 +190,8 @@ def _ground_region(camera: Camera, normal: NDArray, height_m: float, half_width_
     half_width_m = half_width_m or GROUND_HALF_WIDTH_M
     near_m, far_m = near_m or GROUND_NEAR_M, far_m or GROUND_FAR_M
     v, u = np.mgrid[0:camera.height, 0:camera.width].astype(float)
-    rays = np.stack([(u + 0.5 - camera.cx) / camera.f, (v + 0.5 - camera.cy) / camera.f, np.ones_like(u)], -1)
+    # Pixel (u, v) in OpenCV's convention, like the tracked corners: its centre is at (u, v).
+    rays = np.stack([(u - camera.cx) / camera.f, (v - camera.cy) / camera.f, np.ones_like(u)], -1)
     down = rays @ normal
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(down > 1e-6, height_m / down, np.inf)  # distance along z to the ground
@@ -313,7 +317,8 @@ def _read_gray(path: Path, camera: Camera) -> NDArray[np.uint8]:
 
 def _in_region(region: NDArray[np.bool_], px: NDArray) -> NDArray[np.bool_]:
     h, w = region.shape
-    return region[np.clip(px[:, 1].astype(int), 0, h - 1), np.clip(px[:, 0].astype(int), 0, w - 1)]
+    u, v = np.rint(px[:, 0]).astype(int), np.rint(px[:, 1]).astype(int)  # pixel centres at integers
+    return region[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
 
 
 def _initial_steps(obs: _Observations, index: NDArray[np.int64], camera: Camera, source: str | None,

@@ -51,8 +51,8 @@ def motion(kitti):
 def test_translation_error_on_kitti_0001(kitti, motion):
     """The issue's pass line: translation error under 3% of the distance travelled.
 
-    Measured (bench/bench_egomotion.py): end point 2.56% (0.52 m short along the path, 0.65 m across
-    it), mean over the frames 1.2%, rotation 0.25 degrees; sub-clips of 11 and 16 frames put the
+    Measured (bench/bench_egomotion.py): end point 2.43% (0.44 m short along the path, 0.66 m across
+    it), mean over the frames 1.1%, rotation 0.25 degrees; sub-clips of 11 and 16 frames put the
     scale within -2.1..+0.6%.  Most of the across-track part is the oxts' own: carried through the
     oxts poses, the three parked cars miss their KITTI labels by 0.5-0.7 m sideways, through these
     poses by 0.06-0.23 m.  The method is deterministic, so the margin below the 3% line is the
