@@ -187,6 +187,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--usd-format", choices=("usda", "usdc", "usdz"), default="usda")
+    p.add_argument("--osc-version", choices=("1.0", "1.2"), default="1.2",
+                   help="OpenSCENARIO version (1.0: CARLA ScenarioRunner's; --to carla always writes 1.0)")
+    p.add_argument("--hero", default=None, help="actor id that becomes CARLA's hero (default: the ego, else "
+                                                "the first car of the first collision)")
     p.set_defaults(run=_run_export)
 
 
@@ -194,7 +198,8 @@ def _run_export(args: argparse.Namespace) -> int:
     from .export import export_scene
 
     for name, path in export_scene(args.scene, args.out, [t.strip() for t in args.to.split(",") if t.strip()],
-                                   force=args.force, usd_format=args.usd_format):
+                                   force=args.force, usd_format=args.usd_format, osc_version=args.osc_version,
+                                   hero=args.hero):
         print(f"{name}: {path}")
     return 0
 

@@ -138,7 +138,8 @@ def exporters_with(capability: str) -> list[Exporter]:
 
 
 def export_scene(scene_path: str | Path, out: str | Path, names: list[str], force: bool = False,
-                 usd_format: str = "usda") -> list[tuple[str, Path]]:
+                 usd_format: str = "usda", osc_version: str = "1.2", hero: str | None = None,
+                 ) -> list[tuple[str, Path]]:
     """Write ``out/<name>/`` for each exporter and a copy of the scene as ``out/scene.json``.
 
     The whole of ``out`` is built under a temporary name and moved into
@@ -152,7 +153,8 @@ def export_scene(scene_path: str | Path, out: str | Path, names: list[str], forc
         raise InputError(None, "--to", f"an exporter is named twice in '{','.join(names)}'")
     chosen = {name: exporter(name) for name in names}
     scene = load_scene(scene_path)
-    given = {"usd_format": usd_format}
+    given: dict[str, Any] = {"usd_format": usd_format, "osc_version": osc_version,
+                             **({"hero": hero} if hero is not None else {})}
     written = []
     out = Path(out)
     with output_folder(out, force=force) as tmp:

@@ -27,6 +27,7 @@ from popup.tracks import load_tracks, save_tracks
 from popup.verify import verify_cli, verify_export
 
 ALL = exporter_names()
+PLAYER_FILTERED = ("openscenario", "carla")
 
 
 def _export(tmp: Path, scene, names: list[str]) -> Path:
@@ -54,7 +55,10 @@ def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
     for name, c in checks.items():
         assert c.error is None and not c.missing, name
         assert len(c.rows) == 3 * 31, name  # the three parked cars in all 31 frames; the ego is never in view
-        assert c.worst.max_px < 1.0, (name, c.worst)
+        # OpenSCENARIO players (esmini's defaults, which the read-back models) drop vertices within 0.1 m of
+        # the last one they kept, so a parked car's sub-decimetre jitter is smoothed away: under 2 px there.
+        limit = 2.0 if name in PLAYER_FILTERED else 1.0
+        assert c.worst.max_px < limit, (name, c.worst)
     assert checks["sumo"].height_gap_m is not None  # SUMO is planar; the KITTI boxes are not all at z = 0
 
     ok, lines = verify_cli(kitti_export, tmp_path / "verify", annotations=SAMPLE / "annotations.json")
@@ -188,8 +192,8 @@ def test_bad_input_is_one_clear_error(tmp_path, kitti_export):
     with pytest.raises(InputError, match="no exporter folders"):
         verify_export(tmp_path / "empty")
     (tmp_path / "empty" / "x").mkdir()
-    write_json(tmp_path / "empty" / "x" / MARKER, {"exporter": "carla"})
-    with pytest.raises(InputError, match=r"popup_export.json: exporter: .*'carla'"):
+    write_json(tmp_path / "empty" / "x" / MARKER, {"exporter": "esmini"})
+    with pytest.raises(InputError, match=r"popup_export.json: exporter: .*'esmini'"):
         verify_export(tmp_path / "empty")
     with pytest.raises(InputError, match="--threshold"):
         verify_export(kitti_export, threshold_px=0.0)
