@@ -234,3 +234,15 @@ def test_a_moving_camera_taken_for_a_static_one_is_named(tmp_path, capsys):
     assert main(["scene", str(tmp_path / "tracks.json"), "--ego-poses", str(KITTI / "oxts" / "0001.txt"),
                  "--calib", str(KITTI / "calib" / "0001.txt"), "--out", str(tmp_path / "scene2.json")]) == 0
     assert "drift" not in capsys.readouterr().err
+
+
+def test_vehicles_stand_on_the_generated_road_whatever_height_was_estimated():
+    """Issue 12: the noisy estimate's height (pf: -0.43..+0.13 m on KITTI) never lifts or sinks a car."""
+    from popup.scene_builder import build_scene
+
+    tracks = tracks_from_world(np.arange(0.0, 5.01, 0.5))
+    noisy = tracks._replace(tracks=tuple(t._replace(states=t.states + [[0.0, 0.4 * (-1) ** i, 0.0, 0.0, 0.0]])
+                                         for i, t in enumerate(tracks.tracks)))
+    scene = build_scene(noisy, camera_height=HEIGHT, pitch=PITCH, roll=0.0)
+    for a in scene.actors:
+        assert np.allclose(a.pose[a.present, 2], 0.0), a.id

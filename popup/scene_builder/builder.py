@@ -50,7 +50,7 @@ from ..tracks import Track, Tracks, load_tracks
 from .actors import ego_actor, track_actor
 from .collisions import scene_collisions
 from .placement import estimate_attitude, interpolate_poses, level_frame, ok_states, read_ego_poses
-from .roads import generated_road, road_from_file
+from .roads import generated_road, road_from_file, surface_height
 
 KITTI_CAMERA_HEIGHT = 1.65
 """Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
@@ -145,6 +145,14 @@ def common_drift(actors: list[Actor], rate: float) -> str | None:
             "if the camera moved, give --ego-poses")
 
 
+def on_the_road(actor: Actor, road: Road) -> Actor:
+    """``actor`` standing on the road surface: its bottom face at the road's height where the road's height
+    is known (a generated road), its estimated height elsewhere (a user's road file)."""
+    ground = surface_height(road, actor.pose[:, :2])
+    z = np.where(actor.present & np.isfinite(ground), ground, actor.pose[:, 2])
+    return actor._replace(pose=np.column_stack([actor.pose[:, :2], z, actor.pose[:, 3]]))
+
+
 def _check_arguments(rate: float, camera_height: float | None, ego_poses: object) -> None:
     if not math.isfinite(rate) or rate <= 0:
         raise InputError(None, "--rate", f"expected a positive rate [Hz], found {rate}")
@@ -204,6 +212,7 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
         the_road = road
     else:
         the_road = road_from_file(Path(road))
+    actors = [on_the_road(a, the_road) for a in actors]
 
     src = {"tracks": None if tracks_path is None else str(tracks_path), "method": tracks.method,
            "params": tracks.params, "fps": _fps(clock.key_times, clock.key_frames), **place.info, **(source or {})}
