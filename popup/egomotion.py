@@ -195,7 +195,7 @@ def _ground_region(camera: Camera, normal: NDArray, height_m: float, half_width_
     down = rays @ normal
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(down > 1e-6, height_m / down, np.inf)  # distance along z to the ground
-    point = rays * depth[..., None]
+        point = rays * depth[..., None]
     forward = point[..., 2]
     return (down > 1e-6) & (forward > near_m) & (forward < far_m) & (np.abs(point[..., 0]) < half_width_m)
 
