@@ -86,6 +86,7 @@ class ExporterCheck(NamedTuple):
     error: str | None
     seconds: float
     height_gap_m: float | None = None  # set for a planar read-back
+    extra: tuple[tuple[str, float], ...] = ()  # (actor, time [s]) in the read-back where the scene has it absent
 
     @property
     def worst(self) -> Discrepancy | None:
@@ -102,6 +103,11 @@ class ExporterCheck(NamedTuple):
             by_actor.setdefault(actor, []).append(frame)
         out += [f"FAIL {self.name}: {actor} missing from the read-back at frames {_ranges(frames)}"
                 for actor, frames in by_actor.items()]
+        times: dict[str, list[float]] = {}
+        for actor, t in self.extra:
+            times.setdefault(actor, []).append(t)
+        out += [f"FAIL {self.name}: {actor} is in the read-back at {len(ts)} times the scene has it absent "
+                f"({min(ts):.2f}-{max(ts):.2f} s)" for actor, ts in times.items()]
         return out
 
 
@@ -249,7 +255,27 @@ def compare(name: str, scene: Scene, ref: _Reference, poses: dict[str, ActorPose
             d = dist[j] if np.all(np.isfinite(dist[j])) else np.full(8, np.inf)
             rows.append(Discrepancy(name, a.id, int(ref.frames[j]), float(ref.times[j]), float(d.max()),
                                     float(d.mean())))
-    return ExporterCheck(name, tuple(rows), tuple(missing), None, seconds, height_gap if planar else None)
+    return ExporterCheck(name, tuple(rows), tuple(missing), None, seconds, height_gap if planar else None,
+                         absent_in_scene(scene, poses))
+
+
+def absent_in_scene(scene: Scene, poses: dict[str, ActorPoses]) -> tuple[tuple[str, float], ...]:
+    """(actor, time [s]) of every read-back pose more than half a step from any time the scene has the actor:
+    a vehicle a player keeps driving after its track ends, or brings in before it appears."""
+    out = []
+    for a in scene.actors:
+        got = poses.get(a.id)
+        present = scene.times[a.present]
+        if got is None or not len(got.times):
+            continue
+        if not len(present):
+            out += [(a.id, float(t)) for t in got.times]
+            continue
+        k = np.clip(np.searchsorted(present, got.times), 1, len(present) - 1) if len(present) > 1 else np.zeros(
+            len(got.times), dtype=int)
+        gap = np.minimum(np.abs(got.times - present[k]), np.abs(got.times - present[np.maximum(k - 1, 0)]))
+        out += [(a.id, float(t)) for t in got.times[gap > 0.5 / scene.rate + 1e-6]]
+    return tuple(out)
 
 
 def check_scene_against_tracks(scene: Scene, tracks: Tracks) -> ExporterCheck:

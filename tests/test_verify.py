@@ -59,7 +59,9 @@ def test_clean_kitti_export_verifies_under_one_pixel(kitti_export, tmp_path):
         # the last one they kept, so a parked car's sub-decimetre jitter is smoothed away: under 2 px there.
         limit = 2.0 if name in PLAYER_FILTERED else 1.0
         assert c.worst.max_px < limit, (name, c.worst)
-    assert checks["sumo"].height_gap_m is not None  # SUMO is planar; the KITTI boxes are not all at z = 0
+    # The scene stands every box on its flat road, as SUMO (planar) does: no height gap to report.
+    assert all(np.allclose(a.pose[a.present, 2], 0.0) for a in scene.actors if a.kind == "car")
+    assert checks["sumo"].height_gap_m is None
 
     ok, lines = verify_cli(kitti_export, tmp_path / "verify", annotations=SAMPLE / "annotations.json")
     assert ok and lines[-3] == "verify: all exports agree with the scene"
@@ -98,15 +100,23 @@ def test_clean_synthetic_crash_export_verifies_under_one_pixel(tmp_path):
 
 
 def test_scene_is_checked_against_its_tracks(tmp_path):
-    """A level static camera: the scene's boxes reproject onto the tracks' to well under a pixel."""
+    """A level static camera: boxes standing on its ground reproject onto the tracks' to well under a pixel;
+    boxes the tracks put off the ground are stood on the road by the scene, and the check reports by how much."""
     truth = load_tracks(SAMPLE / "truth.json", family="popup.truth")
-    save_tracks(truth._replace(format="popup.tracks/1"), tmp_path / "tracks.json")
-    tracks = load_tracks(tmp_path / "tracks.json")
-    scene = build_scene(tracks, camera_height=1.65, pitch=0.0, roll=0.0, tracks_path=tmp_path / "tracks.json")
-    v, _, _ = verify_export(_export(tmp_path, scene, ["kitti"]), progress=False)
-    assert v.ok
-    assert len(v.scene_check.rows) == 3 * 31
-    assert v.scene_check.worst.max_px < 0.01
+    on_ground = truth._replace(format="popup.tracks/1", tracks=tuple(
+        t._replace(states=np.column_stack([t.states[:, :1], np.full(len(t.states), 1.65), t.states[:, 2:]]))
+        for t in truth.tracks))
+    for name, tracks, worst in (("ground", on_ground, (0.0, 0.01)), ("off", truth._replace(format="popup.tracks/1"),
+                                                                      (1.0, np.inf))):
+        folder = tmp_path / name
+        folder.mkdir()
+        save_tracks(tracks, folder / "tracks.json")
+        scene = build_scene(load_tracks(folder / "tracks.json"), camera_height=1.65, pitch=0.0, roll=0.0,
+                            tracks_path=folder / "tracks.json")
+        v, _, _ = verify_export(_export(folder, scene, ["kitti"]), progress=False)
+        assert v.ok  # the scene-against-tracks check is reported, never failed
+        assert len(v.scene_check.rows) == 3 * 31
+        assert worst[0] <= v.scene_check.worst.max_px < worst[1], name
 
 
 def test_sumo_with_the_yaw_sign_flipped_is_caught(tmp_path, monkeypatch):
@@ -202,3 +212,21 @@ def test_bad_input_is_one_clear_error(tmp_path, kitti_export):
     assert list((tmp_path / "taken").iterdir()) == []
     assert main(["verify", str(tmp_path / "nowhere"), "--out", str(tmp_path / "v")]) == 2
     assert not (tmp_path / "v").exists()
+
+
+def test_a_vehicle_a_player_keeps_after_its_track_ends_fails_verify():
+    """Issue 12: a read-back with a car where the scene has it absent (esmini's 'keeps driving') is a failure."""
+    from exporter_scenes import partial_scene
+
+    from popup.scene import ActorPoses
+    from popup.verify import ExporterCheck, absent_in_scene
+
+    scene = partial_scene()
+    late = next(a for a in scene.actors if not a.present.all())
+    poses = {a.id: ActorPoses(scene.times[a.present], a.pose[a.present]) for a in scene.actors}
+    assert absent_in_scene(scene, poses) == ()
+    kept = dict(poses, **{late.id: ActorPoses(scene.times, np.nan_to_num(late.pose))})  # never leaves, never enters
+    extra = absent_in_scene(scene, kept)
+    assert {a for a, _ in extra} == {late.id} and len(extra) == int((~late.present).sum())
+    fails = ExporterCheck("player", (), (), None, 0.0, None, extra).failures(2.0)
+    assert len(fails) == 1 and late.id in fails[0] and "absent" in fails[0]
