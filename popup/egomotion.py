@@ -100,7 +100,9 @@ GAUGE_WEIGHT = 100.0
 MIN_TRACK_LENGTH = 3
 """Fewest frames a track must span to enter the bundle adjustment."""
 MAX_POINTS = 2000
-"""Most tracks in the bundle adjustment (the longest are kept)."""
+"""The longest tracks of the clip in the bundle adjustment..."""
+POINTS_PER_FRAME = 20
+"""...and each frame's longest tracks, so that every frame of a long video keeps its share."""
 
 
 class EgoMotion(NamedTuple):
@@ -360,6 +362,19 @@ def _initial_steps(obs: _Observations, index: NDArray[np.int64], camera: Camera,
     return rotations, directions, lengths, inliers, int(bad.sum())
 
 
+def _longest_per_frame(obs: _Observations, good: NDArray[np.bool_], length: NDArray, per_frame: int
+                       ) -> NDArray[np.bool_]:
+    """The tracks that are among the ``per_frame`` longest good ones of some frame they are seen in."""
+    cand = np.flatnonzero(good[obs.track])
+    order = cand[np.lexsort((-length[obs.track[cand]], obs.frame[cand]))]  # by frame, longest first
+    frame = obs.frame[order]
+    first = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
+    rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
+    keep = np.zeros(len(good), dtype=bool)
+    keep[obs.track[order[rank < per_frame]]] = True
+    return keep
+
+
 def _rotate(rvec: NDArray, v: NDArray) -> NDArray[np.float64]:
     """Rodrigues rotation of vectors ``v`` ``(k, 3)`` by rotation vectors ``rvec`` ``(k, 3)`` [rad]."""
     theta = np.linalg.norm(rvec, axis=1, keepdims=True)
@@ -610,8 +625,10 @@ def estimate_from_images(images: Iterable[tuple[int, NDArray]], camera: Camera, 
     points, good = _triangulate(obs, rays, poses, n_tracks)
     length = np.bincount(obs.track, minlength=n_tracks)
     good &= length >= MIN_TRACK_LENGTH
-    if good.sum() > MAX_POINTS:  # the longest tracks carry the most
-        good &= length >= np.sort(length[good])[-MAX_POINTS]
+    # The longest tracks hold the steps' lengths together over the clip; each frame's own longest make
+    # sure no frame of a long video is left without points.
+    longest = good & (length >= np.sort(length[good])[-min(MAX_POINTS, int(good.sum()))]) if np.any(good) else good
+    good &= longest | _longest_per_frame(obs, good, length, POINTS_PER_FRAME)
     keep = good[obs.track]
     used, dense = np.unique(obs.track[keep], return_inverse=True)
     sub = _Observations(obs.frame[keep], dense.astype(np.int64), obs.px[keep])
