@@ -10,8 +10,7 @@ import pytest
 
 from popup.cli import main
 from popup.errors import InputError
-from popup.study.clips import load_clip, simulate_kitti_sequence
-from popup.study.clips import VIEWPOINTS, seen_from
+from popup.study.clips import VIEWPOINTS, load_clip, seen_from, simulate_kitti_sequence
 from popup.study.evaluate import evaluate, parse_conditions, parse_viewpoints
 from popup.study.stats import compare, iqr_keep
 from popup.tracks import load_tracks

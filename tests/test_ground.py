@@ -7,7 +7,7 @@ import pytest
 
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
-from popup.estimators.pf import PFConfig, estimate_video
+from popup.estimators.pf import PFConfig, estimate_video, robust_log_evidence
 from popup.filtering import filter_outliers
 from popup.geometry import Camera, Dimensions, camera_from_ground_rotation, orientation_error
 from popup.study.crowd import CrowdModel, simulate_crowd
@@ -15,7 +15,7 @@ from popup.tracks import OK, Track, Tracks
 
 DIMS = Dimensions(4.2, 1.7, 1.5)
 CAM = Camera(721.5377, 621.0, 500.0, 1242, 1000)
-FAST = PFConfig(particles=3000, search_particles=3000, ground_particles=3000, focal_draws=500)
+FAST = PFConfig(particles=3000, search_particles=3000, ground_particles=3000, fine_particles=3000, focal_draws=500)
 
 
 def _cars(pitch: float, height: float) -> Tracks:
@@ -82,3 +82,12 @@ def test_a_known_attitude_and_height_are_used_not_searched():
     assert pos < 0.5 and ori < 5.0, (pos, ori)
     for e in video.targets:
         assert np.all(np.abs(e.ground_y - 6.0) < 0.3)
+
+
+def test_one_lost_frame_cannot_decide_the_attitude():
+    # Two attitudes, seven frames: the first wins six frames by 10 nats, but in the seventh its filter lost
+    # the target (-3000); capped at 50 nats below the other, that frame cannot outvote the six.
+    terms = np.array([[-10.0] * 6 + [-3000.0], [-20.0] * 7])
+    scores = robust_log_evidence(terms, cap=50.0)
+    np.testing.assert_allclose(scores, [-60.0 - 70.0, -140.0])
+    assert np.argmax(scores) == 0 and np.argmax(terms.sum(axis=1)) == 1

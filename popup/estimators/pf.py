@@ -114,19 +114,28 @@ class PFConfig(NamedTuple):
     shared_ground: bool = True
     pitch_grid_deg: tuple[float, ...] = (-5.0, 0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
     """Coarse pitch grid of the ground search [deg]; refined around its best point."""
-    local_pitch_deg: tuple[float, ...] = (-2.0, -1.0, 0.0, 1.0, 2.0)
-    """Fine pitch offsets of the ground search [deg], around the coarse estimate."""
-    roll_grid_deg: tuple[float, ...] = (-4.0, -2.0, 0.0, 2.0, 4.0)
+    local_pitch_deg: tuple[float, ...] = ()
+    """Fine pitch offsets of the ground search [deg] around the coarse estimate (none: measured on KITTI
+    clips, the filters' evidence is too noisy within +-2 deg, tens of nats, to refine the coarse vertex)."""
+    roll_grid_deg: tuple[float, ...] = (-6.0, -3.0, 0.0, 3.0, 6.0)
     """Roll grid of the ground search [deg], at the pitch found."""
     ground_particles: int = 5_000
-    """Particles of each attitude's filter in the ground search."""
+    """Particles of each coarse pitch's filter in the ground search."""
+    frame_cap: float = 50.0
+    """[nats] a frame's evidence counts at most this far below the best attitude's (:func:`robust_log_evidence`)."""
+    fine_particles: int = 5_000
+    """Particles of each fine pitch's and roll's filter in the ground search."""
     height_sigma: float = 0.15
     """Spread of a bottom centre's depth below a camera of known height [m]."""
+    min_height: float = 0.5
+    """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
+    the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
+    camera loses its evidence."""
 
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first field out of its range."""
         check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1,
-                            "ground_particles": 1},
+                            "ground_particles": 1, "fine_particles": 1},
                      positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma"))
         if self.motion not in ("cv", "random-walk"):
             raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
@@ -151,6 +160,7 @@ class ForwardPass(NamedTuple):
     f: NDArray[np.float64]  # (K, 2): mean and std of f over the cloud
     clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
     log_evidence: float = 0.0  # log p(all lines of the target | camera), the filter's estimate
+    frame_log_evidence: NDArray[np.float64] | None = None  # (K,) each frame's share of it
 
 
 class TargetEstimate(NamedTuple):
@@ -202,6 +212,8 @@ def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx:
         ll = np.log(paper_err(r2, dlen) + 1e-300)
     if height is not None:
         ll = ll - 0.5 * ((p[Y] - height) / config.height_sigma) ** 2
+    elif ground is not None:
+        ll = ll - 0.5 * (np.maximum(config.min_height - p[Y], 0.0) / 0.1) ** 2
     return ll
 
 
@@ -375,13 +387,16 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     # the smoother extrapolate back into them.
     cov[:first] = 1e6 * np.eye(LINEAR)
     yaw_var[:first] = 1e3
+    frame_z = np.zeros(K)
 
     for k in range(first, K):
         if k > first:
             cloud = predict(cloud, max(obs[k].time - obs[k - 1].time, 1e-3), config,
                             (lo[4], hi[4]) if in_state else None, rng)
         if len(obs[k].entries):
+            before = cloud.log_z
             cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng, ground, height)
+            frame_z[k] = cloud.log_z - before
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
@@ -395,7 +410,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             cloud = roughened_resample(cloud, rng)
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
-    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z)
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z, frame_z)
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -493,17 +508,24 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
 def _focal_log_bf(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
                   cx: float, cy: float, config: PFConfig, kernels: Kernels, ground: NDArray | None) -> NDArray:
     """``log p(lines | f) / p(lines | f0)`` of one target on ``grid`` [px], from ``fp``'s posterior draws at ``f0``."""
-    log_bf = np.zeros(len(grid))
+    return _focal_log_bf_frames(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground).sum(axis=0)
+
+
+def _focal_log_bf_frames(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
+                         cx: float, cy: float, config: PFConfig, kernels: Kernels,
+                         ground: NDArray | None) -> NDArray:
+    """:func:`_focal_log_bf` frame by frame (frames with lines), shape ``(frames, len(grid))``."""
     informative = [o for o in obs if len(o.entries)]
-    for o, cloud in zip(informative, fp.clouds):
+    out = np.zeros((len(informative), len(grid)))
+    for row, (o, cloud) in enumerate(zip(informative, fp.clouds)):
         m = cloud.shape[1]
         ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels, ground)
         for g, fg in enumerate(grid):
             scaled = cloud.copy()
             scaled[:LINEAR] *= fg / f0
             ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels, ground)
-            log_bf[g] += float(np.logaddexp.reduce(ll - ll0) - np.log(m))
-    return log_bf
+            out[row, g] = float(np.logaddexp.reduce(ll - ll0) - np.log(m))
+    return out
 
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
@@ -563,20 +585,43 @@ def attitude_log_evidence(observations: list[tuple[list[FrameLines], Dimensions]
     (``ground_particles`` each), an unknown ``f`` integrated out over its log-uniform prior with
     :func:`focal_search`'s Bayes factors on a coarse grid.  Every attitude is scored with the same
     random numbers."""
+    return float(attitude_log_evidence_terms(observations, pitch, roll, f, cx, cy, config, seed, kernels).sum())
+
+
+def attitude_log_evidence_terms(observations: list[tuple[list[FrameLines], Dimensions]], pitch: float, roll: float,
+                                f: float | None, cx: float, cy: float, config: PFConfig, seed: int,
+                                kernels: Kernels) -> NDArray[np.float64]:
+    """:func:`attitude_log_evidence` in terms that sum to it: one per frame with lines of every target (its
+    predictive log-likelihood, at the best focal length of the grid when f is unknown), then one for the
+    focal length's prior and the rest of its posterior."""
     ground = camera_from_ground_rotation(pitch, roll)
     lo, hi = BOUNDS[4]
     f0 = float(np.sqrt(lo * hi)) if f is None else float(f)
     grid = np.geomspace(lo, hi, 11)
-    total = 0.0
+    frames, bfs = [], []
     for i, (obs, dims) in enumerate(observations):
         rng = np.random.default_rng([seed, i, 2])
         fp = forward(obs, dims, f0, cx, cy, config.ground_particles, config, rng, kernels,
                      keep=config.focal_draws if f is None else 0, ground=ground)
-        total += fp.log_evidence
+        assert fp.frame_log_evidence is not None
+        frames.append(fp.frame_log_evidence[[k for k, o in enumerate(obs) if len(o.entries)]])
         if f is None:
-            log_bf = _focal_log_bf(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
-            total += float(np.logaddexp.reduce(log_bf) - np.log(len(grid)))
-    return total
+            bfs.append(_focal_log_bf_frames(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground))
+    terms = np.concatenate(frames)
+    if f is None:
+        bf = np.concatenate(bfs)  # (frames, grid)
+        best = int(np.argmax(bf.sum(axis=0)))
+        rest = float(np.logaddexp.reduce(bf.sum(axis=0)) - bf[:, best].sum() - np.log(len(grid)))
+        return np.concatenate([terms + bf[:, best], [rest]])
+    return np.concatenate([terms, [0.0]])
+
+
+def robust_log_evidence(terms: NDArray, cap: float) -> NDArray[np.float64]:
+    """Scores of attitudes from their evidence terms ``(attitudes, terms)``: each term counts at most ``cap``
+    nats below the best attitude's, so one frame where a filter lost its target (a sampler failure, not
+    evidence) cannot decide the attitude."""
+    terms = np.asarray(terms, dtype=float)
+    return np.maximum(terms, terms.max(axis=0) - cap).sum(axis=1)
 
 
 def _parabola(grid: NDArray, ll: NDArray, points: int) -> tuple[float, float]:
@@ -600,36 +645,35 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     """The camera's attitude over the shared ground [rad], by its marginal likelihood given all targets' lines.
 
     Coarse: pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
-    ``ground_particles`` per filter), estimated by the vertex of a parabola through the best three.
-    Fine: with f at :func:`focal_search`'s estimate there and ``search_particles`` per filter, pitch on
+    ``ground_particles`` per filter), estimated by the vertex of a parabola through the best three; every
+    score is :func:`robust_log_evidence` (no frame counts more than ``frame_cap`` against an attitude).
+    Fine: with ``fine_particles`` per filter (f still integrated out), pitch on
     :attr:`PFConfig.local_pitch_deg` around that vertex, then roll on :attr:`PFConfig.roll_grid_deg` at the
     pitch found, each by a least-squares parabola (the best point when it is not concave).  The std is
     the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
     ``roll`` is kept (std 0).
     """
-    fine = config._replace(ground_particles=config.search_particles)
+    fine = config._replace(ground_particles=config.fine_particles)
     r0 = 0.0 if roll is None else float(roll)
     coarse = np.radians(np.asarray(config.pitch_grid_deg, dtype=float))
     coarse_ll = np.array([])
     p_std = r_std = 0.0
+    def scores(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
+        terms = [attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels) for a, b in att]
+        return robust_log_evidence(np.array(terms), config.frame_cap)
+
     if pitch is None:
-        coarse_ll = np.array([attitude_log_evidence(observations, a, r0, f, cx, cy, config, seed, kernels)
-                              for a in coarse])
-        pitch, _ = _parabola(coarse, coarse_ll, 3)
-    f_ref = f
-    if f_ref is None:
-        f_ref = focal_search(observations, cx, cy, config, seed, kernels, camera_from_ground_rotation(pitch, r0))[0]
+        coarse_ll = scores([(a, r0) for a in coarse], config)
+        pitch, p_std = _parabola(coarse, coarse_ll, 3)
     pitches, pitch_ll = np.array([pitch]), np.array([])
-    if not len(coarse_ll) == 0:
+    if len(coarse_ll) and len(config.local_pitch_deg):
         pitches = pitch + np.radians(np.asarray(config.local_pitch_deg, dtype=float))
-        pitch_ll = np.array([attitude_log_evidence(observations, a, r0, f_ref, cx, cy, fine, seed, kernels)
-                             for a in pitches])
+        pitch_ll = scores([(a, r0) for a in pitches], fine)
         pitch, p_std = _parabola(pitches, pitch_ll, len(pitches))
     rolls = np.radians(np.asarray(config.roll_grid_deg, dtype=float))
     roll_ll = np.array([])
     if roll is None:
-        roll_ll = np.array([attitude_log_evidence(observations, float(pitch), a, f_ref, cx, cy, fine, seed, kernels)
-                            for a in rolls])
+        roll_ll = scores([(float(pitch), a) for a in rolls], fine)
         roll, r_std = _parabola(rolls, roll_ll, len(rolls))
     return GroundSearch(float(pitch), float(p_std), float(roll), float(r_std), coarse, coarse_ll, pitches, pitch_ll,
                         rolls, roll_ll)

@@ -211,7 +211,7 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     visibility = {}
     for t in tracks:
         for fr, state in zip(t.frames, t.states):
-            px = project_points(ground_cuboid_corners(*state[:4], t.dimensions, rot), cam.f, cam.cx, cam.cy)
+            px = project_points(ground_cuboid_corners(*state[:4], dims=t.dimensions, ground=rot), cam.f, cam.cx, cam.cy)
             lo, hi = px.min(0), px.max(0)
             inside = np.clip(hi, 0, (W, H)) - np.clip(lo, 0, (W, H))
             area = float(np.prod(hi - lo)) if np.all(np.isfinite(px)) else np.inf
@@ -222,7 +222,7 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     for fr, others in clip.distractors.items():
         moved = [Distractor(move(d.state), d.dimensions) for d in others]
         distractors[fr] = tuple(d for d in moved
-                                if np.all(ground_cuboid_corners(*d.state, d.dimensions, rot)[:, 2] > 0.5))
+                                if np.all(ground_cuboid_corners(*d.state, dims=d.dimensions, ground=rot)[:, 2] > 0.5))
     return clip._replace(camera=cam, truth=truth, visibility=visibility, distractors=distractors, frame_images={},
                          attitude=(view.pitch, view.roll), viewpoint=view.name)
 

@@ -247,8 +247,8 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     sims = {(c.sequence, lvl): simulate_clip(c, replace(CrowdModel.paper(), self_filter=lvl),
                                              _clip_seed(seed, c.sequence))
             for c in chosen for lvl in levels}
-    jobs: list[tuple] = [(c.sequence, cond, lvl, sims[c.sequence, lvl].annotations, c.truth, particles, seed) for c in chosen
-            for lvl in levels for cond in (conds if lvl is None else missing_conds)]
+    jobs: list[tuple] = [(c.sequence, cond, lvl, sims[c.sequence, lvl].annotations, c.truth, particles, seed)
+                         for c in chosen for lvl in levels for cond in (conds if lvl is None else missing_conds)]
     # The viewpoint study: the same clips re-seen from each viewpoint, the crowd simulated with the clip's seed.
     seen: dict[tuple[str, str], KittiClip] = {}
     for view in views:
