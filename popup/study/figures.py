@@ -59,7 +59,8 @@ def draw_figures(out: Path, runs: list, conditions: tuple[str, ...], stats: Crow
     figures["Height-line error before and after filtering (Figure 7 style)"] = "height_line_error.png"
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for c in [c for c in ("baseline", "paper-pf:w3", "pf") if c in conditions]:
+    headline: list[str] = [name for name in ("baseline", "paper-pf:w3", "pf") if name in conditions]
+    for c in headline:
         d, e = pooled(runs, c, seqs, None, "distance"), pooled(runs, c, seqs, None, "position")
         ax.scatter(d, e, s=9, alpha=0.6, label=c)
     ax.set_xlabel("true distance to the camera [m]")

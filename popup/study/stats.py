@@ -61,7 +61,8 @@ def height_line_errors(submissions: tuple[Submission, ...] | list[Submission], t
     for s in submissions:
         track = by_target[s.target]
         i = int(np.flatnonzero(track.frames == s.frame)[0])
-        edges = project_cuboid(*track.states[i, :4], track.dimensions, cam.f, cam.cx, cam.cy)[EDGES[2]]
+        x, y, z, yaw = track.states[i, :4]
+        edges = project_cuboid(x, y, z, yaw, track.dimensions, cam.f, cam.cx, cam.cy)[EDGES[2]]
         for ln in s.lines:
             if ln.entry == 2:
                 d = np.linalg.norm(edges - ln.points, axis=-1).mean(-1)
@@ -83,7 +84,9 @@ def crowd_statistics(simulations: list[tuple[CrowdSimulation, Tracks]]) -> Crowd
                    report.lines_total - report.lines_in_dropped_sets, len(report.dropped_lines)]
         before.append(height_line_errors(sim.annotations.submissions + sim.withheld, truth))
         after.append(height_line_errors(clean.submissions, truth))
-    return CrowdStatistics(*map(int, totals), np.concatenate(before), np.concatenate(after))
+    sets, dropped, entries, skipped, lines, lines_dropped = (int(v) for v in totals)
+    return CrowdStatistics(sets, dropped, entries, skipped, lines, lines_dropped, np.concatenate(before),
+                           np.concatenate(after))
 
 
 def statistics_table(stats: CrowdStatistics) -> str:
