@@ -338,3 +338,13 @@ def test_document_round_trips_without_extra_fields(tmp_path):
     write_camera_file(cal, tmp_path / "c.json")
     assert read_camera_file(tmp_path / "c.json") == (cal.camera, cal.distortion)
     assert "mean of fx and fy" in camera_file_document(cal)["note"]
+
+
+def test_long_video_is_searched_at_even_spacing(mp4_video, monkeypatch):
+    """A long video is searched at most MAX_FRAMES_SEARCHED times, evenly spaced (here 28 frames, 10 searched)."""
+    import popup.calibration as calibration
+
+    monkeypatch.setattr(calibration, "MAX_FRAMES_SEARCHED", 10)
+    cal = calibrate(mp4_video, BOARD, SQUARE_M)
+    assert cal.images_read == 10 and cal.images_found == 10  # frames 0, 3, ..., 27
+    _check(cal, TRUE_CAMERA, TRUE_LENS, tol_f=3.0, tol_c=3.0, tol_covered=2.0, tol_image=5.0)
