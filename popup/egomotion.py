@@ -38,7 +38,10 @@ The camera height is the one number the metric scale rests on: an error of
 x% in it is an error of x% in every distance.  The annotated vehicles only
 mask features; their known sizes do not (yet) enter the scale.  A camera
 that stands still for the whole clip has no direction of travel and no
-parallax: its poses are not measurable this way.
+parallax: its poses are not measurable this way.  Give every frame of the
+video: the road right ahead, which carries the scale, is crossed in a few
+frames.  On kitti-0001 (10 fps, 1.1 m per frame) every second frame put the
+scale 10% short, every fifth left no road track at all (an error).
 """
 
 from __future__ import annotations
@@ -723,6 +726,12 @@ def compare_poses(estimated: NDArray, truth: NDArray) -> PoseError:
 # --- command line -------------------------------------------------------------------------------
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def frames_between(folder: str | Path, first: int, last: int) -> list[tuple[int, Path]]:
+    """The frames of :func:`folder_frames` with indices in ``first..last`` (``--ego-poses auto``: all the
+    frames between the first and the last annotated one)."""
+    return [(i, p) for i, p in folder_frames(folder) if first <= i <= last]
 
 
 def folder_frames(folder: str | Path) -> list[tuple[int, Path]]:

@@ -23,6 +23,7 @@ from popup.egomotion import (
     egomotion_cli,
     estimate_egomotion,
     folder_frames,
+    frames_between,
     ground_normal,
     summary,
 )
@@ -294,3 +295,9 @@ def test_vehicle_behind_the_camera_masks_nothing(kitti):
     (u0, v0, u1, v1), = _VehicleBoxes(truth._replace(tracks=(beside,)), camera).at(5)
     assert 0 <= u0 < u1 <= camera.width and 0 <= v0 < v1 <= camera.height
     assert (u1 - u0) * (v1 - v0) < 0.5 * camera.width * camera.height
+
+
+def test_frames_between():
+    frames = frames_between(SCENE / "frames", 5, 12)
+    assert [i for i, _ in frames] == list(range(5, 13))
+    assert frames[0][1].name == "000005.png"
