@@ -154,8 +154,9 @@ def _add_scene(sub: argparse._SubParsersAction) -> None:
     p.add_argument("tracks", type=Path)
     p.add_argument("--camera-height", type=float,
                    help="camera height above the ground [m]: required for a static camera; moving: default 1.65")
-    p.add_argument("--ego-poses", type=Path,
-                   help="moving camera: KITTI oxts file (.txt) or a CSV frame,x,y,z,roll,pitch,yaw of camera poses")
+    p.add_argument("--ego-poses", default=None,
+                   help="moving camera: KITTI oxts file (.txt), a pose CSV (frame,x,y,z,roll,pitch,yaw), or auto "
+                        "(estimated from the video frames the annotations point at)")
     p.add_argument("--calib", type=Path, default=None,
                    help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
     p.add_argument("--pitch", type=float, default=None,
@@ -306,15 +307,38 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_egomotion(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("egomotion", help="dash-cam video (or frames folder) -> camera poses (pose CSV), no GPS")
+    p.add_argument("source", type=Path, help="the video, or a folder of its frames")
+    p.add_argument("--tracks", type=Path, default=None, help="tracks.json: the focal length, and vehicles to mask")
+    p.add_argument("--camera", type=Path, default=None, help="camera file (popup calibrate): intrinsics and lens")
+    p.add_argument("--camera-height", type=float, default=1.65, help="camera height above the road [m]")
+    p.add_argument("--pitch", type=float, default=None, help="camera pitch [deg, down positive]; default estimated")
+    p.add_argument("--roll", type=float, default=None, help="camera roll [deg]; default estimated")
+    p.add_argument("--out", type=Path, required=True, help="pose CSV to write")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_egomotion)
+
+
+def _run_egomotion(args: argparse.Namespace) -> int:
+    from .egomotion import egomotion_cli, summary
+
+    motion = egomotion_cli(args.source, args.tracks, args.out, camera_file=args.camera,
+                           camera_height_m=args.camera_height, pitch_deg=args.pitch, roll_deg=args.roll,
+                           progress=not args.quiet)
+    print(summary(motion))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _add_annotate(sub: argparse._SubParsersAction) -> None:
     from .annotate.cli import add_commands
 
     add_commands(sub)
 
 
-COMMANDS = [_add_calibrate, _add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_sample_scene, _add_scene,
-            _add_export,
-            _add_replay, _add_demo, _add_overlay, _add_verify, _add_annotate]
+COMMANDS = [_add_calibrate, _add_egomotion, _add_reconstruct, _add_simulate_crowd, _add_evaluate, _add_sample_scene,
+            _add_scene, _add_export, _add_replay, _add_demo, _add_overlay, _add_verify, _add_annotate]
 
 
 def main(argv: list[str] | None = None) -> int:

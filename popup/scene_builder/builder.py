@@ -44,16 +44,22 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Camera, homogeneous, world_from_camera_rotation
-from ..poses import EgoPoses
+from ..poses import EgoPoses, write_pose_csv
 from ..scene import Actor, CameraTrack, Road, Scene, save_scene
 from ..tracks import Track, Tracks, load_tracks
 from .actors import ego_actor, track_actor
 from .collisions import scene_collisions
-from .placement import estimate_attitude, interpolate_poses, level_frame, ok_states, read_ego_poses
+from .placement import (
+    KITTI_CAMERA_HEIGHT,
+    auto_ego_poses,
+    estimate_attitude,
+    interpolate_poses,
+    level_frame,
+    ok_states,
+    read_ego_poses,
+)
 from .roads import generated_road, road_from_file, surface_height
 
-KITTI_CAMERA_HEIGHT = 1.65
-"""Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
 DRIFT_SPEED = 2.0
 """A static camera's vehicles all moving together faster than this [m/s] suggest the camera moved."""
 DRIFT_SPREAD = 0.25
@@ -231,15 +237,24 @@ def _fps(times: NDArray, frames: NDArray) -> float | None:
 
 
 def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None = None,
-                    ego_poses: Path | None = None, pitch_deg: float | None = None, roll_deg: float | None = None,
-                    rate: float = 10.0, road: Path | None = None, calib: Path | None = None) -> Path:
-    """``popup scene``: read tracks, build the scene, write ``out`` atomically; angles in degrees."""
+                    ego_poses: Path | str | None = None, pitch_deg: float | None = None, roll_deg: float | None = None,
+                    rate: float = 10.0, road: Path | None = None, calib: Path | None = None,
+                    progress: bool = True) -> Path:
+    """``popup scene``: read tracks, build the scene, write ``out`` atomically; angles in degrees.
+
+    ``ego_poses="auto"`` estimates the camera's motion from the video (:func:`auto_ego_poses`) and writes
+    the poses beside the scene as ``<scene>-ego.csv``."""
     tracks = load_tracks(tracks_path)
     for name, value in (("--pitch", pitch_deg), ("--roll", roll_deg)):
         if value is not None and (not math.isfinite(value) or abs(value) >= 90):
             raise InputError(None, name, f"expected an angle in (-90, 90) degrees, found {value}")
-    poses = read_ego_poses(ego_poses, calib) if ego_poses is not None else None
     out = Path(out)
+    if str(ego_poses) == "auto":
+        poses: EgoPoses | None = auto_ego_poses(tracks, Path(tracks_path), camera_height, progress)
+        assert poses is not None
+        poses = poses._replace(path=write_pose_csv(poses, out.parent / f"{out.stem}-ego.csv"))
+    else:
+        poses = read_ego_poses(Path(ego_poses), calib) if ego_poses is not None else None
     if road is not None:
         road_from_file(Path(road))  # a bad road file is refused before anything is written
     scene = build_scene(tracks, camera_height=camera_height,

@@ -10,8 +10,10 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
+from ..annotations import load_annotations
+from ..egomotion import ego_poses, estimate_egomotion, folder_frames
 from ..errors import InputError
-from ..geometry import cuboid_corners, homogeneous, rotation_zyx, world_from_camera_rotation
+from ..geometry import Camera, cuboid_corners, homogeneous, rotation_zyx, world_from_camera_rotation
 from ..kitti import read_oxts_poses
 from ..poses import EgoPoses, read_pose_csv
 from ..tracks import Track, Tracks
@@ -20,6 +22,8 @@ GROUND_SIGMA = 0.1
 """1-sigma of a tracked box's bottom corner about the ground plane, for the attitude fit [m]."""
 LEVEL_PRIOR = math.radians(10.0)
 """1-sigma of the pull of an estimated camera pitch and roll towards level [rad]."""
+KITTI_CAMERA_HEIGHT = 1.65
+"""Height of KITTI's camera 2 above the road [m] (Geiger et al., IJRR 2013)."""
 
 
 def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
@@ -28,6 +32,28 @@ def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
     if not path.exists():
         raise InputError(path, "", "file not found")
     return read_pose_csv(path) if path.suffix.lower() == ".csv" else read_oxts_poses(path, calib_path)
+
+
+def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | None,
+                   progress: bool = True) -> EgoPoses:
+    """``--ego-poses auto``: the camera's motion estimated from the video frames the annotations point at
+    (every frame of their folder over the tracks' span), with the tracks' focal length, the annotations'
+    lens and known attitude, the tracks' vehicles masked out (:func:`popup.egomotion.estimate_egomotion`)."""
+    named = tracks.params.get("annotations")
+    if not isinstance(named, str):
+        raise InputError(tracks_path, "params.annotations", "--ego-poses auto needs the annotations the tracks "
+                                                           "came from (popup reconstruct records them)")
+    ann = load_annotations(Path(tracks_path).parent / named)
+    images = [fr.image for fr in ann.video.frames if fr.image is not None]
+    if not images:
+        raise InputError(ann.source, "video.frames", "--ego-poses auto needs the frame images")
+    span = np.concatenate([t.frames for t in tracks.tracks])
+    frames = [(i, p) for i, p in folder_frames(images[0].parent) if span.min() <= i <= span.max()]
+    cam = tracks.camera
+    height = camera_height or ann.camera.height or KITTI_CAMERA_HEIGHT
+    motion = estimate_egomotion(frames, Camera(cam.f, cam.cx, cam.cy, cam.width, cam.height), ann.camera.distortion,
+                                height, ann.camera.pitch, ann.camera.roll, tracks, progress)
+    return ego_poses(motion, images[0].parent)
 
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

@@ -1,0 +1,65 @@
+"""``popup scene --ego-poses auto`` on kitti-0001 (issue 10): a dash-cam without GPS, against its oxts poses."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popup.cli import main
+from popup.scene import load_scene
+from popup.scene_builder import build_scene
+from popup.scene_builder.placement import read_ego_poses
+from popup.tracks import load_tracks
+
+SAMPLE = Path(__file__).resolve().parents[1] / "scenes" / "kitti-0001"
+pytestmark = pytest.mark.slow  # visual odometry over 31 real frames, ~30 s
+
+
+def _world_errors(scene, truth) -> np.ndarray:
+    out = []
+    for a in scene.actors:
+        if a.kind == "car":
+            b = truth.actor(a.id)
+            k = a.present & b.present
+            out.append(np.linalg.norm(a.pose[k, :2] - b.pose[k, :2], axis=1))
+    return np.concatenate(out)
+
+
+def test_auto_ego_poses_place_the_cars_as_well_as_the_oxts_poses(tmp_path, capsys):
+    # A calibrated dash-cam: its intrinsics known (KITTI's), no GPS.
+    assert main(["reconstruct", str(SAMPLE / "annotations.json"), "--f", "721.5377", "--cx", "609.5593",
+                 "--cy", "172.854", "--out", str(tmp_path / "rec"), "--quiet"]) == 0
+    tracks = tmp_path / "rec" / "tracks.json"
+    assert main(["scene", str(tracks), "--ego-poses", "auto", "--out", str(tmp_path / "auto.json")]) == 0
+    assert main(["scene", str(tracks), "--ego-poses", str(SAMPLE / "oxts.txt"), "--calib", str(SAMPLE / "calib.txt"),
+                 "--out", str(tmp_path / "oxts.json")]) == 0
+    poses = read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt")
+    truth = build_scene(load_tracks(SAMPLE / "truth.json", family="popup.truth"), ego_poses=poses)
+    auto, oxts = load_scene(tmp_path / "auto.json"), load_scene(tmp_path / "oxts.json")
+    e_auto, e_oxts = np.median(_world_errors(auto, truth)), np.median(_world_errors(oxts, truth))
+    assert e_auto <= 1.5 * e_oxts, (e_auto, e_oxts)  # the issue's pass line (measured: 0.86 m against 0.86 m)
+    ego, ego_true = auto.actor("ego").pose, truth.actor("ego").pose
+    travelled = np.linalg.norm(np.diff(ego_true[:, :2], axis=0), axis=1).sum()
+    assert np.linalg.norm(ego[-1, :2] - ego_true[-1, :2]) < 0.03 * travelled  # measured 2.6% of 32.6 m
+    # The estimated poses are written beside the scene, in the pose CSV the scene names.
+    csv = tmp_path / "auto-ego.csv"
+    assert csv.is_file() and auto.source["ego_poses"] == str(csv)
+    assert csv.read_text().splitlines()[0] == "frame,x,y,z,roll,pitch,yaw"
+
+
+def test_auto_needs_the_frames_the_annotations_point_at(tmp_path, capsys):
+    ann = json.loads((SAMPLE / "annotations.json").read_text())
+    for fr in ann["video"]["frames"]:
+        fr.pop("image")
+    (tmp_path / "annotations.json").write_text(json.dumps(ann))
+    shutil.copyfile(SAMPLE / "truth.json", tmp_path / "truth.json")
+    assert main(["reconstruct", str(tmp_path / "annotations.json"), "--method", "baseline",
+                 "--out", str(tmp_path / "rec"), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["scene", str(tmp_path / "rec" / "tracks.json"), "--ego-poses", "auto",
+                 "--out", str(tmp_path / "scene.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "needs the frame images" in err
+    assert not (tmp_path / "scene.json").exists()
