@@ -15,12 +15,14 @@ PostgreSQL URL is opened.
 from __future__ import annotations
 
 import json
+import os
+import re
 import secrets
 import sqlite3
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -88,40 +90,94 @@ class Conflict(Exception):
     """The assignment already has a submission under another id."""
 
 
+class Unavailable(Exception):
+    """The database cannot answer now (locked by another writer, connection lost, pool exhausted): try again.
+
+    ``retry_after_s`` is a hint for the client's ``Retry-After``.
+    """
+
+    def __init__(self, message: str, retry_after_s: int = 2):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class ConnectionLost(Unavailable):
+    """A PostgreSQL connection broke under a statement (the pool replaces it)."""
+
+
+PG_POOL_MAX = 16
+"""Most PostgreSQL connections one server process holds (its pool's ``max_size``)."""
+PG_POOL_WAIT_S = 10.0
+"""How long a request waits for a free (or re-made) PostgreSQL connection before a 503."""
+SQLITE_READ_WAIT_S = 2.0
+"""How long a read waits on SQLite's lock (in WAL mode reads rarely need it) before a 503."""
+SQLITE_WRITE_WAIT_S = 10.0
+"""How long a write waits for another writer (this process or another) before a 503 with Retry-After."""
+
+
+def _redacted(target: str) -> str:
+    """A database target fit for printing: a PostgreSQL URL's password replaced by ``***``."""
+    return re.sub(r"^(postgres(?:ql)?://[^:/@]*:)[^@]*@", r"\1***@", target)
+
+
 class Database:
-    """A connection factory plus the queries the app needs (thread-safe)."""
+    """A connection factory plus the queries the app needs (thread-safe).
+
+    SQLite: one connection per thread.  PostgreSQL: a ``psycopg_pool`` pool; a
+    write first tests the connection it borrows, a read that meets a broken one
+    is repeated on another, and a broken connection is replaced (and the pool's
+    idle ones tested at once), so a database restart, a failover or a dropped
+    connection costs at most the writes in flight (a 503 their clients retry),
+    never a restart of the server.
+    """
 
     def __init__(self, target: str | Path):
         self.target = str(target)
+        self.shown = _redacted(self.target)
         self.postgres = self.target.startswith(("postgres://", "postgresql://"))
         self._local = threading.local()
         self._write_lock = threading.Lock()
-        if not self.postgres:
+        self._pool: Any = None
+        if self.postgres:
+            self._open_pool()
+        else:
             path = Path(self.target)
             if path.is_dir():
                 raise InputError(path, "", "expected a database file, found a folder")
             path.parent.mkdir(parents=True, exist_ok=True)
+            if not path.exists():  # created 0600: it holds every token (its -wal/-shm files copy the mode)
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
         self._migrate()
 
     # --- connections ---------------------------------------------------------------
 
-    def _connect(self) -> Any:
-        if self.postgres:
-            try:
-                import psycopg
-            except ImportError:
-                raise InputError(None, "--db", "a PostgreSQL URL needs the 'psycopg' package (pip install psycopg)") \
-                    from None
-            try:
-                return psycopg.connect(self.target)
-            except psycopg.Error as exc:
-                raise InputError(None, "--db", f"cannot connect to PostgreSQL: {exc}".splitlines()[0]) from None
+    def _open_pool(self) -> None:
         try:
-            con = sqlite3.connect(self.target, timeout=30.0, isolation_level=None, check_same_thread=False)
+            import psycopg
+            from psycopg_pool import ConnectionPool
+        except ImportError:
+            raise InputError(None, "--db", "a PostgreSQL URL needs the 'postgresql' extra "
+                                           "(pip install psycopg psycopg-pool)") from None
+        try:
+            psycopg.connect(self.target, connect_timeout=10).close()  # a clear error now, not a pool timeout
+        except psycopg.Error as exc:
+            raise InputError(None, "--db", f"cannot connect to PostgreSQL: {exc}".splitlines()[0]
+                             .replace(self.target, self.shown)) from None
+        self._pool = ConnectionPool(self.target, min_size=1, max_size=PG_POOL_MAX, open=True, timeout=PG_POOL_WAIT_S,
+                                    reconnect_timeout=24 * 3600.0, num_workers=2, name="popup")
+
+    def _connect(self) -> Any:
+        try:
+            con = sqlite3.connect(self.target, timeout=SQLITE_READ_WAIT_S, isolation_level=None,
+                                  check_same_thread=False)
             con.execute("PRAGMA journal_mode=WAL")
             con.execute("PRAGMA synchronous=FULL")
             con.execute("PRAGMA foreign_keys=ON")
-            con.execute("PRAGMA busy_timeout=30000")
+            con.execute(f"PRAGMA busy_timeout={int(SQLITE_READ_WAIT_S * 1000)}")
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                raise Unavailable("the database is busy (another writer holds its lock); try again") from None
+            raise InputError(self.target, "", f"not a usable SQLite database: {exc}") from None
         except sqlite3.DatabaseError as exc:
             raise InputError(self.target, "", f"not a usable SQLite database: {exc}") from None
         return con
@@ -133,66 +189,161 @@ class Database:
         return con
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
         con = getattr(self._local, "con", None)
         if con is not None:
             con.close()
             self._local.con = None
 
+    def __del__(self) -> None:
+        # Close the pool from the thread dropping the last reference: left to itself it is collected in one of
+        # its own worker threads, which cannot join themselves.
+        pool, self._pool = getattr(self, "_pool", None), None
+        if pool is not None:
+            pool.close(timeout=2.0)
+
     def _sql(self, sql: str) -> str:
         return sql.replace("?", "%s") if self.postgres else sql
 
-    def query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple]:
-        con = self._con()
-        cur = con.execute(self._sql(sql), tuple(params))
-        rows = cur.fetchall() if cur.description else []
-        if self.postgres:
-            con.commit()  # end the read transaction
-        return rows
+    def _pg_borrow(self, checked: bool) -> Any:
+        """A connection from the pool; ``checked``: one that has just answered (else a broken one may come)."""
+        import psycopg
+        from psycopg_pool import ConnectionPool, PoolTimeout
+
+        for _ in range(PG_POOL_MAX + 2):  # at most every pooled connection is broken
+            try:
+                con = self._pool.getconn()
+            except PoolTimeout:
+                raise Unavailable("no database connection free or the database is unreachable; try again",
+                                  retry_after_s=5) from None
+            if not checked:
+                return con
+            try:
+                ConnectionPool.check_connection(con)
+                return con
+            except psycopg.Error:
+                self._lost(con)
+        raise Unavailable("the database connections keep failing; try again", retry_after_s=5)
+
+    def _lost(self, con: Any) -> None:
+        """Give a broken connection back (the pool replaces it) and have the pool test its idle ones now."""
+        self._pool.putconn(con)
+        self._pool.check()
 
     @contextmanager
-    def transaction(self) -> Iterator[Any]:
-        """One committed write transaction; yields ``execute(sql, params)``."""
+    def _pg_connection(self, checked: bool = False) -> Iterator[Any]:
+        """A pooled connection, committed on a clean exit; a lost connection is :class:`ConnectionLost`."""
+        import psycopg
+
+        con = self._pg_borrow(checked)
+        try:
+            yield con
+            con.commit()
+        except BaseException as exc:
+            with suppress(psycopg.Error):
+                con.rollback()
+            if isinstance(exc, psycopg.OperationalError):
+                self._lost(con)
+                con = None
+                raise ConnectionLost(f"the database connection was lost ({str(exc).splitlines()[0]}); "
+                                     f"try again") from None
+            raise
+        finally:
+            if con is not None:
+                self._pool.putconn(con)
+
+    def query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple]:
+        if self.postgres:
+            for attempt in range(PG_POOL_MAX + 2):  # a read is safe to repeat on another connection
+                try:
+                    with self._pg_connection() as con:
+                        cur = con.execute(self._sql(sql), tuple(params))
+                        return cur.fetchall() if cur.description else []
+                except ConnectionLost:
+                    if attempt == PG_POOL_MAX + 1:
+                        raise
+            raise AssertionError("unreachable")
+        try:
+            cur = self._con().execute(sql, tuple(params))
+            return cur.fetchall() if cur.description else []
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                raise Unavailable("the database is busy (another writer holds its lock); try again") from None
+            raise
+
+    @contextmanager
+    def transaction(self, wait_s: float = SQLITE_WRITE_WAIT_S) -> Iterator[Any]:
+        """One committed write transaction; yields ``execute(sql, params)``.
+
+        Waits at most ``wait_s`` for another writer (SQLite), then raises :class:`Unavailable`.
+        """
+        if self.postgres:
+            with self._pg_connection(checked=True) as con:
+
+                def pg_execute(sql: str, params: Sequence[Any] = ()) -> list[tuple]:
+                    cur = con.execute(self._sql(sql), tuple(params))
+                    return cur.fetchall() if cur.description else []
+
+                yield pg_execute
+            return
         con = self._con()
-        with self._write_lock:
-            if not self.postgres:
+        busy = Unavailable("the database is busy (another writer holds its lock); try again",
+                           retry_after_s=max(1, round(wait_s)))
+        t0 = time.monotonic()
+        if not self._write_lock.acquire(timeout=wait_s):
+            raise busy
+        try:
+            left_ms = max(int((wait_s - (time.monotonic() - t0)) * 1000), 1)
+            try:
+                con.execute(f"PRAGMA busy_timeout={left_ms}")
                 con.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as exc:
+                if "locked" in str(exc) or "busy" in str(exc):
+                    raise busy from None
+                raise
+            finally:
+                con.execute(f"PRAGMA busy_timeout={int(SQLITE_READ_WAIT_S * 1000)}")
 
             def execute(sql: str, params: Sequence[Any] = ()) -> list[tuple]:
-                cur = con.execute(self._sql(sql), tuple(params))
+                cur = con.execute(sql, tuple(params))
                 return cur.fetchall() if cur.description else []
 
             try:
                 yield execute
             except BaseException:
-                con.rollback() if self.postgres else con.execute("ROLLBACK")
+                con.execute("ROLLBACK")
                 raise
-            con.commit() if self.postgres else con.execute("COMMIT")
+            con.execute("COMMIT")
+        finally:
+            self._write_lock.release()
 
     def _migrate(self) -> None:
-        con = self._con()
+        """Apply the missing :data:`MIGRATIONS` in one transaction (serialised between processes)."""
         try:
-            con.execute(self._sql("CREATE TABLE IF NOT EXISTS schema_migrations "
-                                  "(version INTEGER PRIMARY KEY, name TEXT NOT NULL, "
-                                  "applied DOUBLE PRECISION NOT NULL)"))
-            if self.postgres:
-                con.commit()
+            with self.transaction(wait_s=60.0) as ex:
+                if self.postgres:
+                    ex("SELECT pg_advisory_xact_lock(7204261)")  # two servers starting at once migrate once
+                ex("CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER PRIMARY KEY, name TEXT NOT NULL, "
+                   "applied DOUBLE PRECISION NOT NULL)")
+                done = {r[0] for r in ex("SELECT version FROM schema_migrations")}
+                newer = [v for v in done if v > SCHEMA_VERSION]
+                if newer:
+                    raise InputError(self.target, "", f"database schema version {max(newer)} is newer than this "
+                                                      f"Popup ({SCHEMA_VERSION}); upgrade Popup")
+                for version, name, statements in MIGRATIONS:
+                    if version in done:
+                        continue
+                    for stmt in statements:
+                        ex(stmt)
+                    ex("INSERT INTO schema_migrations (version, name, applied) VALUES (?, ?, ?)",
+                       (version, name, time.time()))
+                    if version == 1:
+                        ex("INSERT INTO meta (key, value) VALUES (?, ?)",
+                           ("requester_token", secrets.token_urlsafe(24)))
         except sqlite3.DatabaseError as exc:
             raise InputError(self.target, "", f"not a usable SQLite database: {exc}") from None
-        done = {r[0] for r in self.query("SELECT version FROM schema_migrations")}
-        newer = [v for v in done if v > SCHEMA_VERSION]
-        if newer:
-            raise InputError(self.target, "", f"database schema version {max(newer)} is newer than this Popup "
-                                              f"({SCHEMA_VERSION}); upgrade Popup")
-        for version, name, statements in MIGRATIONS:
-            if version in done:
-                continue
-            with self.transaction() as ex:
-                for stmt in statements:
-                    ex(stmt)
-                ex("INSERT INTO schema_migrations (version, name, applied) VALUES (?, ?, ?)",
-                   (version, name, time.time()))
-                if version == 1:
-                    ex("INSERT INTO meta (key, value) VALUES (?, ?)", ("requester_token", secrets.token_urlsafe(24)))
 
     # --- queries ---------------------------------------------------------------------
 
@@ -248,14 +399,21 @@ class Database:
         return _worker(rows[0]) if rows else None
 
     def touch_worker(self, token: str, platform: dict[str, str] | None = None, every_s: float = 20.0) -> None:
-        """Record the worker's last activity (at most once per ``every_s``) and, once, their platform ids."""
+        """Record the worker's last activity (at most once per ``every_s``) and, once, their platform ids.
+
+        Best effort: when another writer holds the lock this is skipped rather than keep a read waiting.
+        """
         now = time.time()
-        with self.transaction() as ex:
+        try:
+            with self.transaction(wait_s=0.25) as ex:
+                if platform:
+                    ex("UPDATE workers SET platform = ? WHERE token = ? AND platform IS NULL",
+                       (json.dumps(platform, sort_keys=True), token))
+                ex("UPDATE workers SET last_seen = ? WHERE token = ? AND (last_seen IS NULL OR last_seen < ?)",
+                   (now, token, now - every_s))
+        except Unavailable:
             if platform:
-                ex("UPDATE workers SET platform = ? WHERE token = ? AND platform IS NULL",
-                   (json.dumps(platform, sort_keys=True), token))
-            ex("UPDATE workers SET last_seen = ? WHERE token = ? AND (last_seen IS NULL OR last_seen < ?)",
-               (now, token, now - every_s))
+                raise
 
     def revoke_worker(self, token: str) -> None:
         with self.transaction() as ex:
@@ -381,28 +539,45 @@ class Database:
         return rows[0][0] if rows else None
 
     def add_submission(self, sub_id: str, token: str, frame_id: str, target_id: str, body: dict[str, Any]) -> bool:
-        """Store a submission; True if new, False if this id was stored before (a retry).
+        """Store a submission (and the worker's activity); True if new, False if this id was stored before.
 
         Raises :class:`Conflict` when the assignment already holds a different submission, or this id
-        was stored with a different body.
+        was stored with a different body.  Two servers racing to insert the same row end the same way:
+        the loser's unique-key violation is looked at again and answered as the retry or conflict it is.
         """
         text = json.dumps(body, sort_keys=True, allow_nan=False)
-        with self.transaction() as ex:
-            prior = ex("SELECT id, worker_token, frame_id, target_id, body FROM submissions WHERE id = ? OR "
-                       "(worker_token = ? AND frame_id = ? AND target_id = ?)", (sub_id, token, frame_id, target_id))
-            for pid, ptoken, pframe, ptarget, pbody in prior:
-                if pid == sub_id and (ptoken, pframe, ptarget) == (token, frame_id, target_id):
-                    if pbody != text:
-                        raise Conflict("this submission was already stored with different lines (from another "
-                                       "tab or device?); the stored one is kept")
+        try:
+            with self.transaction() as ex:
+                if self._prior(ex, sub_id, token, frame_id, target_id, text):
                     return False
-                if pid == sub_id:
-                    raise Conflict("this submission id is already used for another assignment")
-                raise Conflict("this frame was already submitted for this vehicle")
-            ex("INSERT INTO submissions (id, worker_token, frame_id, target_id, body, created) "
-               "VALUES (?, ?, ?, ?, ?, ?)",
-               (sub_id, token, frame_id, target_id, text, time.time()))
+                now = time.time()
+                ex("INSERT INTO submissions (id, worker_token, frame_id, target_id, body, created) "
+                   "VALUES (?, ?, ?, ?, ?, ?)", (sub_id, token, frame_id, target_id, text, now))
+                ex("UPDATE workers SET last_seen = ? WHERE token = ?", (now, token))
+        except Exception as exc:
+            if not _is_unique_violation(exc):
+                raise
+            with self.transaction() as ex:
+                if self._prior(ex, sub_id, token, frame_id, target_id, text):
+                    return False
+            raise Conflict("this frame was already submitted for this vehicle") from None
         return True
+
+    @staticmethod
+    def _prior(ex: Any, sub_id: str, token: str, frame_id: str, target_id: str, text: str) -> bool:
+        """True if exactly this submission is stored; :class:`Conflict` if another holds its id or assignment."""
+        prior = ex("SELECT id, worker_token, frame_id, target_id, body FROM submissions WHERE id = ? OR "
+                   "(worker_token = ? AND frame_id = ? AND target_id = ?)", (sub_id, token, frame_id, target_id))
+        for pid, ptoken, pframe, ptarget, pbody in prior:
+            if pid == sub_id and (ptoken, pframe, ptarget) == (token, frame_id, target_id):
+                if pbody != text:
+                    raise Conflict("this submission was already stored with different lines (from another "
+                                   "tab or device?); the stored one is kept")
+                return True
+            if pid == sub_id:
+                raise Conflict("this submission id is already used for another assignment")
+            raise Conflict("this frame was already submitted for this vehicle")
+        return False
 
     def create_job(self, job: dict[str, Any], frames: list[dict[str, Any]], targets: list[dict[str, Any]],
                    workers: list[str], assignments: list[tuple[int, int, str]]) -> dict[str, str]:
@@ -430,6 +605,13 @@ class Database:
                 ex("INSERT INTO assignments (worker_token, frame_id, target_id, position) VALUES (?, ?, ?, ?)",
                    (tokens[workers[w]], frames[f]["id"], tid, pos))
         return tokens
+
+
+def _is_unique_violation(exc: Exception) -> bool:
+    """A duplicate primary or unique key, from SQLite or PostgreSQL."""
+    if isinstance(exc, sqlite3.IntegrityError):
+        return "UNIQUE" in str(exc) or "PRIMARY KEY" in str(exc)
+    return getattr(exc, "sqlstate", None) == "23505"
 
 
 def _job(r: tuple) -> dict[str, Any]:

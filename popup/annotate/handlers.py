@@ -24,7 +24,7 @@ from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 from ..errors import InputError
-from .db import Conflict, Database
+from .db import Conflict, Database, Unavailable
 from .jobs import ABSENT, check_box, export_job, job_status, presence, refollow, state_of, targets_report
 from .validation import ClientError, check_submission, json_body, parse_submission
 
@@ -89,6 +89,10 @@ def guarded(fn: Handler) -> Handler:
             return error(exc.status, exc.message)
         except InputError as exc:
             return error(404 if "no job" in exc.message else 422, exc.message)
+        except Unavailable as exc:
+            resp = error(503, str(exc))
+            resp.headers["Retry-After"] = str(exc.retry_after_s)
+            return resp
     return wrapped
 
 
@@ -420,7 +424,6 @@ def _store(db: Database, token: str, data: Any) -> tuple[str, bool]:
     if state_of(db, w["job_id"], sub.target, sub.frame) in ABSENT:
         raise ClientError(409, "the requester has since marked this vehicle as not in this frame; nothing to do here")
     body = check_submission(sub, job["width"], job["height"])
-    db.touch_worker(token)
     try:
         return sub.id, db.add_submission(sub.id, token, sub.frame, sub.target, body)
     except Conflict as exc:

@@ -2,7 +2,7 @@
 
 Each simulated worker reads its assignments and submits one valid
 annotation set per assignment with a client-made id, retrying (same id) on a
-connection error until its deadline.  Acknowledged ids are recorded so a test
+connection error or a 503 until its deadline.  Acknowledged ids are recorded so a test
 can check that every acknowledged submission was stored, and stored once.
 """
 
@@ -111,6 +111,10 @@ async def _worker(client: httpx.AsyncClient, url: str, token: str, result: LoadR
                 result.latencies.append(time.perf_counter() - t0)
                 result.acknowledged.add(body["id"])
                 break
+            if r.status_code == 503:  # the database is busy or reconnecting: the same id again, shortly
+                result.errors += 1
+                await asyncio.sleep(0.2)
+                continue
             if r.status_code == 409:  # stored before under this id's assignment: already acknowledged elsewhere
                 break
             result.rejected += 1
