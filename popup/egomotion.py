@@ -744,8 +744,9 @@ def folder_frames(folder: str | Path) -> list[tuple[int, Path]]:
     return list(enumerate(files))
 
 
-def _video_images(video: Path, camera: Camera) -> Iterable[tuple[int, NDArray]]:
-    """Grey frames of a video as they are decoded, numbered from 0."""
+def video_images(video: Path, camera: Camera) -> Iterable[tuple[int, NDArray]]:
+    """Grey frames of a video as they are decoded, numbered from 0 (for :func:`estimate_from_images`);
+    an undecodable video or a frame of another size than ``camera``'s is an :class:`InputError`."""
     import cv2
 
     cap = cv2.VideoCapture(str(video))
@@ -805,7 +806,7 @@ def egomotion_cli(source: str | Path, tracks_path: str | Path | None, out_csv: s
             raise InputError(source, "", f"ego-motion needs at least 2 frames, the folder has {len(frames)}")
         images: Iterable[tuple[int, NDArray]] = ((i, _read_gray(p, camera)) for i, p in frames)
     else:
-        images = _video_images(source, camera)
+        images = video_images(source, camera)
     motion = estimate_from_images(images, camera, distortion, camera_height_m, pitch, roll, tracks, progress,
                                   str(source))
     if tracks is not None:
