@@ -348,3 +348,11 @@ def test_long_video_is_searched_at_even_spacing(mp4_video, monkeypatch):
     cal = calibrate(mp4_video, BOARD, SQUARE_M)
     assert cal.images_read == 10 and cal.images_found == 10  # frames 0, 3, ..., 27
     _check(cal, TRUE_CAMERA, TRUE_LENS, tol_f=3.0, tol_c=3.0, tol_covered=2.0, tol_image=5.0)
+
+
+def test_unreadable_image_in_folder(views, tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), views[0])
+    (tmp_path / "b.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="cannot read this image") as info:
+        calibrate(tmp_path, BOARD, SQUARE_M)
+    assert info.value.file == str(tmp_path / "b.png")
