@@ -664,7 +664,15 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
 
     if pitch is None:
         coarse_ll = scores([(a, r0) for a in coarse], config)
+        # Half steps either side of the best, same filters and random numbers: the evidence is steeper on
+        # the side where a roof or bonnet turns hidden, and a parabola over whole steps would lean away.
+        best = float(coarse[int(np.argmax(coarse_ll))])
+        half = 0.5 * float(np.min(np.diff(coarse))) if len(coarse) > 1 else 0.0
         pitch, p_std = _parabola(coarse, coarse_ll, 3)
+        if half > 0:
+            grid = np.array([best - half, best, best + half])
+            both = scores([(best - half, r0), (best + half, r0)], config)
+            pitch, p_std = _parabola(grid, np.array([both[0], float(coarse_ll.max()), both[1]]), 3)
     pitches, pitch_ll = np.array([pitch]), np.array([])
     if len(coarse_ll) and len(config.local_pitch_deg):
         pitches = pitch + np.radians(np.asarray(config.local_pitch_deg, dtype=float))
