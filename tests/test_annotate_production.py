@@ -6,6 +6,7 @@ Every server runs on 127.0.0.1 and every load loop is bounded in count and time.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import secrets
 import threading
@@ -93,3 +94,77 @@ def test_postgres_backends_terminated_mid_load(tmp_path):
     ids = stored_ids(url)
     assert len(ids) == len(set(ids)) == workers * frames
     assert set(ids) == result.acknowledged  # every acknowledged submission is stored, once
+
+
+def _children(pid: int) -> list[int]:
+    """The server processes under a ``popup serve --processes N`` (not multiprocessing's resource tracker)."""
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        kids = [int(x) for x in f.read().split()]
+    out = []
+    for k in kids:
+        with contextlib.suppress(OSError), open(f"/proc/{k}/cmdline", "rb") as f:
+            if b"spawn_main" in f.read():
+                out.append(k)
+    return out
+
+
+def _cpu_ticks(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+async def _race(url: str, posts: list[tuple[str, dict]]) -> list[int]:
+    limits = httpx.Limits(max_connections=64, max_keepalive_connections=0)  # new connections: both processes
+    async with httpx.AsyncClient(timeout=60.0, limits=limits) as client:
+        async def one(token: str, body: dict) -> int:
+            return (await client.post(f"{url}/task/{token}/api/submissions", json=body)).status_code
+        return await asyncio.gather(*(one(t, b) for t, b in posts))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_two_processes_racing_submissions(tmp_path, backend):
+    """Two server processes on one port: eight racing posts per assignment store one row; 409s, never a 500."""
+    import random
+
+    from popup.annotate.loadgen import submission
+
+    db = tmp_path / "race.db" if backend == "sqlite" else fresh_postgres_database()
+    workers, frames = 12, 2
+    _, tokens = make_load_job(db, workers, frames, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log", extra=("--processes", "2")) as server:
+        assert server.proc is not None
+        assert wait_for(lambda: len(_children(server.proc.pid)) == 2, 20.0)
+        procs = _children(server.proc.pid)
+        # both processes answer before the race (each has built its app)
+        assert wait_for(lambda: all(httpx.get(server.url + "/healthz").status_code == 200 for _ in range(4)), 20.0)
+        before = {p: _cpu_ticks(p) for p in procs}
+        rng = random.Random(7)
+        posts, keys = [], []
+        for token in tokens.values():
+            task = httpx.get(f"{server.url}/task/{token}/api/assignments").json()
+            for a in task["assignments"]:
+                same = submission(a["frame"], a["target"], rng, (640, 360))
+                others = [submission(a["frame"], a["target"], rng, (640, 360)) for _ in range(4)]
+                group = [(token, same)] * 4 + [(token, o) for o in others]
+                rng.shuffle(group)
+                posts += group
+                keys += [(token, a["frame"], b["id"], b is same) for _, b in group]
+        codes = asyncio.run(_race(server.url, posts))
+        used = [p for p in procs if _cpu_ticks(p) > before[p]]
+    assert sorted(set(codes)) <= [200, 201, 409], sorted(set(codes))
+    assert len(used) == 2  # both processes served the race
+    ids = stored_ids(db)
+    assert len(ids) == len(set(ids)) == workers * frames  # one row per assignment
+    by_assignment: dict[tuple[str, str], list[tuple[str, int]]] = {}
+    for (token, frame, sid, _), code in zip(keys, codes, strict=True):
+        by_assignment.setdefault((token, frame), []).append((sid, code))
+    for answers in by_assignment.values():
+        assert sum(c == 201 for _, c in answers) == 1
+        winner = next(s for s, c in answers if c == 201)
+        assert winner in ids
+        # the winner's own retries are acknowledged (200), every other id is a conflict (409)
+        assert all((c in (200, 201)) == (s == winner) for s, c in answers)
+    print(f"\n{backend}: {len(codes)} racing posts over 2 processes: "
+          + ", ".join(f"{c}: {codes.count(c)}" for c in sorted(set(codes))))

@@ -37,6 +37,8 @@ carries a client-made ``id``: the same id again is answered ``200`` with
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 
 from starlette.applications import Starlette
@@ -123,3 +125,13 @@ def create_app(db_target: str | Path, public_url: str | None = None,
     app.state.public_url = public_url.rstrip("/") if public_url else None
     app.state.submit_origins = tuple(o.rstrip("/") for o in submit_origins)
     return app
+
+
+SERVE_ENV = "POPUP_SERVE"
+"""Environment variable carrying ``popup serve``'s settings (JSON) to each of its ``--processes``."""
+
+
+def app_from_environment() -> Starlette:
+    """The app one of several ``popup serve --processes N`` processes runs (settings from :data:`SERVE_ENV`)."""
+    cfg = json.loads(os.environ[SERVE_ENV])
+    return create_app(cfg["db"], public_url=cfg.get("public_url"), submit_origins=tuple(cfg.get("submit_origins", ())))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import secrets
 from pathlib import Path
@@ -29,6 +30,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "request's Host header; default: each job's --url)")
     p.add_argument("--allow-submit-to", action="append", default=[], metavar="ORIGIN",
                    help="a crowd platform origin (besides MTurk's) a task page may post its final submit to")
+    p.add_argument("--processes", type=int, default=1, metavar="N",
+                   help="server processes sharing the port (SQLite or PostgreSQL; a dead one is restarted)")
     p.set_defaults(run=_run_serve)
 
     job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
@@ -127,16 +130,28 @@ def _open(target: str, must_exist: bool = True) -> Database:
 def _run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from .app import create_app
+    from .app import SERVE_ENV, create_app
 
-    app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to))
-    db = app.state.db
+    if not 1 <= args.processes <= 64:
+        raise InputError(None, "--processes", f"expected 1 to 64 processes, found {args.processes}")
+    db = _open(args.db, must_exist=False)  # created and migrated once, before any server process starts
     host = args.host
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    print(f"popup serve: database {args.db} (schema v{db.schema_version()})")
+    print(f"popup serve: database {db.shown} (schema v{db.schema_version()}), {args.processes} "
+          f"process{'es' * (args.processes > 1)}")
     print(f"requester token: {db.requester_token()}")
     print(f"requester page:  http://{shown}:{args.port}/requester#token={db.requester_token()}", flush=True)
-    uvicorn.run(app, host=host, port=args.port, log_level="warning", timeout_graceful_shutdown=5)
+    config = {"db": args.db, "public_url": args.public_url, "submit_origins": list(args.allow_submit_to)}
+    options = {"host": host, "port": args.port, "log_level": "warning", "timeout_graceful_shutdown": 5}
+    if args.processes == 1:
+        app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to))
+        db.close()
+        uvicorn.run(app, **options)  # type: ignore[arg-type]
+        return 0
+    db.close()
+    os.environ[SERVE_ENV] = json.dumps(config)  # each process builds its own app (and pool) from this
+    uvicorn.run("popup.annotate.app:app_from_environment", factory=True, workers=args.processes,
+                **options)  # type: ignore[arg-type]
     return 0
 
 

@@ -7,6 +7,7 @@ same database and port.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -39,7 +40,7 @@ class ServerProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
              "--port", str(self.port), *self.extra], stdout=subprocess.PIPE, stderr=out,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
         assert self.proc.stdout is not None
         deadline = time.monotonic() + timeout
         for _ in range(3):
@@ -59,9 +60,10 @@ class ServerProcess:
         raise RuntimeError("popup serve did not come up")
 
     def kill(self) -> None:
-        """SIGKILL: no shutdown handlers, no flushing; what is committed is all that survives."""
+        """SIGKILL to the server and its processes: no shutdown handlers, no flushing; what is committed survives."""
         if self.proc and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)  # its own session: this group is only the server's
             self.proc.wait()
 
     def stop(self) -> None:
