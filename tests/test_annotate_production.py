@@ -168,3 +168,104 @@ def test_two_processes_racing_submissions(tmp_path, backend):
         assert all((c in (200, 201)) == (s == winner) for s, c in answers)
     print(f"\n{backend}: {len(codes)} racing posts over 2 processes: "
           + ", ".join(f"{c}: {codes.count(c)}" for c in sorted(set(codes))))
+
+
+async def _post_all(url: str, posts: list[tuple[str, dict]]) -> list[httpx.Response]:
+    limits = httpx.Limits(max_connections=len(posts) + 4)
+    async with httpx.AsyncClient(timeout=60.0, limits=limits) as client:
+        return await asyncio.gather(*(client.post(f"{url}/task/{t}/api/submissions", json=b) for t, b in posts))
+
+
+def _one_post_per_worker(url: str, tokens: dict[str, str], seed: int = 3) -> list[tuple[str, dict]]:
+    import random
+
+    from popup.annotate.loadgen import submission
+
+    rng = random.Random(seed)
+    posts = []
+    for token in tokens.values():
+        a = httpx.get(f"{url}/task/{token}/api/assignments").json()["assignments"][0]
+        posts.append((token, submission(a["frame"], a["target"], rng, (640, 360))))
+    return posts
+
+
+@pytest.mark.slow
+def test_a_writer_holding_the_lock_starves_no_read(tmp_path):
+    """Another program holds SQLite's write lock for 4 s: /healthz and task fetches answer at once, writes are 503."""
+    import sqlite3
+
+    db = tmp_path / "locked.db"
+    _, tokens = make_load_job(db, 30, 1, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log", extra=("--write-timeout", "1")) as server:
+        posts = _one_post_per_worker(server.url, tokens)
+        other = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
+        other.execute("BEGIN IMMEDIATE")  # an operator's sqlite3 shell, a backup tool, a stuck script...
+        other.execute("UPDATE meta SET value = value WHERE key = 'requester_token'")
+        health: list[float] = []
+        fetched: list[int] = []
+
+        def probe() -> None:
+            time.sleep(0.3)  # the writes are queued on the lock by now
+            with httpx.Client(timeout=10.0) as c:
+                for _ in range(10):
+                    t0 = time.perf_counter()
+                    assert c.get(server.url + "/healthz").status_code == 200
+                    health.append(time.perf_counter() - t0)
+                    fetched.append(c.get(f"{server.url}/task/{posts[0][0]}/api/assignments").status_code)
+                    time.sleep(0.1)
+
+        prober = threading.Thread(target=probe)
+        prober.start()
+        release = threading.Timer(4.0, other.commit)
+        release.start()
+        answers = asyncio.run(_post_all(server.url, posts))
+        prober.join(30)
+        release.join()
+        other.close()
+        codes = [r.status_code for r in answers]
+        print(f"\nwhile locked: /healthz slowest {max(health) * 1000:.0f} ms; posts "
+              + ", ".join(f"{c}: {codes.count(c)}" for c in sorted(set(codes))))
+        assert len(health) == 10 and max(health) < 1.0  # the lock is held 4 s: no read waited for it
+        assert fetched == [200] * 10
+        assert set(codes) <= {201, 503} and 503 in codes
+        assert all(r.headers.get("retry-after", "").isdigit() for r in answers if r.status_code == 503)
+        # the refused ones are sent again with the same ids once the lock is gone: all stored, once
+        again = [p for p, r in zip(posts, answers, strict=True) if r.status_code == 503]
+        assert {r.status_code for r in asyncio.run(_post_all(server.url, again))} == {201}
+    ids = stored_ids(db)
+    assert len(ids) == len(set(ids)) == 30
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_export_streams_and_bodies_have_depth_and_number_limits(tmp_path, backend):
+    from popup.annotations import parse_annotations
+
+    db = tmp_path / "s.db" if backend == "sqlite" else fresh_postgres_database()
+    _, tokens = make_load_job(db, 20, 2, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log") as server:
+        posts = _one_post_per_worker(server.url, tokens)
+        assert {r.status_code for r in asyncio.run(_post_all(server.url, posts))} == {201}
+        auth = {"Authorization": f"Bearer {server.token}"}
+        r = httpx.get(server.url + "/api/jobs/load/annotations", headers=auth)
+        assert r.status_code == 200 and r.headers.get("transfer-encoding") == "chunked"
+        assert "content-length" not in r.headers and r.headers["x-popup-left-out"] == "0"
+        assert len(parse_annotations(r.json(), None).submissions) == 20
+        assert r.headers["x-content-type-options"] == "nosniff"
+
+        token, good = posts[0]
+        url = f"{server.url}/task/{token}/api/submissions"
+        json_headers = {"Content-Type": "application/json"}
+        deep = b"[" * 20000 + b"]" * 20000
+        huge = b'{"id": "abcdefgh12", "frame": "00", "target": "car-1", "seconds": 1' + b"7" * 5000 + b"}"
+        wide = b'{"id": "abcdefgh12", "frame": "00", "target": "car-1", "seconds": 1e400}'
+        for content in (deep, huge, wide, b'{"a":' * 17 + b"1" + b"}" * 17):
+            r = httpx.post(url, content=content, headers=json_headers)
+            assert r.status_code == 400 and "malformed JSON" in r.json()["error"], (content[:30], r.text)
+        # a requester body too, after the token; without the token nothing is parsed (401)
+        reject = f"{server.url}/api/submissions/{good['id']}/reject"
+        assert httpx.post(reject, content=deep, headers={**json_headers, **auth}).status_code == 400
+        assert httpx.post(reject, content=deep, headers=json_headers).status_code == 401
+        assert httpx.post(f"{server.url}/task/nosuchtoken123/api/submissions", content=deep,
+                          headers=json_headers).status_code == 404
+        assert httpx.get(server.url + "/healthz").status_code == 200
+    assert len(stored_ids(db)) == 20

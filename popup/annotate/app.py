@@ -51,7 +51,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from . import handlers as h
-from .db import open_db
+from .db import SQLITE_WRITE_WAIT_S, open_db
 
 
 class SecurityHeaders:
@@ -109,15 +109,16 @@ ROUTES = [
 
 
 def create_app(db_target: str | Path, public_url: str | None = None,
-               submit_origins: tuple[str, ...] = ()) -> Starlette:
+               submit_origins: tuple[str, ...] = (), write_wait_s: float = SQLITE_WRITE_WAIT_S) -> Starlette:
     """The app over the database at ``db_target`` (SQLite path or PostgreSQL URL).
 
     ``public_url`` is where workers reach it (worker links are built from it,
     or from the job's ``--url``, never from a request's Host header);
     ``submit_origins`` are extra crowd-platform origins a task page may post
-    its final submit to (besides MTurk's two).
+    its final submit to (besides MTurk's two); ``write_wait_s`` is how long a
+    write waits for SQLite's lock before a 503 with ``Retry-After``.
     """
-    db = open_db(db_target)
+    db = open_db(db_target, write_wait_s)
     app = Starlette(routes=ROUTES, exception_handlers={HTTPException: _not_found},
                     middleware=[Middleware(SecurityHeaders)])
     app.state.db = db
@@ -134,4 +135,5 @@ SERVE_ENV = "POPUP_SERVE"
 def app_from_environment() -> Starlette:
     """The app one of several ``popup serve --processes N`` processes runs (settings from :data:`SERVE_ENV`)."""
     cfg = json.loads(os.environ[SERVE_ENV])
-    return create_app(cfg["db"], public_url=cfg.get("public_url"), submit_origins=tuple(cfg.get("submit_origins", ())))
+    return create_app(cfg["db"], public_url=cfg.get("public_url"), submit_origins=tuple(cfg.get("submit_origins", ())),
+                      write_wait_s=cfg.get("write_wait_s", SQLITE_WRITE_WAIT_S))

@@ -32,6 +32,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="a crowd platform origin (besides MTurk's) a task page may post its final submit to")
     p.add_argument("--processes", type=int, default=1, metavar="N",
                    help="server processes sharing the port (SQLite or PostgreSQL; a dead one is restarted)")
+    p.add_argument("--write-timeout", type=float, default=10.0, metavar="SECONDS",
+                   help="how long a write waits for SQLite's lock (another writer) before answering 503 with "
+                        "Retry-After (default 10)")
     p.set_defaults(run=_run_serve)
 
     job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
@@ -134,6 +137,8 @@ def _run_serve(args: argparse.Namespace) -> int:
 
     if not 1 <= args.processes <= 64:
         raise InputError(None, "--processes", f"expected 1 to 64 processes, found {args.processes}")
+    if not 0.05 <= args.write_timeout <= 3600:
+        raise InputError(None, "--write-timeout", f"expected 0.05 to 3600 seconds, found {args.write_timeout:g}")
     db = _open(args.db, must_exist=False)  # created and migrated once, before any server process starts
     host = args.host
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -141,17 +146,19 @@ def _run_serve(args: argparse.Namespace) -> int:
           f"process{'es' * (args.processes > 1)}")
     print(f"requester token: {db.requester_token()}")
     print(f"requester page:  http://{shown}:{args.port}/requester#token={db.requester_token()}", flush=True)
-    config = {"db": args.db, "public_url": args.public_url, "submit_origins": list(args.allow_submit_to)}
+    config = {"db": args.db, "public_url": args.public_url, "submit_origins": list(args.allow_submit_to),
+              "write_wait_s": args.write_timeout}
     options = {"host": host, "port": args.port, "log_level": "warning", "timeout_graceful_shutdown": 5}
     if args.processes == 1:
-        app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to))
+        app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to),
+                         write_wait_s=args.write_timeout)
         db.close()
-        uvicorn.run(app, **options)  # type: ignore[arg-type]
+        uvicorn.run(app, **options)
         return 0
     db.close()
     os.environ[SERVE_ENV] = json.dumps(config)  # each process builds its own app (and pool) from this
     uvicorn.run("popup.annotate.app:app_from_environment", factory=True, workers=args.processes,
-                **options)  # type: ignore[arg-type]
+                **options)
     return 0
 
 

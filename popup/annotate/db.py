@@ -131,8 +131,9 @@ class Database:
     never a restart of the server.
     """
 
-    def __init__(self, target: str | Path):
+    def __init__(self, target: str | Path, write_wait_s: float = SQLITE_WRITE_WAIT_S):
         self.target = str(target)
+        self.write_wait_s = write_wait_s
         self.shown = _redacted(self.target)
         self.postgres = self.target.startswith(("postgres://", "postgresql://"))
         self._local = threading.local()
@@ -274,10 +275,11 @@ class Database:
             raise
 
     @contextmanager
-    def transaction(self, wait_s: float = SQLITE_WRITE_WAIT_S) -> Iterator[Any]:
+    def transaction(self, wait_s: float | None = None) -> Iterator[Any]:
         """One committed write transaction; yields ``execute(sql, params)``.
 
-        Waits at most ``wait_s`` for another writer (SQLite), then raises :class:`Unavailable`.
+        Waits at most ``wait_s`` (default: the database's ``write_wait_s``) for another writer (SQLite),
+        then raises :class:`Unavailable`.
         """
         if self.postgres:
             with self._pg_connection(checked=True) as con:
@@ -288,6 +290,7 @@ class Database:
 
                 yield pg_execute
             return
+        wait_s = self.write_wait_s if wait_s is None else wait_s
         con = self._con()
         busy = Unavailable("the database is busy (another writer holds its lock); try again",
                            retry_after_s=max(1, round(wait_s)))
@@ -625,6 +628,6 @@ def _worker(r: tuple) -> dict[str, Any]:
             "platform": json.loads(r[5]) if r[5] else None}
 
 
-def open_db(target: str | Path) -> Database:
+def open_db(target: str | Path, write_wait_s: float = SQLITE_WRITE_WAIT_S) -> Database:
     """Open (and create or migrate) the database at a SQLite path or PostgreSQL URL."""
-    return Database(target)
+    return Database(target, write_wait_s)

@@ -12,16 +12,17 @@ import base64
 import hashlib
 import hmac
 import html
+import json
 import re
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlsplit
 
+import anyio
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
-from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
 
 from ..errors import InputError
 from .db import Conflict, Database, Unavailable
@@ -45,6 +46,47 @@ TOKEN = re.compile(r"[A-Za-z0-9_-]{8,64}")
 FRAME_ID = re.compile(r"[0-9a-f]{1,32}")
 
 Handler = Callable[[Request], Awaitable[Response]]
+
+READ_THREADS = 24
+"""Threads for reads (health checks, task fetches, frames, exports) in one server process."""
+WRITE_THREADS = 6
+"""Threads for writes in one server process: a writer stuck on a lock holds one of these, never a read's."""
+WRITE_QUEUE_S = 10.0
+"""How long a write waits for a write thread before a 503 (the database's own lock wait comes after)."""
+
+
+class _Limiters:
+    """The process's read and write thread budgets, made inside the event loop on first use."""
+
+    def __init__(self) -> None:
+        self.reads = anyio.CapacityLimiter(READ_THREADS)
+        self.writes = anyio.CapacityLimiter(WRITE_THREADS)  # a place in the queue, waited for with a timeout
+        self.write_threads = anyio.CapacityLimiter(WRITE_THREADS)  # the threads (free whenever a place is held)
+
+
+def _limiters(request: Request) -> _Limiters:
+    lim = getattr(request.app.state, "limiters", None)
+    if lim is None:
+        lim = request.app.state.limiters = _Limiters()
+    return lim
+
+
+async def read(request: Request, fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` on a read thread (never queued behind writers)."""
+    return await anyio.to_thread.run_sync(fn, *args, limiter=_limiters(request).reads)
+
+
+async def write(request: Request, fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` on a write thread; :class:`Unavailable` (503) when none frees up in :data:`WRITE_QUEUE_S`."""
+    lims = _limiters(request)
+    with anyio.move_on_after(WRITE_QUEUE_S) as waited:
+        await lims.writes.acquire()
+    if waited.cancelled_caught:
+        raise Unavailable("too many writes are waiting for the database; try again", retry_after_s=2)
+    try:  # not cancellable from here on: a write that ran is answered as such
+        return await anyio.to_thread.run_sync(fn, *args, limiter=lims.write_threads)
+    finally:
+        lims.writes.release()
 
 
 # --- responses and guards ---------------------------------------------------------------
@@ -111,7 +153,7 @@ def require_requester(request: Request) -> None:
 async def worker_of(request: Request, allow_revoked: bool = False) -> dict[str, Any]:
     """The worker whose token is in the path: a 404 for an unknown link, a 410 for a withdrawn one."""
     token = request.path_params["token"]
-    w = await run_in_threadpool(db_of(request).worker, token) if TOKEN.fullmatch(token) else None
+    w = await read(request, db_of(request).worker, token) if TOKEN.fullmatch(token) else None
     if w is None:
         raise ClientError(404, "no such task link")
     if w["revoked"] is not None and not allow_revoked:
@@ -172,10 +214,28 @@ def _target_or_404(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
     raise ClientError(404, f"no target '{target_id}' in job '{job_id}'")
 
 
+EXPORT_CHUNK_BYTES = 256 * 1024
+
+
+def _json_chunks(doc: Any) -> Iterator[bytes]:
+    """``doc`` as compact JSON in pieces of about :data:`EXPORT_CHUNK_BYTES` (encoded on a read thread)."""
+    enc = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    parts: list[str] = []
+    size = 0
+    for piece in enc.iterencode(doc):
+        parts.append(piece)
+        size += len(piece)
+        if size >= EXPORT_CHUNK_BYTES:
+            yield "".join(parts).encode()
+            parts, size = [], 0
+    if parts:
+        yield "".join(parts).encode()
+
+
 # --- pages -------------------------------------------------------------------------------
 
 async def healthz(request: Request) -> Response:
-    return ok({"ok": True, "schema": await run_in_threadpool(db_of(request).schema_version)})
+    return ok({"ok": True, "schema": await read(request, db_of(request).schema_version)})
 
 
 async def requester_page(request: Request) -> Response:
@@ -199,21 +259,21 @@ async def task_page(request: Request) -> Response:
 
 async def api_jobs(request: Request) -> Response:
     require_requester(request)
-    jobs = await run_in_threadpool(db_of(request).jobs)
+    jobs = await read(request, db_of(request).jobs)
     return ok({"jobs": [{"id": j["id"], "video": j["video_id"], "source": j["source"]} for j in jobs]})
 
 
 async def api_job(request: Request) -> Response:
     require_requester(request)
-    return ok(await run_in_threadpool(job_status, db_of(request), request.path_params["job"]))
+    return ok(await read(request, job_status, db_of(request), request.path_params["job"]))
 
 
 async def api_workers(request: Request) -> Response:
     require_requester(request)
     db, job_id = db_of(request), request.path_params["job"]
-    job = await run_in_threadpool(_job_or_404, db, job_id)
+    job = await read(request, _job_or_404, db, job_id)
     base = (request.app.state.public_url or job["public_url"] or "").rstrip("/")
-    workers = await run_in_threadpool(db.workers_detail, job_id)
+    workers = await read(request, db.workers_detail, job_id)
     return ok({"public_url": base or None, "workers": [
         {"name": w["name"], "link": f"{base}/task/{w['token']}" if base else f"/task/{w['token']}",
          "revoked": w["revoked"] is not None, "last_seen": w["last_seen"], "platform": w["platform"],
@@ -223,17 +283,22 @@ async def api_workers(request: Request) -> Response:
 async def api_annotations(request: Request) -> Response:
     require_requester(request)
     job_id = request.path_params["job"]
-    doc, left_out = await run_in_threadpool(export_job, db_of(request), job_id)
+    doc, left_out = await read(request, export_job, db_of(request), job_id)
     headers = dict(SECURITY_HEADERS)
     headers["X-Popup-Left-Out"] = str(len(left_out))
     if request.query_params.get("download"):
         headers["Content-Disposition"] = f'attachment; filename="{job_id}-annotations.json"'
-    return JSONResponse(doc, headers=headers)
+    chunks = _json_chunks(doc)
+
+    async def body() -> AsyncIterator[bytes]:
+        while (chunk := await read(request, next, chunks, b"")):
+            yield chunk
+    return StreamingResponse(body(), headers=headers, media_type="application/json")
 
 
 async def api_frame(request: Request) -> Response:
     require_requester(request)
-    fr = await run_in_threadpool(db_of(request).frame, request.path_params["frame"])
+    fr = await read(request, db_of(request).frame, request.path_params["frame"])
     if fr is None:
         raise ClientError(404, "no such frame")
     return FileResponse(fr["path"], headers=IMAGE_HEADERS)
@@ -241,7 +306,7 @@ async def api_frame(request: Request) -> Response:
 
 async def api_left_out(request: Request) -> Response:
     require_requester(request)
-    _, left_out = await run_in_threadpool(export_job, db_of(request), request.path_params["job"])
+    _, left_out = await read(request, export_job, db_of(request), request.path_params["job"])
     return ok({"left_out": left_out})
 
 
@@ -249,8 +314,8 @@ async def api_submissions(request: Request) -> Response:
     """Every submission with everything stored: front answers, "not visible", rejection."""
     require_requester(request)
     db, job_id = db_of(request), request.path_params["job"]
-    await run_in_threadpool(_job_or_404, db, job_id)
-    subs = await run_in_threadpool(db.submissions, job_id)
+    await read(request, _job_or_404, db, job_id)
+    subs = await read(request, db.submissions, job_id)
     return ok({"submissions": [{"id": s["id"], "worker": s["worker"], "frame": s["frame"], "frame_id": s["frame_id"],
                                 "target": s["target"], "created": s["created"], "rejected": s["rejected"],
                                 "not_visible": bool(s["body"].get("not_visible")), "crop": s["body"]["crop"],
@@ -259,7 +324,7 @@ async def api_submissions(request: Request) -> Response:
 
 async def api_targets(request: Request) -> Response:
     require_requester(request)
-    return ok(await run_in_threadpool(targets_report, db_of(request), request.path_params["job"]))
+    return ok(await read(request, targets_report, db_of(request), request.path_params["job"]))
 
 
 def _one_target(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
@@ -285,7 +350,7 @@ async def api_target_box(request: Request) -> Response:
         db.set_anchor(job_id, tid, data.frame, box)
         refollow(db, job_id, tid)
         return _one_target(db, job_id, tid)
-    return ok(await run_in_threadpool(apply))
+    return ok(await write(request, apply))
 
 
 async def api_target_hidden(request: Request) -> Response:
@@ -300,7 +365,7 @@ async def api_target_hidden(request: Request) -> Response:
         if not data.hidden:
             refollow(db, job_id, tid)
         return _one_target(db, job_id, tid)
-    return ok(await run_in_threadpool(apply))
+    return ok(await write(request, apply))
 
 
 async def api_target_range(request: Request) -> Response:
@@ -315,14 +380,14 @@ async def api_target_range(request: Request) -> Response:
         _target_or_404(db, job_id, tid)
         db.set_range(job_id, tid, data.first, data.last)
         return _one_target(db, job_id, tid)
-    return ok(await run_in_threadpool(apply))
+    return ok(await write(request, apply))
 
 
 async def api_reject(request: Request) -> Response:
     require_requester(request)
     db, sub_id = db_of(request), request.path_params["submission"]
     data = await body_as(request, RejectIn)
-    if not TOKEN.fullmatch(sub_id) or not await run_in_threadpool(db.reject_submission, sub_id, data.reason):
+    if not TOKEN.fullmatch(sub_id) or not await write(request, db.reject_submission, sub_id, data.reason):
         raise ClientError(404, "no such submission")
     return ok({"id": sub_id, "rejected": data.reason})
 
@@ -330,18 +395,18 @@ async def api_reject(request: Request) -> Response:
 async def api_revoke(request: Request) -> Response:
     require_requester(request)
     db, job_id, name = db_of(request), request.path_params["job"], request.path_params["worker"]
-    w = await run_in_threadpool(db.worker_by_name, job_id, name)
+    w = await read(request, db.worker_by_name, job_id, name)
     if w is None:
         raise ClientError(404, f"no worker '{name}' in job '{job_id}'")
-    await run_in_threadpool(db.revoke_worker, w["token"])
+    await write(request, db.revoke_worker, w["token"])
     return ok({"worker": name, "revoked": True})
 
 
 async def api_close(request: Request) -> Response:
     require_requester(request)
     db, job_id = db_of(request), request.path_params["job"]
-    await run_in_threadpool(_job_or_404, db, job_id)
-    await run_in_threadpool(db.close_job, job_id)
+    await read(request, _job_or_404, db, job_id)
+    await write(request, db.close_job, job_id)
     return ok({"job": job_id, "closed": True})
 
 
@@ -395,15 +460,15 @@ def _assignments(request: Request, db: Database, w: dict[str, Any]) -> dict[str,
 
 async def w_assignments(request: Request) -> Response:
     w = await worker_of(request)
-    return ok(await run_in_threadpool(_assignments, request, db_of(request), w))
+    return ok(await read(request, _assignments, request, db_of(request), w))
 
 
 async def w_frame(request: Request) -> Response:
     w = await worker_of(request)
     db, frame_id = db_of(request), request.path_params["frame"]
-    if not FRAME_ID.fullmatch(frame_id) or not await run_in_threadpool(db.is_assigned, w["token"], frame_id):
+    if not FRAME_ID.fullmatch(frame_id) or not await read(request, db.is_assigned, w["token"], frame_id):
         raise ClientError(404, "no such frame in your task")
-    fr = await run_in_threadpool(db.frame, frame_id)
+    fr = await read(request, db.frame, frame_id)
     assert fr is not None
     return FileResponse(fr["path"], headers=IMAGE_HEADERS)
 
@@ -433,5 +498,5 @@ def _store(db: Database, token: str, data: Any) -> tuple[str, bool]:
 async def w_submit(request: Request) -> Response:
     await worker_of(request)  # the token before the body: an unknown link costs no parsing
     data = await json_body(request)
-    sub_id, new = await run_in_threadpool(_store, db_of(request), request.path_params["token"], data)
+    sub_id, new = await write(request, _store, db_of(request), request.path_params["token"], data)
     return ok({"id": sub_id, "stored": new}, status=201 if new else 200)

@@ -12,14 +12,20 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from starlette.requests import Request
 
 from ..geometry import ENTRIES
 
 MAX_BODY = 64 * 1024
+MAX_DEPTH = 16
+"""Deepest nesting of arrays and objects a body may have (a submission needs 4)."""
+MAX_NUMBER_CHARS = 40
+"""Longest number literal a body may hold (a coordinate needs about 20)."""
 MAX_LINES_PER_ENTRY = 8
 MAX_REASON = 500
 NOT_VISIBLE = "not visible"
@@ -109,10 +115,37 @@ async def json_body(request: Request) -> Any:
             raise ClientError(413, f"request body larger than {MAX_BODY} bytes")
         chunks.append(chunk)
     raw = b"".join(chunks)
+    depth = nesting_depth(raw)
+    if depth > MAX_DEPTH:
+        raise ClientError(400, f"malformed JSON: nested {depth} deep, at most {MAX_DEPTH} allowed")
     try:
-        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, parse_int=_int, parse_float=_float)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ClientError(400, f"malformed JSON: {exc}") from None
+
+
+_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def nesting_depth(raw: bytes) -> int:
+    """How deep arrays and objects nest in JSON text ``raw`` (brackets inside strings do not count)."""
+    bare = np.frombuffer(_STRING.sub(b'""', raw), np.uint8)
+    step = np.isin(bare, (ord("["), ord("{"))).astype(np.int32) - np.isin(bare, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def _int(text: str) -> int:
+    if len(text) > MAX_NUMBER_CHARS:
+        raise ClientError(400, f"malformed JSON: a number of {len(text)} digits, at most {MAX_NUMBER_CHARS} allowed")
+    return int(text)
+
+
+def _float(text: str) -> float:
+    value = float(text) if len(text) <= MAX_NUMBER_CHARS else math.inf
+    if not math.isfinite(value):
+        raise ClientError(400, f"malformed JSON: {text[:20]}{'...' * (len(text) > 20)} is not a finite number "
+                               f"of at most {MAX_NUMBER_CHARS} characters")
+    return value
 
 
 def parse_submission(data: Any) -> SubmissionIn:
