@@ -269,3 +269,69 @@ def test_export_streams_and_bodies_have_depth_and_number_limits(tmp_path, backen
                           headers=json_headers).status_code == 404
         assert httpx.get(server.url + "/healthz").status_code == 200
     assert len(stored_ids(db)) == 20
+
+
+def _open_fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+@pytest.mark.slow
+def test_300_half_open_connections_do_not_exhaust_the_server(tmp_path):
+    """300 connections that never finish a request: /healthz still answers, and they are closed after the timeout."""
+    import socket
+
+    db = tmp_path / "slow.db"
+    make_load_job(db, 2, 1, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log", extra=("--header-timeout", "1.5")) as server:
+        assert server.proc is not None
+        base_fds = _open_fds(server.proc.pid)
+        socks = []
+        try:
+            for i in range(300):
+                s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+                if i % 2:  # half of them send part of a request head and stall (slowloris)
+                    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+                socks.append(s)
+            assert wait_for(lambda: _open_fds(server.proc.pid) >= base_fds + 250, 5.0)  # the server holds them
+            with httpx.Client(timeout=5.0) as c:
+                for _ in range(5):
+                    assert c.get(server.url + "/healthz").status_code == 200
+            # past the header timeout every stalled connection is closed by the server
+            assert wait_for(lambda: _open_fds(server.proc.pid) <= base_fds + 5, 6.0), _open_fds(server.proc.pid)
+            closed = 0
+            for s in socks:
+                s.settimeout(2.0)
+                try:
+                    closed += s.recv(1) == b""
+                except OSError:
+                    closed += 1
+            assert closed == 300
+        finally:
+            for s in socks:
+                s.close()
+        assert httpx.get(server.url + "/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_tokens_and_passwords_are_not_printed_and_files_are_private(tmp_path, backend):
+    import stat
+
+    db = tmp_path / "private.db" if backend == "sqlite" else fresh_postgres_database()
+    if backend == "sqlite":
+        make_load_job(db, 2, 1, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log") as server:
+        banner = "".join(server.banner)
+        assert server.token and len(server.token) >= 32
+        assert server.token not in banner and server.token[:6] + "..." in banner
+        r = httpx.get(server.url + "/api/jobs", headers={"Authorization": f"Bearer {server.token}"})
+        assert r.status_code == 200  # the file holds the real token
+        if backend == "postgresql":
+            password = str(db).split("://", 1)[1].split("@", 1)[0].split(":", 1)[1]
+            assert f":{password}@" not in banner and ":***@" in banner
+            files = [next(tmp_path.glob("requester-*.token"))]
+        else:
+            files = [Path(str(db) + ".token"), Path(db), Path(str(db) + "-wal")]
+        for f in files:
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    log = (tmp_path / "server.log").read_text()
+    assert server.token not in log

@@ -35,6 +35,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--write-timeout", type=float, default=10.0, metavar="SECONDS",
                    help="how long a write waits for SQLite's lock (another writer) before answering 503 with "
                         "Retry-After (default 10)")
+    p.add_argument("--max-connections", type=int, default=1000, metavar="N",
+                   help="open connections (and running requests) per process above which requests get 503 "
+                        "(default 1000)")
+    p.add_argument("--header-timeout", type=float, default=10.0, metavar="SECONDS",
+                   help="a connection that has not sent a whole request head in this time is closed (default 10)")
+    p.add_argument("--token-file", type=Path, default=None,
+                   help="where the requester token is written, mode 0600 (default: <db>.token beside a SQLite "
+                        "file, ./popup-requester.token for PostgreSQL); it is never printed in full")
     p.set_defaults(run=_run_serve)
 
     job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
@@ -133,22 +141,36 @@ def _open(target: str, must_exist: bool = True) -> Database:
 def _run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from . import serving
     from .app import SERVE_ENV, create_app
 
     if not 1 <= args.processes <= 64:
         raise InputError(None, "--processes", f"expected 1 to 64 processes, found {args.processes}")
     if not 0.05 <= args.write_timeout <= 3600:
         raise InputError(None, "--write-timeout", f"expected 0.05 to 3600 seconds, found {args.write_timeout:g}")
+    if not 0.1 <= args.header_timeout <= 600:
+        raise InputError(None, "--header-timeout", f"expected 0.1 to 600 seconds, found {args.header_timeout:g}")
+    if not 10 <= args.max_connections <= 100000:
+        raise InputError(None, "--max-connections", f"expected 10 to 100000, found {args.max_connections}")
     db = _open(args.db, must_exist=False)  # created and migrated once, before any server process starts
+    token = db.requester_token()
+    tfile = serving.token_file(args.db, args.token_file)
+    try:
+        serving.write_token(tfile, token)
+    except OSError as exc:
+        raise InputError(tfile, "", f"cannot write the requester token: {exc.strerror}") from None
+    files = serving.raise_file_limit(args.max_connections + 256)
     host = args.host
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     print(f"popup serve: database {db.shown} (schema v{db.schema_version()}), {args.processes} "
-          f"process{'es' * (args.processes > 1)}")
-    print(f"requester token: {db.requester_token()}")
-    print(f"requester page:  http://{shown}:{args.port}/requester#token={db.requester_token()}", flush=True)
-    config = {"db": args.db, "public_url": args.public_url, "submit_origins": list(args.allow_submit_to),
-              "write_wait_s": args.write_timeout}
-    options = {"host": host, "port": args.port, "log_level": "warning", "timeout_graceful_shutdown": 5}
+          f"process{'es' * (args.processes > 1)}, at most {args.max_connections} connections each "
+          f"(file limit {files})")
+    print(f"requester token: {serving.shown_token(token)} (in full in {tfile}, readable by you only)")
+    print(f"requester page:  http://{shown}:{args.port}/requester (paste the token)", flush=True)
+    os.environ[serving.HEADER_TIMEOUT_ENV] = str(args.header_timeout)
+    options: dict = {"host": host, "port": args.port, "log_level": "warning", "timeout_graceful_shutdown": 5,
+                     "http": serving.SlowClientGuard, "limit_concurrency": args.max_connections,
+                     **serving.UVICORN_LIMITS}
     if args.processes == 1:
         app = create_app(args.db, public_url=args.public_url, submit_origins=tuple(args.allow_submit_to),
                          write_wait_s=args.write_timeout)
@@ -156,9 +178,10 @@ def _run_serve(args: argparse.Namespace) -> int:
         uvicorn.run(app, **options)
         return 0
     db.close()
-    os.environ[SERVE_ENV] = json.dumps(config)  # each process builds its own app (and pool) from this
-    uvicorn.run("popup.annotate.app:app_from_environment", factory=True, workers=args.processes,
-                **options)
+    os.environ[SERVE_ENV] = json.dumps({"db": args.db, "public_url": args.public_url,
+                                        "submit_origins": list(args.allow_submit_to),
+                                        "write_wait_s": args.write_timeout})  # each process builds its own app
+    uvicorn.run("popup.annotate.app:app_from_environment", factory=True, workers=args.processes, **options)
     return 0
 
 

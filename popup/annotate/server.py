@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,19 +36,26 @@ class ServerProcess:
         self.log = log
         self.proc: subprocess.Popen | None = None
         self.token: str | None = None
+        self.banner: list[str] = []
 
     def start(self, timeout: float = 20.0) -> ServerProcess:
         out = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 (the child keeps it)
+        extra = self.extra
+        if self.db.startswith(("postgres://", "postgresql://")) and "--token-file" not in extra:
+            # not ./popup-requester.token: beside the log, or in a folder of its own
+            folder = self.log.parent if self.log else Path(tempfile.mkdtemp(prefix="popup-serve-"))
+            extra = (*extra, "--token-file", str(folder / f"requester-{self.port}.token"))
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "popup.cli", "serve", "--db", self.db, "--host", "127.0.0.1",
-             "--port", str(self.port), *self.extra], stdout=subprocess.PIPE, stderr=out,
+             "--port", str(self.port), *extra], stdout=subprocess.PIPE, stderr=out,
             env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
         assert self.proc.stdout is not None
         deadline = time.monotonic() + timeout
-        for _ in range(3):
-            line = self.proc.stdout.readline().decode()
-            if line.startswith("requester token:"):
-                self.token = line.split(":", 1)[1].strip()
+        self.banner = [self.proc.stdout.readline().decode() for _ in range(3)]
+        for line in self.banner:
+            m = re.match(r"requester token: \S+ \(in full in (.+), readable by you only\)$", line.strip())
+            if m:
+                self.token = Path(m.group(1)).read_text().strip()
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"popup serve exited with code {self.proc.returncode}")
