@@ -17,6 +17,12 @@ based on:
 
 States without a pose are NaN in the arrays and ``null`` in the file; no state
 is ever dropped.
+
+A ``pf`` track may also carry the filter's per-frame Gaussian summaries
+(:class:`FilterSummary`), and the tracks the camera's focal length with its std
+and the transition model (:class:`TracksPosterior`): everything
+:func:`popup.estimators.posterior.joint_samples` needs to draw joint samples of
+whole trajectories, exactly for the filter's model, as many as a scene wants.
 """
 
 from __future__ import annotations
@@ -43,6 +49,27 @@ WITH_POSE = (OK, PREDICTED)
 """Statuses whose state has numbers."""
 
 
+class FilterSummary(NamedTuple):
+    """The ``pf`` forward pass of one target, frame by frame (all of its frames): the filtered mean
+    ``(K, 6)`` and covariance ``(K, 6, 6)`` of ``[x, y, z, vx, vy, vz]`` [m, m/s] in the camera frame,
+    the axial (mod pi) filtered yaw ``(K,)`` [rad] and its variance ``(K,)`` [rad^2], at ``times (K,)`` [s]."""
+
+    times: NDArray[np.float64]
+    mean: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    yaw: NDArray[np.float64]
+    yaw_var: NDArray[np.float64]
+
+
+class TracksPosterior(NamedTuple):
+    """The camera hypotheses every track's samples share: the focal length and its std [px] (std 0: known),
+    and the transition model's parameters (:data:`popup.estimators.posterior.TRANSITION_FIELDS`)."""
+
+    f: float | None
+    f_std: float
+    transition: dict[str, Any]
+
+
 class Track(NamedTuple):
     """One target's states over its frames.
 
@@ -62,6 +89,8 @@ class Track(NamedTuple):
     heading: str | None = None
     """What fixed the front/back ambiguity of ``yaw``: ``"front answers"`` (the workers said which end
     of the length lines is the front), or None (not fixed here: a scene builder resolves it from world motion)."""
+    posterior: FilterSummary | None = None
+    """The filter's summaries for joint samples (``pf`` only), None when the estimator keeps none."""
 
     @property
     def ok(self) -> NDArray[np.bool_]:
@@ -82,6 +111,7 @@ class Tracks(NamedTuple):
     camera: Camera
     tracks: tuple[Track, ...]
     format: str = "popup.tracks/1"
+    posterior: TracksPosterior | None = None
 
     def by_target(self) -> dict[str, Track]:
         return {t.target: t for t in self.tracks}
@@ -107,15 +137,24 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
                 state["std"] = None
             state["lines_used"] = int(t.lines_used[i])
             states.append(state)
-        out_tracks.append({"target": t.target, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions))),
-                           **({"heading": t.heading} if t.heading is not None else {}), "states": states})
-    return {
+        doc: dict[str, Any] = {"target": t.target, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions))),
+                               **({"heading": t.heading} if t.heading is not None else {}), "states": states}
+        if t.posterior is not None:
+            p = t.posterior
+            doc["posterior"] = {"times": p.times.tolist(), "mean": p.mean.tolist(), "cov": p.cov.tolist(),
+                                "yaw": p.yaw.tolist(), "yaw_var": p.yaw_var.tolist()}
+        out_tracks.append(doc)
+    out = {
         "format": tracks.format,
         "method": tracks.method,
         "params": tracks.params,
         "camera": {"f": _num(cam.f), "cx": cam.cx, "cy": cam.cy, "image_size": [cam.width, cam.height]},
         "tracks": out_tracks,
     }
+    if tracks.posterior is not None:
+        tp = tracks.posterior
+        out["posterior"] = {"f": tp.f, "f_std": _num(tp.f_std), "transition": tp.transition}
+    return out
 
 
 def save_tracks(tracks: Tracks, path: str | Path) -> None:
@@ -172,9 +211,38 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
         heading = hd.str() if hd is not None else None
         if heading not in (None, FRONT_ANSWERS):
             raise hd.fail(f"expected '{FRONT_ANSWERS}' or null, found '{heading}'")  # type: ignore[union-attr]
-        tracks.append(Track(td["target"].str(), dims, frames, times, states, std, tuple(status), used, heading))
+        pd = td.get("posterior")
+        summary = _parse_summary(pd, n) if pd is not None else None
+        tracks.append(Track(td["target"].str(), dims, frames, times, states, std, tuple(status), used, heading,
+                            summary))
     params = doc.get("params") or {}
-    return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"])
+    tp = root.get("posterior")
+    posterior = None
+    if tp is not None:
+        fv, sv, trans = tp.get("f"), tp.get("f_std"), tp["transition"]
+        if not isinstance(trans.value, dict):
+            raise trans.fail("expected an object")
+        posterior = TracksPosterior(None if fv is None else fv.number(positive=True),
+                                    math.nan if sv is None else sv.number(nonnegative=True), dict(trans.value))
+    return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"],
+                  posterior=posterior)
+
+
+def _parse_summary(pd: JsonDoc, n: int) -> FilterSummary:
+    """A track's ``posterior`` block: ``n`` frames of the filter's summaries, checked for shape and finiteness."""
+    shapes = {"times": (n,), "mean": (n, 6), "cov": (n, 6, 6), "yaw": (n,), "yaw_var": (n,)}
+    arrays = {}
+    for name, shape in shapes.items():
+        try:
+            a = np.array(pd[name].value, dtype=float)
+        except (TypeError, ValueError):
+            raise pd[name].fail("expected numbers") from None
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise pd[name].fail(f"expected finite numbers of shape {shape} (one per state)")
+        arrays[name] = a
+    if np.any(arrays["yaw_var"] < 0) or np.any(np.diagonal(arrays["cov"], axis1=1, axis2=2) < 0):
+        raise pd.fail("expected non-negative variances")
+    return FilterSummary(**arrays)
 
 
 def load_tracks(path: str | Path, family: str = "popup.tracks") -> Tracks:

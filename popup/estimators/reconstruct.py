@@ -22,13 +22,26 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
-from ..tracks import FRONT_ANSWERS, OK, PREDICTED, UNDERDETERMINED, UNOBSERVED, WITH_POSE, Track, Tracks, save_tracks
+from ..tracks import (
+    FRONT_ANSWERS,
+    OK,
+    PREDICTED,
+    UNDERDETERMINED,
+    UNOBSERVED,
+    WITH_POSE,
+    FilterSummary,
+    Track,
+    Tracks,
+    TracksPosterior,
+    save_tracks,
+)
 from .baseline import BaselineConfig, fit_frame
 from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
 from .observations import FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
-from .pf import PFConfig, estimate_target, focal_search
+from .pf import PFConfig, estimate_target, focal_search, forward
+from .posterior import TRANSITION_FIELDS, summary_of
 
 
 class Reconstruction(NamedTuple):
@@ -73,11 +86,13 @@ class Problem(NamedTuple):
 
 
 class Estimates(NamedTuple):
-    """Per target: states ``(n, 5)``, std ``(n, 5)``, ok ``(n,)``; the shared focal length and its std [px]."""
+    """Per target: states ``(n, 5)``, std ``(n, 5)``, ok ``(n,)``; the shared focal length and its std [px];
+    per target the filter's summaries for joint samples (None: the estimator keeps none)."""
 
     per_target: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     f: float | None
     f_std: float
+    summaries: list[FilterSummary | None] | None = None
 
 
 def _baseline(problem: Problem, cfg: BaselineConfig) -> Estimates:
@@ -121,14 +136,29 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
                 bar.update(len(usable))
     n_frames = len(problem.observations[0][1]) if problem.observations else 0
     out = []
+    summaries: list[FilterSummary | None] = []
     with _progress(len(problem.observations) * n_frames, problem.progress, "pf") as bar:
         for i, (target, obs) in enumerate(problem.observations):
             rng = np.random.default_rng([problem.seed, i])
             est = estimate_target(obs, target.dimensions, f_use, problem.cx, problem.cy, cfg, rng, problem.kernels,
                                   f_std)
             out.append((est.states, est.std, est.ok))
+            summaries.append(_summary(obs, target, f_use, problem, cfg, i) if est.ok.any() else None)
             bar.update(n_frames)
-    return Estimates(out, f_use, f_std)
+    return Estimates(out, f_use, f_std, summaries)
+
+
+def _summary(obs: list[FrameLines], target: Target, f: float | None, problem: Problem, cfg: PFConfig,
+             i: int) -> FilterSummary | None:
+    """The forward pass :func:`estimate_target` ran, run again from the same seed (it draws the same
+    random numbers first, so it is the same pass): its summaries are what joint samples need.  This
+    doubles the final pass's cost until :class:`~popup.estimators.pf.TargetEstimate` returns its pass.
+    Only for the smoothed constant-velocity model on a level camera, which the samples are exact for."""
+    if not cfg.smoother or f is None:
+        return None
+    fp = forward(obs, target.dimensions, f, problem.cx, problem.cy, cfg.particles, cfg,
+                 np.random.default_rng([problem.seed, i]), problem.kernels)
+    return summary_of(fp, np.array([o.time for o in obs]))
 
 
 class Estimator(NamedTuple):
@@ -188,7 +218,8 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
     times = np.array([fr.time for fr in ann.video.frames])
     f_est = est.f if est.f is not None else np.nan
-    for (target, obs), (states, std, ok) in zip(problem.observations, est.per_target):
+    summaries = est.summaries or [None] * len(est.per_target)
+    for (target, obs), (states, std, ok), summary in zip(problem.observations, est.per_target, summaries):
         lines = np.array([len(o.entries) for o in obs], dtype=np.int64)
         status = honest_status(ok, lines)
         pose = np.isin(status, WITH_POSE)
@@ -199,14 +230,19 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
                             answered_lines([s for s in clean.submissions if s.target == target.id], frames))
         states = apply_front_answers(states, votes)
         tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(pose[:, None], std, np.nan),
-                            tuple(str(s) for s in status), lines, FRONT_ANSWERS if np.any(votes) else None))
+                            tuple(str(s) for s in status), lines, FRONT_ANSWERS if np.any(votes) else None,
+                            summary))
     f_shared = est.f
     if f_shared is None:
         # Per-frame estimates of f (baseline, paper-pf, pf without a shared f): report their median.
         fs = np.concatenate([states[ok, 4] for states, _, ok in est.per_target]) if est.per_target else np.array([])
         f_shared = float(np.median(fs)) if len(fs) else np.nan
     camera = Camera(float(f_shared), ann.camera.cx, ann.camera.cy, W, H)
-    return Reconstruction(Tracks(method, params, camera, tuple(tracks)), report)
+    posterior = None
+    if any(s is not None for s in summaries) and est.f is not None:
+        posterior = TracksPosterior(float(est.f), float(est.f_std),
+                                    {k: getattr(cfg, k) for k in TRANSITION_FIELDS})
+    return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior), report)
 
 
 def honest_status(estimated: NDArray[np.bool_], lines_used: NDArray[np.int64]) -> NDArray[np.str_]:

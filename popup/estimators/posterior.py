@@ -1,0 +1,128 @@
+"""Joint posterior samples of whole trajectories, exact for the ``pf`` filter's model.
+
+The filter (:mod:`popup.estimators.pf`) summarises each frame's particle cloud by a Gaussian of
+``[x, y, z, vx, vy, vz]`` (its mode's mean and covariance) and an axial Gaussian of the yaw, and
+smooths them with the linear constant-velocity transition ``(F, Q)`` (:func:`~popup.estimators.pf.transition`,
+Rauch-Tung-Striebel).  Forward-filtering backward-sampling over the same summaries draws whole
+trajectories from the very distribution the smoother's means and covariances describe:
+
+    x_{K-1} ~ N(m_{K-1}, P_{K-1}),
+    x_k | x_{k+1} ~ N(m_k + J_k (x_{k+1} - F m_k), P_k - J_k F P_k),  J_k = P_k F^T (F P_k F^T + Q)^-1,
+
+and the yaw likewise under its random walk (``yaw_sigma``).  The samples' marginal mean and covariance
+are the smoother's, and their frame-to-frame correlation is the model's, so a sampled car that is too
+far at one frame stays too far at the next (a per-state std cannot say that).
+
+Every target of a video shares the camera: sample ``k`` of every vehicle is drawn under one focal
+length ``f_k ~ N(f, f_std)`` (a box of known size seen in a fixed image scales with ``f``, so its
+camera-frame position is multiplied by ``f_k / f``).  The ground attitude of a static camera is shared
+in the same way by the scene builder (:mod:`popup.scene_builder.builder`), from each sample's boxes.
+:func:`joint_samples` is the entry point.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..tracks import FilterSummary, Tracks
+from .pf import LINEAR, ForwardPass, PFConfig, rts_smooth, transition
+
+TRANSITION_FIELDS = ("motion", "accel_sigma", "vertical_accel_sigma", "walk_sigma", "y_sigma", "yaw_sigma")
+"""The :class:`~popup.estimators.pf.PFConfig` fields the transition (and so the sampler) depends on."""
+
+
+def motion_config(params: dict) -> PFConfig:
+    """The transition's configuration from a ``tracks.json`` posterior block's ``transition`` (defaults elsewhere)."""
+    return PFConfig(**{k: params[k] for k in TRANSITION_FIELDS if k in params})
+
+
+def summary_of(fp: ForwardPass, times: NDArray) -> FilterSummary:
+    """What a forward pass leaves for sampling: its per-frame Gaussian summaries."""
+    return FilterSummary(np.asarray(times, float), fp.mean.copy(), fp.cov.copy(), fp.yaw.copy(), fp.yaw_var.copy())
+
+
+def smoothed(summary: FilterSummary, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The RTS smoother's means ``(K, 6)``, covariances ``(K, 6, 6)``, yaw ``(K,)`` and its variance."""
+    K = len(summary.times)
+    fp = ForwardPass(summary.mean, summary.cov, summary.yaw, summary.yaw_var, np.zeros((K, 8)), np.zeros((K, 2)), ())
+    return rts_smooth(fp, summary.times, config)
+
+
+def _gaussian(mean: NDArray, cov: NDArray, rng: np.random.Generator) -> NDArray:
+    """Rows ``mean (n, d)`` plus draws of ``N(0, cov)``: the symmetric square root, robust to a
+    covariance that round-off left a little indefinite."""
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    root = v * np.sqrt(np.maximum(w, 0.0))
+    return mean + rng.standard_normal(mean.shape) @ root.T
+
+
+def sample_trajectories(summary: FilterSummary, config: PFConfig, n: int,
+                        rng: np.random.Generator) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``n`` joint draws of one target's whole trajectory: ``(n, K, 6)`` linear states and ``(n, K)``
+    unwrapped axial yaw [rad] (forward-filtering backward-sampling)."""
+    K = len(summary.times)
+    m, P = summary.mean, summary.cov
+    x = np.empty((n, K, LINEAR))
+    x[:, -1] = _gaussian(np.repeat(m[-1][None], n, 0), P[-1], rng)
+    yaw_f = np.unwrap(summary.yaw * 2.0) / 2.0
+    yv = summary.yaw_var
+    yaw = np.empty((n, K))
+    yaw[:, -1] = yaw_f[-1] + np.sqrt(yv[-1]) * rng.standard_normal(n)
+    for k in range(K - 2, -1, -1):
+        dt = max(summary.times[k + 1] - summary.times[k], 1e-3)
+        F, Q = transition(dt, config)
+        # pinv, as the smoother: a frame before the first with lines has a flat (1e6) covariance.
+        J = P[k] @ F.T @ np.linalg.pinv(F @ P[k] @ F.T + Q)
+        mean = m[k] + (x[:, k + 1] - F @ m[k]) @ J.T
+        x[:, k] = _gaussian(mean, P[k] - J @ F @ P[k], rng)
+        g = yv[k] / (yv[k] + config.yaw_sigma**2 * dt)
+        yaw[:, k] = yaw_f[k] + g * (yaw[:, k + 1] - yaw_f[k]) + np.sqrt(max(yv[k] * (1 - g), 0.0)) * \
+            rng.standard_normal(n)
+    return x, yaw
+
+
+class JointSamples(NamedTuple):
+    """``n`` joint samples of every track of a video: per target, states ``(n, K, 5)`` in
+    :data:`popup.tracks.STATE_FIELDS` order (camera frame, NaN where the track has no pose), and the
+    focal length ``f (n,)`` [px] each sample was drawn under."""
+
+    states: dict[str, NDArray[np.float64]]
+    f: NDArray[np.float64]
+    seed: int
+
+
+def joint_samples(tracks: Tracks, n: int, seed: int) -> JointSamples:
+    """``n`` joint posterior samples of every track that carries the filter's summaries (seeded).
+
+    A sample's yaw keeps the track's choice of front (front answers, travel): it is the track's yaw plus
+    the sampled axial deviation from the smoothed axial yaw.  Tracks without a posterior are left out.
+    """
+    if n < 1:
+        raise ValueError(f"expected at least one sample, found {n}")
+    post = tracks.posterior
+    if post is None:
+        return JointSamples({}, np.full(n, tracks.camera.f), seed)
+    config = motion_config(post.transition)
+    f = float(post.f) if post.f is not None else float(tracks.camera.f)
+    f_std = float(post.f_std) if np.isfinite(post.f_std) else 0.0
+    f_k = f + f_std * np.random.default_rng([seed, 0]).standard_normal(n)
+    f_k = np.maximum(f_k, 1.0)
+    out = {}
+    for i, tr in enumerate(tracks.tracks):
+        if tr.posterior is None:
+            continue
+        x, yaw = sample_trajectories(tr.posterior, config, n, np.random.default_rng([seed, 1, i]))
+        _, _, yaw_s, _ = smoothed(tr.posterior, config)
+        states = np.full((n, len(tr.frames), 5), np.nan)
+        pose = tr.has_pose
+        states[:, :, :3] = x[:, :, :3] * (f_k / f)[:, None, None]
+        # The axial deviation (mod pi, about 0) on top of the track's resolved yaw.
+        dev = np.mod(yaw - yaw_s + np.pi / 2, np.pi) - np.pi / 2
+        states[:, :, 3] = tr.states[None, :, 3] + dev
+        states[:, :, 4] = f_k[:, None]
+        states[:, ~pose] = np.nan
+        out[tr.target] = states
+    return JointSamples(out, f_k, seed)
