@@ -335,3 +335,161 @@ def test_tokens_and_passwords_are_not_printed_and_files_are_private(tmp_path, ba
             assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
     log = (tmp_path / "server.log").read_text()
     assert server.token not in log
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _nginx_config(tmp: Path, https_port: int, http_port: int, upstream_port: int) -> Path:
+    """docs/deploy/nginx-popup.conf on loopback ports with a self-signed certificate, under a test-made nginx.conf."""
+    site = (REPO / "docs" / "deploy" / "nginx-popup.conf").read_text()
+    for old, new in (("listen 443 ssl;", f"listen 127.0.0.1:{https_port} ssl;"),
+                     ("listen 80;", f"listen 127.0.0.1:{http_port};"),
+                     ("server 127.0.0.1:8000;", f"server 127.0.0.1:{upstream_port};"),
+                     ("/etc/letsencrypt/live/annotate.example.org/fullchain.pem", str(tmp / "cert.pem")),
+                     ("/etc/letsencrypt/live/annotate.example.org/privkey.pem", str(tmp / "key.pem")),
+                     ("annotate.example.org", "127.0.0.1")):
+        assert old in site, old
+        site = site.replace(old, new)
+    (tmp / "site.conf").write_text(site)
+    user = "user root root;\n" if os.geteuid() == 0 else ""
+    main = (f"{user}daemon off;\nworker_processes 1;\npid {tmp}/nginx.pid;\nerror_log {tmp}/error.log warn;\n"
+            f"events {{ worker_connections 512; }}\nhttp {{\n  access_log {tmp}/access.log;\n"
+            + "".join(f"  {k}_temp_path {tmp}/{k};\n" for k in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
+            + f"  include {tmp}/site.conf;\n}}\n")
+    (tmp / "nginx.conf").write_text(main)
+    return tmp / "nginx.conf"
+
+
+@pytest.mark.slow
+def test_worker_flow_over_https_through_the_documented_nginx(tmp_path):
+    import shutil
+    import ssl
+    import subprocess
+
+    from popup.annotate.server import free_port
+    from popup.annotations import parse_annotations
+
+    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+    if nginx is None:
+        pytest.skip("nginx is not installed (apt-get install nginx-light)")
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(tmp_path / "key.pem"),
+                    "-out", str(tmp_path / "cert.pem")], check=True, capture_output=True)
+    db = tmp_path / "tls.db"
+    _, tokens = make_load_job(db, 2, 2, tmp_path / "frames")
+    https_port, http_port = free_port(), free_port()
+    public = f"https://127.0.0.1:{https_port}"
+    with ServerProcess(db, log=tmp_path / "server.log", extra=("--public-url", public)) as server:
+        conf = _nginx_config(tmp_path, https_port, http_port, server.port)
+        check = subprocess.run([nginx, "-t", "-c", str(conf), "-p", str(tmp_path)], capture_output=True, text=True)
+        assert check.returncode == 0, check.stderr
+        proxy = subprocess.Popen([nginx, "-c", str(conf), "-p", str(tmp_path)], stderr=subprocess.PIPE)
+        try:
+            with httpx.Client(verify=ssl.create_default_context(cafile=tmp_path / "cert.pem"), timeout=10.0) as c:
+                assert wait_for(lambda: _up(c, public + "/healthz"), 10.0)
+                auth = {"Authorization": f"Bearer {server.token}"}
+                links = c.get(public + "/api/jobs/load/workers", headers=auth).json()["workers"]
+                link = links[0]["link"]
+                assert link.startswith(public + "/task/")  # the configured public URL, through the proxy
+                page = c.get(link)
+                assert page.status_code == 200 and "frame-ancestors 'none'" in page.headers["content-security-policy"]
+                assert page.headers["strict-transport-security"].startswith("max-age=")
+                task = c.get(link + "/api/assignments").json()
+                a = task["assignments"][0]
+                img = c.get(f"{link}/api/frames/{a['frame']}")
+                assert img.status_code == 200 and img.content[:4] == b"\x89PNG"
+                import random
+
+                from popup.annotate.loadgen import submission
+
+                body = submission(a["frame"], a["target"], random.Random(1), tuple(task["image_size"]))
+                assert c.post(link + "/api/submissions", json=body).status_code == 201
+                assert c.post(link + "/api/submissions", json=body).json() == {"id": body["id"], "stored": False}
+                # nginx refuses an oversized body before popup sees it
+                assert c.post(link + "/api/submissions", content=b"x" * 100_000,
+                              headers={"Content-Type": "application/json"}).status_code == 413
+                doc = c.get(public + "/api/jobs/load/annotations", headers=auth).json()
+                assert [s.worker for s in parse_annotations(doc, None).submissions] == [links[0]["name"]]
+            # plain HTTP is only a redirect to HTTPS
+            r = httpx.get(f"http://127.0.0.1:{http_port}/task/x")
+            assert r.status_code == 301 and r.headers["location"].startswith("https://127.0.0.1")
+        finally:
+            proxy.terminate()
+            proxy.wait(10)
+    assert stored_ids(db) == [body["id"]]
+
+
+def _up(client: httpx.Client, url: str) -> bool:
+    try:
+        return client.get(url).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+@pytest.mark.slow
+def test_sqlite_backup_while_serving_and_restore(tmp_path, capsys):
+    """``popup job backup`` copies a live database under load; the copy, served, holds what was stored by then."""
+    import sqlite3
+
+    from popup.cli import main
+
+    db = tmp_path / "live.db"
+    _, tokens = make_load_job(db, 40, 2, tmp_path / "frames")
+    backup = tmp_path / "backup.db"
+    with ServerProcess(db, log=tmp_path / "server.log") as server:
+        result = LoadResult()
+        load = threading.Thread(target=lambda: asyncio.run(run_load(server.url, list(tokens.values()),
+                                                                    time_limit=60.0, result=result)))
+        load.start()
+        assert wait_for(lambda: len(result.acknowledged) >= 20, 30.0)
+        acked_before = set(result.acknowledged)
+        assert main(["job", "backup", "--db", str(db), "--out", str(backup)]) == 0
+        load.join(90)
+        assert not load.is_alive()
+        assert main(["job", "backup", "--db", str(db), "--out", str(backup)]) == 2  # no silent overwrite
+    out = capsys.readouterr()
+    assert "already exists" in out.err
+    assert oct(backup.stat().st_mode & 0o777) == "0o600"
+    con = sqlite3.connect(backup)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con.close()
+    at_backup = set(stored_ids(backup))
+    assert acked_before <= at_backup <= result.acknowledged  # a consistent moment of the live database
+    assert len(result.acknowledged) == 80 and len(at_backup) < 80
+    # restore: the copy put in place of a database, served: the export holds what the copy holds
+    restored = tmp_path / "restored.db"
+    restored.write_bytes(backup.read_bytes())
+    with ServerProcess(restored, log=tmp_path / "restored.log") as server:
+        auth = {"Authorization": f"Bearer {server.token}"}
+        subs = httpx.get(server.url + "/api/jobs/load/submissions", headers=auth).json()["submissions"]
+        assert {s["id"] for s in subs} == at_backup
+        # and it takes the rest of the work: the workers' retries land in the restored database
+        rest = asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0))
+        assert rest.rejected == 0
+    assert set(stored_ids(restored)) >= at_backup and len(stored_ids(restored)) == 80
+
+
+@pytest.mark.slow
+def test_postgres_pg_dump_and_restore(tmp_path):
+    """The documented pg_dump -Fc / pg_restore round trip, served afterwards."""
+    import shutil
+    import subprocess
+
+    if shutil.which("pg_dump") is None:
+        pytest.skip("pg_dump is not installed")
+    url = fresh_postgres_database()
+    _, tokens = make_load_job(url, 10, 2, tmp_path / "frames")
+    with ServerProcess(url, log=tmp_path / "server.log") as server:
+        asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0))
+    before = sorted(stored_ids(url))
+    assert len(before) == 20
+    dump = tmp_path / "popup.dump"
+    subprocess.run(["pg_dump", "-Fc", "--no-owner", "-f", str(dump), url], check=True, capture_output=True)
+    target = fresh_postgres_database()
+    subprocess.run(["pg_restore", "--no-owner", "--exit-on-error", "-d", target, str(dump)], check=True,
+                   capture_output=True)
+    with ServerProcess(target, log=tmp_path / "restored.log") as server:
+        auth = {"Authorization": f"Bearer {server.token}"}
+        subs = httpx.get(server.url + "/api/jobs/load/submissions", headers=auth).json()["submissions"]
+    assert sorted(s["id"] for s in subs) == before

@@ -122,6 +122,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     cl.add_argument("job")
     cl.set_defaults(run=_run_close)
 
+    bk = jsub.add_parser("backup", help="copy a SQLite database while the server runs (SQLite's online backup)")
+    bk.add_argument("--db", default="popup.db")
+    bk.add_argument("--out", type=Path, required=True, help="the copy (a new file, mode 0600)")
+    bk.add_argument("--force", action="store_true", help="replace an existing --out")
+    bk.set_defaults(run=_run_backup)
+
     ls = jsub.add_parser("list", help="list the jobs in a database")
     ls.add_argument("--db", default="popup.db")
     ls.set_defaults(run=_run_list)
@@ -408,6 +414,47 @@ def _run_close(args: argparse.Namespace) -> int:
     db, _ = _job_of(args)
     db.close_job(args.job)
     print(f"job {args.job} is closed: no more work is accepted")
+    return 0
+
+
+def _run_backup(args: argparse.Namespace) -> int:
+    """A consistent copy through SQLite's online backup API (writers are not stopped), checked, then renamed in."""
+    import sqlite3
+
+    if args.db.startswith(("postgres://", "postgresql://")):
+        raise InputError(None, "--db", "back up PostgreSQL with pg_dump -Fc (see docs/DEPLOY.md)")
+    db = _open(args.db)
+    out: Path = args.out
+    if out.exists() and not args.force:
+        raise InputError(out, "", "already exists (give --force to replace it)")
+    if out.exists() and not out.is_file():
+        raise InputError(out, "", "exists and is not a file")
+    if not out.parent.is_dir():
+        raise InputError(out, "", "its folder does not exist")
+    if out.resolve() == Path(args.db).resolve():
+        raise InputError(out, "", "is the database itself")
+    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    try:
+        src = sqlite3.connect(args.db, timeout=30.0)
+        dst = sqlite3.connect(tmp)
+        try:
+            src.backup(dst, pages=1024, sleep=0.005)  # a step at a time: writers get the lock in between
+            check = dst.execute("PRAGMA integrity_check").fetchone()[0]
+            dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
+            jobs, n = (dst.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("jobs", "submissions"))
+        finally:
+            dst.close()
+            src.close()
+        if check != "ok":
+            raise InputError(out, "", f"the copy fails SQLite's integrity check: {check}")
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    db.close()
+    print(f"wrote {out}: {jobs} job{'s' * (jobs != 1)}, {n} submissions (integrity ok; restore: stop "
+          f"the server, copy it over the database, remove the database's -wal and -shm files, start the server)")
     return 0
 
 
