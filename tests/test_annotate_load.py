@@ -1,4 +1,4 @@
-"""Load over loopback: 200 concurrent simulated workers; then SIGKILL of the server mid-load and a restart."""
+"""Load over loopback (slow, bounded): 200 concurrent workers; SIGKILL mid-load and a restart; the bench client."""
 
 from __future__ import annotations
 
@@ -7,8 +7,12 @@ import sqlite3
 import threading
 import time
 
-from popup.annotate.loadgen import LoadResult, make_load_job, run_load
+import pytest
+
+from popup.annotate.loadgen import LoadResult, make_load_job, run_light_load, run_load
 from popup.annotate.server import ServerProcess
+
+pytestmark = pytest.mark.slow
 
 WORKERS, FRAMES = 200, 3
 
@@ -72,3 +76,15 @@ def test_sigkill_mid_load_then_restart(tmp_path):
                       "GROUP BY 1, 2, 3 HAVING c > 1)").fetchone()[0]
     con.close()
     assert dup == 0
+
+
+def test_light_bench_client_counts_what_is_stored(tmp_path):
+    """The bench's raw-HTTP client: every submission it counts as acknowledged is stored, once (two processes)."""
+    db = tmp_path / "light.db"
+    _, tokens = make_load_job(db, 30, 2, tmp_path / "frames")
+    with ServerProcess(db, log=tmp_path / "server.log", extra=("--processes", "2")) as server:
+        result = run_light_load(server.url, list(tokens.values()), time_limit_s=60.0)
+    assert result.failed == 0
+    assert len(result.fetch_s) == 30 * 3 and len(result.submit_s) == 30 * 2
+    ids = stored_ids(db)
+    assert sorted(ids) == sorted(result.acknowledged) and len(set(ids)) == 60

@@ -30,7 +30,11 @@ answer; absent: not sure), exported as is; "not visible in this frame" is export
 ``"visible": false`` with no crop and no lines.
 
 A rejected request stores nothing and gets a 4xx with ``{"error": message}``
-(:mod:`popup.annotate.validation` says what is accepted).  A submission
+(:mod:`popup.annotate.validation` says what is accepted).  When the database
+cannot answer in time (another writer holds SQLite's lock past
+``--write-timeout``, a PostgreSQL connection was lost mid-write) the answer is
+a 503 with ``Retry-After``: nothing was stored, and the same request may be
+sent again.  The export streams.  A submission
 carries a client-made ``id``: the same id again is answered ``200`` with
 ``"stored": false`` and is not stored twice.
 """

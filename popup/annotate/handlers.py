@@ -14,6 +14,7 @@ import hmac
 import html
 import json
 import re
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
@@ -47,6 +48,8 @@ FRAME_ID = re.compile(r"[0-9a-f]{1,32}")
 
 Handler = Callable[[Request], Awaitable[Response]]
 
+TOUCH_EVERY_S = 20.0
+"""A worker's last activity is recorded at most this often (a task fetch in between writes nothing)."""
 READ_THREADS = 24
 """Threads for reads (health checks, task fetches, frames, exports) in one server process."""
 WRITE_THREADS = 6
@@ -439,8 +442,10 @@ def _assignments(request: Request, db: Database, w: dict[str, Any]) -> dict[str,
     assert job is not None
     platform = _platform(request)
     preview = platform.get("assignmentId") == PREVIEW
-    if not preview:
-        db.touch_worker(w["token"], {k: v for k, v in platform.items() if k != "turkSubmitTo"} or None)
+    ids = {k: v for k, v in platform.items() if k != "turkSubmitTo"} or None
+    stale = w["last_seen"] is None or time.time() - w["last_seen"] >= TOUCH_EVERY_S
+    if not preview and (stale or (ids and w["platform"] is None)):  # a write only when there is news
+        db.touch_worker(w["token"], ids, every_s=TOUCH_EVERY_S)
     targets = {t["id"]: t for t in db.targets(w["job_id"])}
     pres = presence(db, w["job_id"])
     asked = [a for a in db.assignments(w["token"]) if pres[(a["target"], a["frame"])]["state"] not in ABSENT]

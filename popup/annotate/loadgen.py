@@ -132,3 +132,122 @@ async def run_load(url: str, tokens: list[str], time_limit: float = 60.0, seed: 
                                for i, t in enumerate(tokens)))
     result.elapsed = time.monotonic() - t0
     return result
+
+
+# --- a light client for benchmarks: raw HTTP/1.1 over asyncio streams, one keep-alive connection per worker ----
+
+@dataclass
+class LightResult:
+    """Latencies [s] of task fetches and submissions, acknowledged ids, and retried requests."""
+
+    fetch_s: list[float] = field(default_factory=list)
+    submit_s: list[float] = field(default_factory=list)
+    acknowledged: list[str] = field(default_factory=list)
+    retries: int = 0
+    failed: int = 0
+
+
+class _Connection:
+    """One keep-alive HTTP/1.1 connection; reconnects when the server closes it."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, path: str, body: bytes | None = None) -> tuple[int, bytes]:
+        head = f"{method} {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n"
+        if body is not None:
+            head += f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
+        data = head.encode() + b"\r\n" + (body or b"")
+        for attempt in (0, 1):  # a keep-alive connection the server closed meanwhile: once more on a new one
+            try:
+                if self.writer is None:
+                    self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+                assert self.reader is not None
+                self.writer.write(data)
+                status_line = await self.reader.readline()
+                if not status_line:
+                    raise ConnectionError("closed")
+                status = int(status_line.split()[1])
+                length, close = 0, False
+                while (line := await self.reader.readline()) not in (b"\r\n", b""):
+                    k, _, v = line.decode("latin-1").partition(":")
+                    if k.lower() == "content-length":
+                        length = int(v)
+                    elif k.lower() == "connection" and v.strip().lower() == "close":
+                        close = True
+                payload = await self.reader.readexactly(length)
+                if close:
+                    await self.close()
+                return status, payload
+            except (ConnectionError, asyncio.IncompleteReadError, OSError):
+                await self.close()
+                if attempt:
+                    raise
+        raise AssertionError("unreachable")
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.reader = self.writer = None
+
+
+async def _light_worker(host: str, port: int, token: str, result: LightResult, deadline: float, seed: int) -> None:
+    import json
+
+    rng = random.Random(seed)
+    con = _Connection(host, port)
+
+    async def call(method: str, path: str, body: bytes | None, into: list[float]) -> tuple[int, bytes] | None:
+        while time.monotonic() < deadline:
+            t0 = time.perf_counter()
+            try:
+                status, payload = await con.request(method, path, body)
+            except (ConnectionError, asyncio.IncompleteReadError, OSError):
+                result.retries += 1
+                await asyncio.sleep(0.05)
+                continue
+            if status == 503:
+                result.retries += 1
+                await asyncio.sleep(0.05)
+                continue
+            into.append(time.perf_counter() - t0)
+            return status, payload
+        return None
+
+    try:
+        got = await call("GET", f"/task/{token}/api/assignments", None, result.fetch_s)
+        if got is None or got[0] != 200:
+            result.failed += 1
+            return
+        task = json.loads(got[1])
+        size = tuple(task["image_size"])
+        for a in task["assignments"]:
+            body = submission(a["frame"], a["target"], rng, size)
+            got = await call("POST", f"/task/{token}/api/submissions", json.dumps(body).encode(), result.submit_s)
+            if got is None or got[0] not in (200, 201):
+                result.failed += 1
+                return
+            result.acknowledged.append(body["id"])
+            # the page fetches its task again after each submit
+            if await call("GET", f"/task/{token}/api/assignments", None, result.fetch_s) is None:
+                result.failed += 1
+                return
+    finally:
+        await con.close()
+
+
+def run_light_load(url: str, tokens: list[str], time_limit_s: float, seed: int = 0) -> LightResult:
+    """All ``tokens`` as concurrent workers on one event loop (run one call per client process)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    result = LightResult()
+    deadline = time.monotonic() + time_limit_s
+
+    async def main() -> None:
+        await asyncio.gather(*(_light_worker(parts.hostname or "127.0.0.1", parts.port or 80, t, result, deadline,
+                                             seed + i) for i, t in enumerate(tokens)))
+    asyncio.run(main())
+    return result
