@@ -121,6 +121,9 @@ class PFConfig(NamedTuple):
     """Roll grid of the ground search [deg], at the pitch found."""
     ground_particles: int = 5_000
     """Particles of each coarse pitch's filter in the ground search."""
+    level_prior_nats: float = 5.0
+    """Log prior odds plus Occam factor of a level camera (pitch = roll = 0) against a tilted one [nats]:
+    a ground search keeps the level camera unless an attitude's evidence beats it by more (0: never)."""
     frame_cap: float = 50.0
     """[nats] a frame's evidence counts at most this far below the best attitude's (:func:`robust_log_evidence`)."""
     fine_particles: int = 5_000
@@ -576,6 +579,7 @@ class GroundSearch(NamedTuple):
     pitch_log_evidence: NDArray[np.float64]
     roll_grid: NDArray[np.float64]
     roll_log_evidence: NDArray[np.float64]
+    level: bool = False  # the level hypothesis was kept (pitch = roll = 0; the stds are the tilted fit's)
 
 
 def attitude_log_evidence(observations: list[tuple[list[FrameLines], Dimensions]], pitch: float, roll: float,
@@ -644,12 +648,13 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
                   pitch: float | None = None, roll: float | None = None) -> GroundSearch:
     """The camera's attitude over the shared ground [rad], by its marginal likelihood given all targets' lines.
 
-    Coarse: pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
-    ``ground_particles`` per filter), estimated by the vertex of a parabola through the best three; every
-    score is :func:`robust_log_evidence` (no frame counts more than ``frame_cap`` against an attitude).
-    Fine: with ``fine_particles`` per filter (f still integrated out), pitch on
-    :attr:`PFConfig.local_pitch_deg` around that vertex, then roll on :attr:`PFConfig.roll_grid_deg` at the
-    pitch found, each by a least-squares parabola (the best point when it is not concave).  The std is
+    Pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
+    ``ground_particles`` per filter), then half a step either side of the best, estimated by the vertex of
+    the parabola through those three; every score is :func:`robust_log_evidence` (no frame counts more
+    than ``frame_cap`` against an attitude).  Optionally (``local_pitch_deg``) a further pitch grid around
+    it; then roll on :attr:`PFConfig.roll_grid_deg` at the pitch found (``fine_particles`` per filter), by
+    a least-squares parabola (the best point when it is not concave).  Finally the level camera, pitch =
+    roll = 0, is kept when no attitude beats its evidence by ``level_prior_nats``.  The std is
     the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
     ``roll`` is kept (std 0).
     """
@@ -658,21 +663,27 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     coarse = np.radians(np.asarray(config.pitch_grid_deg, dtype=float))
     coarse_ll = np.array([])
     p_std = r_std = 0.0
+
+    def terms(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
+        return np.array([attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels)
+                         for a, b in att])
+
     def scores(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
-        terms = [attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels) for a, b in att]
-        return robust_log_evidence(np.array(terms), config.frame_cap)
+        return robust_log_evidence(terms(att, cfg), config.frame_cap)
 
     if pitch is None:
-        coarse_ll = scores([(a, r0) for a in coarse], config)
-        # Half steps either side of the best, same filters and random numbers: the evidence is steeper on
-        # the side where a roof or bonnet turns hidden, and a parabola over whole steps would lean away.
-        best = float(coarse[int(np.argmax(coarse_ll))])
-        half = 0.5 * float(np.min(np.diff(coarse))) if len(coarse) > 1 else 0.0
+        coarse_terms = terms([(a, r0) for a in coarse], config)
+        coarse_ll = robust_log_evidence(coarse_terms, config.frame_cap)
+        i = int(np.argmax(coarse_ll))
         pitch, p_std = _parabola(coarse, coarse_ll, 3)
-        if half > 0:
-            grid = np.array([best - half, best, best + half])
-            both = scores([(best - half, r0), (best + half, r0)], config)
-            pitch, p_std = _parabola(grid, np.array([both[0], float(coarse_ll.max()), both[1]]), 3)
+        if len(coarse) > 1:
+            # Half steps either side of the best, same filters and random numbers: the evidence is steeper
+            # on the side where a roof or bonnet turns hidden, and a parabola over whole steps leans away.
+            half = 0.5 * float(np.min(np.diff(coarse)))
+            both = terms([(coarse[i] - half, r0), (coarse[i] + half, r0)], config)
+            ll = robust_log_evidence(np.vstack([coarse_terms, both]), config.frame_cap)
+            pitch, p_std = _parabola(coarse[i] + half * np.array([-1.0, 0.0, 1.0]),
+                                     np.array([ll[-2], ll[i], ll[-1]]), 3)
     pitches, pitch_ll = np.array([pitch]), np.array([])
     if len(coarse_ll) and len(config.local_pitch_deg):
         pitches = pitch + np.radians(np.asarray(config.local_pitch_deg, dtype=float))
@@ -680,11 +691,20 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         pitch, p_std = _parabola(pitches, pitch_ll, len(pitches))
     rolls = np.radians(np.asarray(config.roll_grid_deg, dtype=float))
     roll_ll = np.array([])
+    level = False
     if roll is None:
-        roll_ll = scores([(float(pitch), a) for a in rolls], fine)
+        roll_terms = terms([(float(pitch), a) for a in rolls], fine)
+        roll_ll = robust_log_evidence(roll_terms, config.frame_cap)
         roll, r_std = _parabola(rolls, roll_ll, len(rolls))
+        if len(coarse_ll) and np.any(coarse == 0.0) and config.level_prior_nats > 0:
+            # A level camera (a dash-cam, a tripod) is a hypothesis of its own: kept unless some attitude
+            # explains the lines better by more than its prior odds and Occam factor.
+            both = robust_log_evidence(np.vstack([coarse_terms, roll_terms]), config.frame_cap)
+            level = bool(both[int(np.flatnonzero(coarse == 0.0)[0])] >= both.max() - config.level_prior_nats)
+    if level:
+        pitch = roll = 0.0
     return GroundSearch(float(pitch), float(p_std), float(roll), float(r_std), coarse, coarse_ll, pitches, pitch_ll,
-                        rolls, roll_ll)
+                        rolls, roll_ll, level)
 
 
 class CameraEstimate(NamedTuple):
