@@ -404,7 +404,8 @@ class Database:
     def touch_worker(self, token: str, platform: dict[str, str] | None = None, every_s: float = 20.0) -> None:
         """Record the worker's last activity (at most once per ``every_s``) and, once, their platform ids.
 
-        Best effort: when another writer holds the lock this is skipped rather than keep a read waiting.
+        Best effort: when another writer holds the lock this is skipped rather than keep a read waiting
+        (the platform ids are then recorded on a later call).
         """
         now = time.time()
         try:
@@ -415,8 +416,7 @@ class Database:
                 ex("UPDATE workers SET last_seen = ? WHERE token = ? AND (last_seen IS NULL OR last_seen < ?)",
                    (now, token, now - every_s))
         except Unavailable:
-            if platform:
-                raise
+            pass
 
     def revoke_worker(self, token: str) -> None:
         with self.transaction() as ex:
