@@ -164,19 +164,36 @@ def _add_scene(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--roll", type=float, default=None, help="static camera roll [deg]; default: estimated")
     p.add_argument("--rate", type=float, default=10.0, help="scene rate [Hz]")
     p.add_argument("--road", type=Path, default=None, help="a SUMO .net.xml or OpenDRIVE .xodr to use as the road")
+    p.add_argument("--samples", default="0", help="joint posterior samples to keep in the scene (pf tracks; "
+                                                  "collision probabilities are counted over at least 200)")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run=_run_scene)
+
+
+def _count(text: str, option: str = "--samples", most: int = 10_000) -> int:
+    """A whole number of samples from 0 to ``most``, else a one-line error naming ``option``."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= most:
+        raise InputError(None, option, f"expected a whole number of samples from 0 to {most}, found '{text}'")
+    return n
 
 
 def _run_scene(args: argparse.Namespace) -> int:
     from .scene import load_scene
     from .scene_builder import build_scene_cli
 
+    samples = _count(args.samples)
     path = build_scene_cli(args.tracks, out=args.out, camera_height=args.camera_height, ego_poses=args.ego_poses,
                            pitch_deg=args.pitch, roll_deg=args.roll, rate=args.rate, road=args.road,
-                           calib=args.calib)
-    for warning in load_scene(path).source.get("warnings", []):
+                           calib=args.calib, samples=samples)
+    scene = load_scene(path)
+    for warning in scene.source.get("warnings", []):
         print(f"popup scene: warning: {warning}", file=sys.stderr)
+    for c in scene.collisions:
+        print(c.describe())
     print(f"wrote {path}")
     return 0
 

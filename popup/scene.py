@@ -49,6 +49,30 @@ The ``popup.scene/1`` document
               "source": null | "scene-road.net.xml"},           # a user's .net.xml / .xodr, beside the scene
      "collisions": [{"time": 3.2, "actors": ["car-1", "car-2"], "position": [x, y]}]}
 
+Posterior samples (optional)
+----------------------------
+A scene built from ``pf`` tracks (``popup scene --samples N``) also holds ``N``
+joint posterior samples (:mod:`popup.estimators.posterior`): sample ``k`` of
+every actor is one whole trajectory, and all actors' sample ``k`` share one
+camera hypothesis (focal length, and a static camera's attitude where it is
+estimated)::
+
+    "samples": {"count": 50, "seed": 0, "f": [...], "pitch": [...] | null, "roll": [...] | null},
+    "actors": [{..., "samples": {"x": [[...], ...], "y": [...], "z": [...], "yaw": [...]},   # N rows of n
+                "cov": {"xx": [...], "xy": [...], "yy": [...]}}]                           # [m^2], per time
+
+``samples.f`` [px], ``pitch`` / ``roll`` [rad] are each sample's camera (null:
+the mean's for all); an actor's ``samples`` rows are its pose (as ``x, y, z,
+yaw`` above) in each sample, null where it is not present; ``cov`` is the
+world-frame covariance of its bottom centre over the samples (the ego has
+neither).  Then each entry of ``collisions`` is a pair's contact over the
+samples: ``probability`` (the share of samples in which the boxes touch,
+out of ``samples``), ``time`` the median first-contact time, ``time_10`` /
+``time_90`` its 10% and 90% quantiles [s], ``position`` the mean contact
+point and ``position_std`` its spread [m].  Pairs that touch in no sample are
+not listed; without samples ``probability`` is absent and a contact is the
+mean trajectories' alone.
+
 Exporters (``exporters/<name>.py``) share one interface: ``export(scene, out,
 **opts) -> Path`` writes into the existing, empty folder ``out`` and returns
 the main file; ``read_back(out) -> dict[str, ActorPoses]`` reads the export
@@ -95,6 +119,15 @@ class Actor(NamedTuple):
     heading: str = "motion"
     """What fixed which end is the front: ``motion`` (its travel in the world), ``front answers`` (the
     workers'), or ``ambiguous`` (neither: the yaw may be off by pi; its std counts that in)."""
+    samples: NDArray[np.float64] | None = None
+    """Joint posterior samples of the pose, ``(N, n, 4)`` as :attr:`pose` (NaN where not present), or None."""
+
+    def cov_xy(self) -> NDArray[np.float64] | None:
+        """World covariance ``(n, 2, 2)`` [m^2] of the bottom centre over the samples (None without)."""
+        if self.samples is None or len(self.samples) < 2:
+            return None
+        d = self.samples[:, :, :2] - self.samples[:, :, :2].mean(axis=0)
+        return np.einsum("kni,knj->nij", d, d) / (len(self.samples) - 1)
 
 
 HEADINGS = ("motion", "front answers", "ambiguous")
@@ -119,11 +152,43 @@ class Road(NamedTuple):
 
 
 class Collision(NamedTuple):
-    """First contact of two actors: time [s], their ids, and the overlap centroid ``(2,)`` [m]."""
+    """First contact of two actors: time [s], their ids, and the overlap centroid ``(2,)`` [m].
+
+    Over posterior samples: ``probability`` of contact out of ``samples``, ``time`` the median first
+    contact, ``time_range`` its 10% and 90% quantiles [s], ``position`` the mean contact point and
+    ``position_std (2,)`` its spread [m].  None: the mean trajectories' contact, of unknown probability."""
 
     time: float
     actors: tuple[str, str]
     position: NDArray[np.float64]
+    probability: float | None = None
+    time_range: tuple[float, float] | None = None
+    position_std: NDArray[np.float64] | None = None
+    samples: int = 0
+
+    def describe(self) -> str:
+        """One line for people: who, when, where, and how likely."""
+        who = f"{self.actors[0]} / {self.actors[1]}"
+        if self.probability is None:
+            return f"contact {who} at t = {self.time:.2f} s (the mean trajectories; probability not known)"
+        lo, hi = self.time_range if self.time_range is not None else (self.time, self.time)
+        return (f"contact {who}: probability {self.probability:.2f} ({self.samples} samples), first contact "
+                f"t = {self.time:.2f} s (10-90%: {lo:.2f}-{hi:.2f} s)")
+
+
+class SampleCameras(NamedTuple):
+    """The camera hypothesis of each posterior sample: its seed, focal length ``(N,)`` [px], and a static
+    camera's pitch and roll ``(N,)`` [rad] where estimated per sample (None: the mean's)."""
+
+    seed: int
+    f: NDArray[np.float64]
+    pitch: NDArray[np.float64] | None = None
+    roll: NDArray[np.float64] | None = None
+
+    @property
+    def size(self) -> int:
+        """How many samples."""
+        return len(self.f)
 
 
 class Scene(NamedTuple):
@@ -137,6 +202,7 @@ class Scene(NamedTuple):
     road: Road
     collisions: tuple[Collision, ...]
     source: dict[str, Any]
+    samples: SampleCameras | None = None
 
     def actor(self, actor_id: str) -> Actor:
         for a in self.actors:
@@ -195,6 +261,12 @@ def scene_to_json(scene: Scene, relative_to: Path | None = None) -> dict[str, An
         doc["std"] = {name: _nums(a.std[:, j]) for j, name in enumerate(STD_FIELDS)}
         if a.heading != "motion":
             doc["heading"] = a.heading
+        if a.samples is not None:
+            doc["samples"] = {name: _nums(a.samples[:, :, j], 8 if name == "yaw" else 6)
+                              for j, name in enumerate(POSE_FIELDS)}
+            cov = a.cov_xy()
+            if cov is not None:
+                doc["cov"] = {"xx": _nums(cov[:, 0, 0], 8), "xy": _nums(cov[:, 0, 1], 8), "yy": _nums(cov[:, 1, 1], 8)}
         actors.append(doc)
     road_source = scene.road.source
     if road_source is not None and relative_to is not None and Path(road_source).is_absolute():
@@ -213,9 +285,25 @@ def scene_to_json(scene: Scene, relative_to: Path | None = None) -> dict[str, An
         "road": {"centerline": _nums(scene.road.centerline), "lane_width": float(scene.road.lane_width),
                  "lanes_left": int(scene.road.lanes_left), "lanes_right": int(scene.road.lanes_right),
                  "source": road_source},
-        "collisions": [{"time": round(c.time, 6), "actors": list(c.actors), "position": _nums(c.position)}
-                       for c in scene.collisions],
+        "collisions": [_collision_doc(c) for c in scene.collisions],
+        **({"samples": _samples_doc(scene.samples)} if scene.samples is not None else {}),
     }
+
+
+def _collision_doc(c: Collision) -> dict[str, Any]:
+    doc: dict[str, Any] = {"time": round(c.time, 6), "actors": list(c.actors), "position": _nums(c.position)}
+    if c.probability is not None:
+        lo, hi = c.time_range if c.time_range is not None else (c.time, c.time)
+        doc.update(probability=round(c.probability, 6), samples=c.samples, time_10=round(lo, 6),
+                   time_90=round(hi, 6),
+                   position_std=_nums(c.position_std) if c.position_std is not None else None)
+    return doc
+
+
+def _samples_doc(sc: SampleCameras) -> dict[str, Any]:
+    return {"count": sc.size, "seed": sc.seed, "f": _nums(sc.f),
+            "pitch": None if sc.pitch is None else _nums(sc.pitch, 9),
+            "roll": None if sc.roll is None else _nums(sc.roll, 9)}
 
 
 def save_scene(scene: Scene, path: str | Path) -> Path:
@@ -280,7 +368,7 @@ def _parse_camera(c: JsonDoc, n: int) -> CameraTrack:
     return CameraTrack(intr, position, rotation)
 
 
-def _parse_actor(ad: JsonDoc, n: int) -> Actor:
+def _parse_actor(ad: JsonDoc, n: int, count: int | None = None) -> Actor:
     kind = ad["kind"].str()
     if kind not in (CAR, EGO):
         raise ad["kind"].fail(f"expected 'car' or 'ego', found '{kind}'")
@@ -305,9 +393,21 @@ def _parse_actor(ad: JsonDoc, n: int) -> Actor:
     heading = hd.str() if hd is not None else "motion"
     if heading not in HEADINGS:
         raise hd.fail(f"expected one of {', '.join(HEADINGS)}, found '{heading}'")  # type: ignore[union-attr]
+    samples = None
+    sd = ad.get("samples")
+    if sd is not None:
+        if count is None:
+            raise sd.fail("actor samples in a scene without a top-level 'samples' block")
+        cols = []
+        for name in POSE_FIELDS:
+            rows = sd[name].items()
+            if len(rows) != count:
+                raise sd[name].fail(f"expected {count} samples (samples.size), found {len(rows)}")
+            cols.append(np.stack([_column(r, n, present) for r in rows]))
+        samples = np.where(present[None, :, None], np.stack(cols, axis=-1), np.nan)
     return Actor(ad["id"].str(), kind, dims, present, np.where(present[:, None], pose, np.nan),
                  np.where(present, speed, np.nan), np.where(present, yaw_rate, np.nan),
-                 np.where(present[:, None], std, np.nan), heading)
+                 np.where(present[:, None], std, np.nan), heading, samples)
 
 
 def _parse_road(r: JsonDoc, source: Path | None) -> Road:
@@ -336,8 +436,32 @@ def _parse_collisions(root: JsonDoc, ids: set[str]) -> tuple[Collision, ...]:
         pair = [v.str() for v in cd["actors"].items()]
         if len(pair) != 2 or not set(pair) <= ids:
             raise cd["actors"].fail("expected two ids of actors in this scene")
-        collisions.append(Collision(cd["time"].number(), (pair[0], pair[1]), np.array(cd["position"].point())))
+        c = Collision(cd["time"].number(), (pair[0], pair[1]), np.array(cd["position"].point()))
+        pd = cd.get("probability")
+        if pd is not None:
+            p = pd.number(nonnegative=True)
+            if p > 1:
+                raise pd.fail(f"expected a probability in [0, 1], found {p}")
+            ps = cd.get("position_std")
+            c = c._replace(probability=p, time_range=(cd["time_10"].number(), cd["time_90"].number()),
+                           position_std=None if ps is None else np.array(ps.point()),
+                           samples=cd["samples"].integer())
+        collisions.append(c)
     return tuple(collisions)
+
+
+def _parse_samples(sd: JsonDoc) -> SampleCameras:
+    count = sd["count"].integer()
+    if count < 1:
+        raise sd["count"].fail(f"expected at least one sample, found {count}")
+    f = _column(sd["f"], count)
+    if np.isnan(f).any() or np.any(f <= 0):
+        raise sd["f"].fail("expected positive focal lengths [px]")
+    angles = []
+    for name in ("pitch", "roll"):
+        a = sd.get(name)
+        angles.append(None if a is None else _column(a, count))
+    return SampleCameras(sd["seed"].integer(), f, *angles)
 
 
 def parse_scene(doc: Any, source: Path | None = None) -> Scene:
@@ -348,17 +472,19 @@ def parse_scene(doc: Any, source: Path | None = None) -> Scene:
     root = JsonDoc(source, doc)
     rate, times, frames = _parse_clock(root)
     camera = _parse_camera(root["camera"], len(times))
+    sdoc = root.get("samples")
+    samples = _parse_samples(sdoc) if sdoc is not None else None
     actors: list[Actor] = []
     for ad in root["actors"].items():
         if any(a.id == ad["id"].str() for a in actors):
             raise ad["id"].fail(f"duplicate actor id '{ad['id'].str()}'")
-        actors.append(_parse_actor(ad, len(times)))
+        actors.append(_parse_actor(ad, len(times), None if samples is None else samples.size))
     road = _parse_road(root["road"], source)
     collisions = _parse_collisions(root, {a.id for a in actors})
     src = doc.get("source") or {}
     if not isinstance(src, dict):
         raise root["source"].fail("expected an object")
-    return Scene(rate, times, frames, camera, tuple(actors), road, collisions, src)
+    return Scene(rate, times, frames, camera, tuple(actors), road, collisions, src, samples)
 
 
 def load_scene(path: str | Path) -> Scene:

@@ -94,8 +94,9 @@ class JointSamples(NamedTuple):
     seed: int
 
 
-def joint_samples(tracks: Tracks, n: int, seed: int) -> JointSamples:
-    """``n`` joint posterior samples of every track that carries the filter's summaries (seeded).
+def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSamples:
+    """``n`` joint posterior samples of every track that carries the filter's summaries (seeded; each
+    ``batch`` of one seed its own random numbers, for drawing more).
 
     A sample's yaw keeps the track's choice of front (front answers, travel): it is the track's yaw plus
     the sampled axial deviation from the smoothed axial yaw.  Tracks without a posterior are left out.
@@ -108,13 +109,13 @@ def joint_samples(tracks: Tracks, n: int, seed: int) -> JointSamples:
     config = motion_config(post.transition)
     f = float(post.f) if post.f is not None else float(tracks.camera.f)
     f_std = float(post.f_std) if np.isfinite(post.f_std) else 0.0
-    f_k = f + f_std * np.random.default_rng([seed, 0]).standard_normal(n)
+    f_k = f + f_std * np.random.default_rng([seed, batch, 0]).standard_normal(n)
     f_k = np.maximum(f_k, 1.0)
     out = {}
     for i, tr in enumerate(tracks.tracks):
         if tr.posterior is None:
             continue
-        x, yaw = sample_trajectories(tr.posterior, config, n, np.random.default_rng([seed, 1, i]))
+        x, yaw = sample_trajectories(tr.posterior, config, n, np.random.default_rng([seed, batch, 1, i]))
         _, _, yaw_s, _ = smoothed(tr.posterior, config)
         states = np.full((n, len(tr.frames), 5), np.nan)
         pose = tr.has_pose

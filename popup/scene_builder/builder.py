@@ -28,7 +28,16 @@
 4. lays a road (:mod:`popup.scene_builder.roads`: a straight, flat road whose
    lanes cover every actor's path, or the user's SUMO network / OpenDRIVE
    file) and runs the scene's own collision analysis
-   (:func:`popup.scene_builder.collisions.scene_collisions`).
+   (:func:`popup.scene_builder.collisions.scene_collisions`);
+
+5. where the tracks carry the filter's posterior (``pf``), draws joint
+   posterior samples of every track (:func:`popup.estimators.posterior.joint_samples`)
+   and moves each to the world exactly as the mean (a static camera's attitude
+   estimated afresh from each sample's boxes, so sample ``k`` of every actor
+   shares one camera); the collisions are then the pairs' contacts over at least
+   :data:`COLLISION_SAMPLES` samples, with probabilities
+   (:func:`popup.scene_builder.collisions.sampled_collisions`), and the first
+   ``samples`` are kept in the scene.  :func:`variant` is the scene of one sample.
 """
 
 from __future__ import annotations
@@ -45,10 +54,10 @@ from numpy.typing import NDArray
 from ..errors import InputError
 from ..geometry import Camera, homogeneous, world_from_camera_rotation
 from ..poses import EgoPoses, write_pose_csv
-from ..scene import Actor, CameraTrack, Road, Scene, save_scene
+from ..scene import Actor, CameraTrack, Road, SampleCameras, Scene, save_scene
 from ..tracks import Track, Tracks, load_tracks
 from .actors import ego_actor, track_actor
-from .collisions import scene_collisions
+from .collisions import apart_at_start, sampled_collisions, scene_collisions
 from .placement import (
     KITTI_CAMERA_HEIGHT,
     auto_ego_poses,
@@ -66,6 +75,13 @@ DRIFT_SPREAD = 0.25
 """... when their velocities differ from their mean by less than this fraction of it."""
 MAX_STEPS = 1_000_000
 """Most scene times a scene may have (about 28 h at 10 Hz; each actor costs ~100 bytes per step)."""
+COLLISION_SAMPLES = 200
+"""Fewest joint samples the collision probabilities are counted over (a probability's Monte Carlo
+std is then at most 0.035)."""
+MAX_SAMPLES = 10_000
+"""Most joint samples a scene may keep."""
+MAX_DRAWS = 20
+"""Most joint samples drawn per sample kept (the rest rejected: boxes in contact from the start)."""
 
 
 class Clock(NamedTuple):
@@ -172,7 +188,7 @@ def _check_arguments(rate: float, camera_height: float | None, ego_poses: object
 def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: float | None = None,
                 roll: float | None = None, ego_poses: EgoPoses | Path | None = None, rate: float = 10.0,
                 road: Road | Path | None = None, source: dict[str, Any] | None = None,
-                tracks_path: Path | None = None) -> Scene:
+                tracks_path: Path | None = None, samples: int = 0, seed: int = 0) -> Scene:
     """A world-frame scene from camera-frame tracks.
 
     Parameters
@@ -190,8 +206,16 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
         Scene rate [Hz].
     road : Road or path, optional
         A SUMO ``.net.xml`` or OpenDRIVE ``.xodr``; default a generated road.
+    samples : int
+        Joint posterior samples to keep in the scene (the tracks must carry the ``pf`` posterior);
+        the collisions are counted over at least :data:`COLLISION_SAMPLES` whenever they do.
+    seed : int
+        Seed of the samples.
     """
     _check_arguments(rate, camera_height, ego_poses)
+    if isinstance(samples, bool) or not isinstance(samples, int) or not 0 <= samples <= MAX_SAMPLES:
+        raise InputError(None, "--samples", f"expected a whole number of samples from 0 to {MAX_SAMPLES}, "
+                                            f"found {samples!r}")
     usable = [k for k in ((tr, *ok_states(tr)) for tr in tracks.tracks) if len(k[1])]
     if not usable:
         raise InputError(tracks_path, "tracks", "no usable states: every state is underdetermined")
@@ -226,8 +250,112 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     if drift is not None:
         src["warnings"] = [drift]
     cam = place.world_from_camera
+    collisions = scene_collisions(actors, clock.times)
+    cameras = None
+    if samples and tracks.posterior is None:
+        raise InputError(tracks_path, "posterior", f"--samples {samples}: these tracks carry no posterior (method "
+                                                   f"{tracks.method!r}; popup reconstruct --method pf keeps it)")
+    if tracks.posterior is not None:
+        draws, cameras, info = _sampled_poses(tracks, usable, clock, place, the_road,
+                                              max(samples, COLLISION_SAMPLES), seed,
+                                              (camera_height, pitch, roll) if ego_poses is None else None)
+        src["samples"] = info
+        if info["kept"] < samples:
+            src.setdefault("warnings", []).append(
+                f"kept {info['kept']} of the {samples} samples asked for: the rest of {info['drawn']} drawn had "
+                "vehicles in contact from the start")
+        with_all = [a._replace(samples=draws[a.id]) if a.id in draws else a for a in actors]
+        collisions = sampled_collisions(with_all, clock.times)
+        actors = [a._replace(samples=draws[a.id][:samples]) if a.id in draws and samples else a for a in actors]
+        cameras = SampleCameras(cameras.seed, cameras.f[:samples],
+                                *(None if v is None else v[:samples] for v in (cameras.pitch, cameras.roll))) \
+            if samples else None
     return Scene(float(rate), clock.times, clock.frames, CameraTrack(intrinsics, cam[:, :3, 3], cam[:, :3, :3]),
-                 tuple(actors), the_road, scene_collisions(actors, clock.times), src)
+                 tuple(actors), the_road, collisions, src, cameras)
+
+
+def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, NDArray]], clock: Clock,
+                   place: Placement, road: Road, n: int, seed: int,
+                   static: tuple[float | None, float | None, float | None] | None,
+                   ) -> tuple[dict[str, NDArray[np.float64]], SampleCameras, dict[str, Any]]:
+    """World poses ``(m, times, 4)`` of ``m <= n`` joint samples of every sampled track, each moved to the
+    world as the mean is (a static camera's unknown attitude fitted to the sample's own boxes), and what
+    the drawing did.
+
+    Vehicles are solid: a sample in which two boxes overlap at the first time both are present (a contact
+    that began before the clip) is impossible under the prior and is rejected, so the samples are the
+    posterior conditioned on it; at most :data:`MAX_DRAWS` times ``n`` are drawn.
+    """
+    from ..estimators.posterior import joint_samples  # the estimators are not needed for scenes without samples
+
+    sampled = [tr.target for tr, *_ in usable if tr.posterior is not None]
+    out: dict[str, list[NDArray]] = {t: [] for t in sampled}
+    refit = static is not None and (static[1] is None or static[2] is None)
+    pitch: list[float] = []
+    roll: list[float] = []
+    f: list[float] = []
+    drawn, batch, first_batch = 0, 0, None
+    while len(f) < n and drawn < MAX_DRAWS * n:
+        js = joint_samples(tracks, n, seed, batch)
+        batch += 1
+        for k in range(n):
+            tk = tracks._replace(tracks=tuple(tr._replace(states=js.states[tr.target][k]) if tr.target in js.states
+                                              else tr for tr in tracks.tracks))
+            pk = place
+            if refit and static is not None:
+                assert static[0] is not None
+                pk = static_placement(tk, clock, static[0], static[1], static[2])
+            by_id = tk.by_target()
+            actors = {}
+            for tr, t_key, _, _ in usable:
+                a = track_actor(by_id[tr.target], pk.at_times(t_key), np.arange(len(t_key)), clock.times)
+                if a is not None:
+                    actors[tr.target] = on_the_road(a, road)
+            drawn += 1
+            if first_batch is None:
+                first_batch = (actors, pk.info, float(js.f[k]))
+            if not apart_at_start(list(actors.values()) + ([place.ego] if place.ego is not None else [])):
+                continue
+            for t in sampled:
+                out[t].append(actors[t].pose)
+            pitch.append(pk.info["pitch"] if refit else np.nan)
+            roll.append(pk.info["roll"] if refit else np.nan)
+            f.append(float(js.f[k]))
+            if len(f) == n:
+                break
+    info = {"drawn": drawn, "kept": len(f), "condition": "every pair apart at its first common time"}
+    if not f:
+        raise InputError(None, "--samples", f"none of {drawn} joint samples has every pair of vehicles apart at "
+                                            "the first time both are seen: the tracks start in contact")
+    poses = {t: np.stack(v) for t, v in out.items()}
+    return poses, SampleCameras(seed, np.array(f), np.array(pitch) if refit else None,
+                                np.array(roll) if refit else None), info
+
+
+def variant(scene: Scene, k: int) -> Scene:
+    """The scene of joint sample ``k``: every sampled actor on its sample's trajectory (speed along the
+    heading and yaw rate by central differences at the scene rate), no samples, its own collisions."""
+    if scene.samples is None or not 0 <= k < scene.samples.size:
+        raise ValueError(f"the scene has no sample {k}")
+    actors = []
+    for a in scene.actors:
+        if a.samples is None:
+            actors.append(a._replace(samples=None))
+            continue
+        pose = a.samples[k]
+        speed, yaw_rate = np.full(len(pose), np.nan), np.full(len(pose), np.nan)
+        idx = np.flatnonzero(a.present)
+        if len(idx) > 1:
+            t = scene.times[idx]
+            v = np.gradient(pose[idx, :2], t, axis=0)
+            speed[idx] = v[:, 0] * np.cos(pose[idx, 3]) + v[:, 1] * np.sin(pose[idx, 3])
+            yaw_rate[idx] = np.gradient(pose[idx, 3], t)
+        elif len(idx):
+            speed[idx], yaw_rate[idx] = 0.0, 0.0
+        actors.append(a._replace(pose=pose, speed=speed, yaw_rate=yaw_rate, samples=None))
+    src = {**scene.source, "variant": k, "samples_seed": scene.samples.seed}
+    return scene._replace(actors=tuple(actors), collisions=scene_collisions(actors, scene.times), source=src,
+                          samples=None)
 
 
 def _fps(times: NDArray, frames: NDArray) -> float | None:
@@ -239,7 +367,7 @@ def _fps(times: NDArray, frames: NDArray) -> float | None:
 def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None = None,
                     ego_poses: Path | str | None = None, pitch_deg: float | None = None, roll_deg: float | None = None,
                     rate: float = 10.0, road: Path | None = None, calib: Path | None = None,
-                    progress: bool = True) -> Path:
+                    progress: bool = True, samples: int = 0, seed: int = 0) -> Path:
     """``popup scene``: read tracks, build the scene, write ``out`` atomically; angles in degrees.
 
     ``ego_poses="auto"`` estimates the camera's motion from the video (:func:`auto_ego_poses`) and writes
@@ -260,7 +388,7 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
     scene = build_scene(tracks, camera_height=camera_height,
                         pitch=None if pitch_deg is None else math.radians(pitch_deg),
                         roll=None if roll_deg is None else math.radians(roll_deg),
-                        ego_poses=poses, rate=rate, road=road,
+                        ego_poses=poses, rate=rate, road=road, samples=samples, seed=seed,
                         # Recorded relative to the scene file, so the pair can move together.
                         tracks_path=Path(os.path.relpath(Path(tracks_path).resolve(), Path(out).resolve().parent)))
     if road is not None:

@@ -1,11 +1,13 @@
-"""The scene's own collision analysis: oriented-box overlap of the actors' ground footprints."""
+"""The scene's own collision analysis: oriented-box overlap of the actors' ground footprints, of the mean
+trajectories (:func:`scene_collisions`) or over joint posterior samples, with probabilities
+(:func:`sampled_collisions`)."""
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..geometry import box_corners_world
+from ..geometry import Dimensions, box_corners_world
 from ..scene import Actor, Collision
 
 
@@ -50,30 +52,99 @@ def _area_centroid(poly: NDArray) -> tuple[float, NDArray[np.float64]]:
     return float(area), np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
 
 
-def scene_collisions(actors: tuple[Actor, ...] | list[Actor], times: NDArray) -> tuple[Collision, ...]:
+def _touch(a: NDArray, b: NDArray) -> NDArray[np.float64] | None:
+    """The centroid of two footprints' overlap when it has positive area, else None."""
+    poly = _overlap(a, b)
+    if poly is None:
+        return None
+    area, centroid = _area_centroid(poly)
+    return centroid if area > 1e-6 else None
+
+
+def _pose_print(pose: NDArray, dims: Dimensions) -> NDArray[np.float64]:
+    return box_corners_world(pose[None], dims)[0, [0, 3, 2, 1], :2]
+
+
+def pair_contact(a: Actor, b: Actor, times: NDArray, refine: bool = False) -> tuple[float, NDArray] | None:
+    """First time [s] and place ``(2,)`` [m] the footprints of ``a`` and ``b`` overlap at a scene time where
+    both are present, or None.  ``refine``: the time found between scene steps by bisection (16 halvings) on
+    the poses interpolated linearly between them, and the place there."""
+    both = np.flatnonzero(a.present & b.present)
+    if not len(both):
+        return None
+    pa, pb = footprints(a)[both], footprints(b)[both]
+    # Cheap pre-check on the centre distance against the sum of half diagonals.
+    reach = 0.5 * (np.hypot(*a.dimensions[:2]) + np.hypot(*b.dimensions[:2]))
+    near = np.linalg.norm(pa.mean(axis=1) - pb.mean(axis=1), axis=1) <= reach
+    for m in np.flatnonzero(near):
+        centroid = _touch(pa[m], pb[m])
+        if centroid is None:
+            continue
+        k = both[m]
+        if not refine or m == 0 or both[m - 1] != k - 1:
+            return float(times[k]), centroid
+        lo, hi = 0.0, 1.0  # apart at step k-1, touching at step k
+        for _ in range(16):
+            mid = 0.5 * (lo + hi)
+            at = [(1 - mid) * x.pose[k - 1] + mid * x.pose[k] for x in (a, b)]
+            c = _touch(_pose_print(at[0], a.dimensions), _pose_print(at[1], b.dimensions))
+            lo, hi, centroid = (lo, mid, c) if c is not None else (mid, hi, centroid)
+        return float(times[k - 1] + hi * (times[k] - times[k - 1])), centroid
+    return None
+
+
+def apart_at_start(actors: tuple[Actor, ...] | list[Actor]) -> bool:
+    """Whether every pair of actors is apart at the first scene time both are present (solid boxes: a
+    contact begins inside the clip)."""
+    for i in range(len(actors)):
+        for j in range(i + 1, len(actors)):
+            both = np.flatnonzero(actors[i].present & actors[j].present)
+            if len(both) and _touch(footprints(actors[i])[both[0]], footprints(actors[j])[both[0]]) is not None:
+                return False
+    return True
+
+
+def scene_collisions(actors: tuple[Actor, ...] | list[Actor], times: NDArray,
+                     refine: bool = False) -> tuple[Collision, ...]:
     """First oriented-box overlap (ground footprints) of each actor pair, sorted by time.
 
     Two boxes touch when their footprints intersect with positive area at a
     scene time where both are present; the position is the centroid of the
-    intersection.
+    intersection (``refine``: see :func:`pair_contact`).
     """
     found = []
-    prints = [footprints(a) for a in actors]
     for i in range(len(actors)):
         for j in range(i + 1, len(actors)):
-            both = np.flatnonzero(actors[i].present & actors[j].present)
-            if not len(both):
-                continue
-            pi, pj = prints[i][both], prints[j][both]
-            # Cheap pre-check on the centre distance against the sum of half diagonals.
-            reach = 0.5 * (np.hypot(*actors[i].dimensions[:2]) + np.hypot(*actors[j].dimensions[:2]))
-            near = np.linalg.norm(pi.mean(axis=1) - pj.mean(axis=1), axis=1) <= reach
-            for m in np.flatnonzero(near):
-                poly = _overlap(pi[m], pj[m])
-                if poly is None:
-                    continue
-                area, centroid = _area_centroid(poly)
-                if area > 1e-6:
-                    found.append(Collision(float(times[both[m]]), (actors[i].id, actors[j].id), centroid))
-                    break
+            hit = pair_contact(actors[i], actors[j], times, refine)
+            if hit is not None:
+                found.append(Collision(hit[0], (actors[i].id, actors[j].id), hit[1]))
+    return tuple(sorted(found, key=lambda c: (c.time, c.actors)))
+
+
+SAMPLE_QUANTILES = (0.1, 0.9)
+"""The first-contact time range reported over posterior samples: 10% to 90%."""
+
+
+def sampled_collisions(actors: tuple[Actor, ...] | list[Actor], times: NDArray) -> tuple[Collision, ...]:
+    """Each actor pair's contact over the actors' joint posterior samples (:attr:`Actor.samples`; an
+    actor without samples is its mean in every one): the share of samples in which the boxes touch, the
+    median and 10-90% range of the first-contact time (between scene steps: :func:`pair_contact`'s
+    ``refine``), the mean and spread of the contact point.  Pairs that touch in no sample are left out;
+    sorted by median time."""
+    counts = [len(a.samples) for a in actors if a.samples is not None]
+    if not counts:
+        return ()
+    n = min(counts)
+    hits: dict[tuple[str, str], list[Collision]] = {}
+    for k in range(n):
+        variant = [a if a.samples is None else a._replace(pose=a.samples[k]) for a in actors]
+        for c in scene_collisions(variant, times, refine=True):
+            hits.setdefault(c.actors, []).append(c)
+    found = []
+    for pair, cs in hits.items():
+        t = np.array([c.time for c in cs])
+        pos = np.array([c.position for c in cs])
+        lo, hi = np.quantile(t, SAMPLE_QUANTILES)
+        found.append(Collision(float(np.median(t)), pair, pos.mean(axis=0), len(cs) / n, (float(lo), float(hi)),
+                               pos.std(axis=0, ddof=1) if len(cs) > 1 else np.zeros(2), n))
     return tuple(sorted(found, key=lambda c: (c.time, c.actors)))

@@ -1,0 +1,140 @@
+"""Uncertainty into the scene and the simulators (issue 13): joint samples in popup.scene/1, collisions with
+probabilities, and variants in every exporter, on the two shipped sample scenes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scene_cases import HEIGHT, tracks_from_world
+
+from popup.annotations import load_annotations
+from popup.errors import InputError
+from popup.estimators.reconstruct import reconstruct
+from popup.samples import synthetic_crash as synthetic
+from popup.scene import load_scene, save_scene
+from popup.scene_builder import build_scene
+from popup.scene_builder.builder import COLLISION_SAMPLES, variant
+from popup.scene_builder.placement import read_ego_poses
+from popup.tracks import load_tracks, save_tracks
+
+ROOT = Path(__file__).resolve().parents[1]
+CRASH, KITTI = ROOT / "scenes" / "synthetic-crash", ROOT / "scenes" / "kitti-0001"
+
+
+@pytest.fixture(scope="module")
+def crash_tracks(tmp_path_factory):
+    out = tmp_path_factory.mktemp("crash")
+    tracks = reconstruct(load_annotations(CRASH / "annotations.json"), "pf", progress=False).tracks
+    save_tracks(tracks, out / "tracks.json")
+    return out / "tracks.json"
+
+
+@pytest.fixture(scope="module")
+def crash_scene(crash_tracks):
+    scene = build_scene(load_tracks(crash_tracks), camera_height=synthetic.CAMERA_HEIGHT, samples=20)
+    path = crash_tracks.parent / "scene.json"
+    save_scene(scene, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def kitti_scene(tmp_path_factory):
+    tracks = reconstruct(load_annotations(KITTI / "annotations.json"), "pf", progress=False).tracks
+    poses = read_ego_poses(KITTI / "oxts.txt", KITTI / "calib.txt")
+    path = tmp_path_factory.mktemp("kitti") / "scene.json"
+    save_scene(build_scene(tracks, ego_poses=poses, samples=20), path)
+    return path
+
+
+def test_the_crash_is_near_certain_and_its_range_holds_the_true_time(crash_scene):
+    (c,) = load_scene(crash_scene).collisions
+    assert c.actors == ("car-1", "car-2") and c.samples >= COLLISION_SAMPLES
+    assert c.probability >= 0.85
+    lo, hi = c.time_range
+    assert lo <= synthetic.COLLISION_TIME <= hi and hi - lo < 0.6  # a range, not the whole clip
+    assert np.linalg.norm(c.position - [22.4, 2.0]) < 1.5  # the true contact point [m]
+
+
+@pytest.mark.xfail(strict=True, reason="the pf posterior is over-confident: kitti-6's depth at t = 0 is "
+                   "42.9 +- 3.7 m (true 52.1) and its speed towards the camera 7.9 +- 1.5 m/s (true 10.9), so "
+                   "in most joint samples it closes on kitti-4: contact probability about 0.8")
+def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
+    pairs = {c.actors: c.probability for c in load_scene(kitti_scene).collisions}
+    assert pairs.get(("kitti-4", "kitti-6"), 0.0) < 0.2
+
+
+def test_kitti_contacts_are_reported_with_their_probability_not_as_certain(kitti_scene):
+    scene = load_scene(kitti_scene)
+    assert scene.collisions and all(c.probability is not None and c.samples >= COLLISION_SAMPLES
+                                    for c in scene.collisions)
+    # Solid boxes: no kept sample has the two parked cars in contact from the first frame.
+    assert scene.source["samples"]["drawn"] > scene.source["samples"]["kept"] >= COLLISION_SAMPLES
+    assert all(c.time_range[0] > 0.0 for c in scene.collisions)
+
+
+def test_samples_round_trip_and_centre_on_the_mean(crash_scene):
+    scene = load_scene(crash_scene)
+    assert scene.samples is not None and scene.samples.size == 20
+    assert scene.samples.pitch is not None and np.std(scene.samples.pitch) > 0  # each sample its own attitude
+    again = load_scene(crash_scene)
+    for a in scene.actors:
+        assert a.samples.shape == (20, len(scene.times), 4)
+        np.testing.assert_array_equal(a.samples, again.actor(a.id).samples)
+        ok = a.present
+        spread = a.samples[:, ok, :2].std(axis=0)
+        # The samples' mean is the mean trajectory to 3.5 standard errors (the PCHIP resampling and the
+        # per-sample attitude are not linear, so a few cm more).
+        err = np.abs(a.samples[:, ok, :2].mean(axis=0) - a.pose[ok, :2])
+        assert np.all(err < 3.5 * spread / np.sqrt(20) + 0.05)
+        cov = a.cov_xy()
+        np.testing.assert_allclose(np.sqrt(cov[ok, 0, 0]), a.samples[:, ok, 0].std(axis=0, ddof=1), rtol=1e-9)
+    doc = json.loads(crash_scene.read_text())
+    assert len(doc["actors"][0]["samples"]["x"]) == 20 and "xy" in doc["actors"][0]["cov"]
+
+
+def test_samples_are_seeded_and_a_prefix_of_more(crash_tracks):
+    tracks = load_tracks(crash_tracks)
+    a = build_scene(tracks, camera_height=synthetic.CAMERA_HEIGHT, samples=5)
+    b = build_scene(tracks, camera_height=synthetic.CAMERA_HEIGHT, samples=30)
+    c = build_scene(tracks, camera_height=synthetic.CAMERA_HEIGHT, samples=5, seed=1)
+    np.testing.assert_array_equal(a.actor("car-1").samples, b.actor("car-1").samples[:5])
+    # Both count their collisions over the same 200 samples.
+    def key(scene):
+        return [(x.actors, x.probability, x.time) for x in scene.collisions]
+
+    assert key(a) == key(b)
+    diff = np.abs(a.actor("car-1").samples - c.actor("car-1").samples)[:, a.actor("car-1").present]
+    assert diff[..., [0, 1, 3]].min() > 0  # z is the road surface in both
+
+
+def test_a_variant_is_one_sample_with_its_own_contact(crash_scene):
+    scene = load_scene(crash_scene)
+    v = variant(scene, 3)
+    assert v.samples is None and v.source["variant"] == 3
+    np.testing.assert_array_equal(v.actor("car-2").pose, scene.actor("car-2").samples[3])
+    moving = v.actor("car-2").present
+    assert np.nanmedian(v.actor("car-2").speed[moving]) == pytest.approx(10.0, abs=1.5)  # 10 m/s in truth
+    assert len(v.collisions) <= 1 and all(c.probability is None for c in v.collisions)
+    with pytest.raises(ValueError):
+        variant(scene, 20)
+
+
+def test_samples_need_pf_tracks():
+    tracks = tracks_from_world(np.arange(0.0, 4.01, 0.5))
+    with pytest.raises(InputError, match="no posterior"):
+        build_scene(tracks, camera_height=HEIGHT, samples=3)
+    assert all(c.probability is None for c in build_scene(tracks, camera_height=HEIGHT).collisions)
+
+
+@pytest.mark.parametrize("bad", ["-1", "abc", "2.5", "10001"])
+def test_bad_samples_are_one_line_errors(bad, crash_tracks, tmp_path):
+    out = tmp_path / "scene.json"
+    r = subprocess.run([sys.executable, "-m", "popup.cli", "scene", str(crash_tracks), "--camera-height", "6.5",
+                        "--samples", bad, "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--samples" in r.stderr
+    assert not out.exists()
