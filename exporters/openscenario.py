@@ -500,5 +500,123 @@ def read_back(out: Path) -> dict[str, ActorPoses]:
     return result
 
 
+VARIANT_CATALOG = "popup_variants"
+"""Name of the trajectory catalog that holds every variant's trajectories."""
+
+
+def _header(root: ET.Element, minor: int, what: str) -> None:
+    _el(root, "FileHeader", revMajor=1, revMinor=minor, date=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
+        description=what, author="popup")
+
+
+def _start_positions(root: ET.Element) -> dict[str, ET.Element]:
+    """Each vehicle's ``WorldPosition`` where it starts: ``<entity>_init`` (Init's TeleportAction) and
+    ``<entity>_add`` (a late vehicle's AddEntityAction)."""
+    found = {}
+    for private in root.iter("Private"):
+        for pos in private.iter("WorldPosition"):
+            found[f"{private.get('entityRef')}_init"] = pos
+    for action in root.iter("EntityAction"):
+        add = action.find("AddEntityAction")
+        if add is not None:
+            pos = add.find(".//WorldPosition")
+            if pos is not None:
+                found[f"{action.get('entityRef')}_add"] = pos
+    return found
+
+
+def _param_name(*parts: str) -> str:
+    return "popup_" + "_".join("".join(c if c.isalnum() else "_" for c in p) for p in parts)
+
+
+def variants(out: Path, mean: Path, variant_exports: list[Path], **opts: Any) -> Path:
+    """One scenario that plays any variant, and the ParameterValueDistribution that enumerates them.
+
+    ``variants.xosc`` is the mean export's scenario with each vehicle's trajectory taken from the
+    catalog ``catalogs/popup_variants.xosc`` by a string parameter (``popup_trajectory_<entity>``);
+    the catalog holds every variant export's trajectories unchanged, named ``variant-000_<entity>``.
+    Where a vehicle starts (Init's teleport, a late vehicle's AddEntityAction) is set by double
+    parameters (``popup_start_<entity>_init_x`` ...).  ``distribution.xosc`` (OpenSCENARIO 1.2, a
+    deterministic ValueSetDistribution) sets all of a variant's parameters together, one set per
+    variant, so a runner that sweeps it plays each joint sample whole, as its own export plays.
+    Returns the distribution file.
+    """
+    out, mean = Path(out), Path(mean)
+    root = ET.parse(mean / "scene.xosc").getroot()
+    header = root.find("FileHeader")
+    minor = int(header.get("revMinor", "2")) if header is not None else 2
+    params: dict[str, str] = {}
+    for follow in root.iter("FollowTrajectoryAction"):
+        trajectory = follow.find("Trajectory")
+        if trajectory is None:
+            continue
+        entity = str(trajectory.get("name"))[: -len("_trajectory")]
+        params[entity] = _param_name("trajectory", entity)
+        at = list(follow).index(trajectory)
+        follow.remove(trajectory)
+        ref = ET.Element("CatalogReference", catalogName=VARIANT_CATALOG, entryName=f"${params[entity]}")
+        if minor >= 2:
+            wrap = ET.Element("TrajectoryRef")
+            wrap.append(ref)
+            ref = wrap
+        follow.insert(at, ref)
+    if not params:
+        raise InputError(None, "actors", "no vehicle of the scene has a trajectory to vary")
+    declarations = root.find("ParameterDeclarations")
+    assert declarations is not None
+    for entity, name in params.items():
+        _el(declarations, "ParameterDeclaration", name=name, parameterType="string",
+            value=f"{variant_exports[0].parent.name}_{entity}")
+    starts = _start_positions(root)
+    for key, pos in starts.items():
+        for axis in "xyzh":
+            name = _param_name("start", key, axis)
+            _el(declarations, "ParameterDeclaration", name=name, parameterType="double", value=pos.get(axis))
+            pos.set(axis, f"${name}")
+    locations = root.find("CatalogLocations")
+    assert locations is not None
+    _el(_el(locations, "TrajectoryCatalog"), "Directory", path="catalogs")
+    shutil.copyfile(mean / "road.xodr", out / "road.xodr")
+    ET.indent(root)
+    xml = '<?xml version="1.0" encoding="UTF-8"?>\n'
+    write_text(out / "variants.xosc", xml + ET.tostring(root, "unicode") + "\n")
+
+    catalog_root = ET.Element("OpenSCENARIO")
+    _header(catalog_root, minor, "Popup posterior variants: every variant's trajectories")
+    catalog = _el(catalog_root, "Catalog", name=VARIANT_CATALOG)
+    sets = []
+    for folder in variant_exports:
+        label = folder.parent.name
+        vroot = ET.parse(folder / "scene.xosc").getroot()
+        for trajectory in vroot.iter("Trajectory"):
+            entity = str(trajectory.get("name"))[: -len("_trajectory")]
+            trajectory.set("name", f"{label}_{entity}")
+            catalog.append(trajectory)
+        assignment = {name: f"{label}_{entity}" for entity, name in params.items()}
+        vstarts = _start_positions(vroot)
+        if set(vstarts) != set(starts):
+            raise ValueError(f"{folder}: its vehicles start otherwise than the mean's ({sorted(vstarts)})")
+        for key, pos in vstarts.items():
+            assignment.update({_param_name("start", key, axis): str(pos.get(axis)) for axis in "xyzh"})
+        sets.append(assignment)
+    ET.indent(catalog_root)
+    (out / "catalogs").mkdir()
+    write_text(out / "catalogs" / f"{VARIANT_CATALOG}.xosc", xml + ET.tostring(catalog_root, "unicode") + "\n")
+
+    dist_root = ET.Element("OpenSCENARIO")
+    _header(dist_root, 2, f"Popup posterior variants: {len(sets)} joint samples of the reconstruction")
+    dist = _el(dist_root, "ParameterValueDistribution")
+    _el(dist, "ScenarioFile", filepath="variants.xosc")
+    value_sets = _el(_el(_el(dist, "Deterministic"), "DeterministicMultiParameterDistribution"),
+                     "ValueSetDistribution")
+    for assignment in sets:
+        vs = _el(value_sets, "ParameterValueSet")
+        for name, value in assignment.items():
+            _el(vs, "ParameterAssignment", parameterRef=name, value=value)
+    ET.indent(dist_root)
+    write_text(out / "distribution.xosc", xml + ET.tostring(dist_root, "unicode") + "\n")
+    return out / "distribution.xosc"
+
+
 EXPORTER = Exporter(NAME, "openscenario", ("scenariogeneration", "xmlschema"), export, read_back,
-                    options=("osc_version",), title="OpenSCENARIO")
+                    variants=variants, options=("osc_version",), title="OpenSCENARIO")

@@ -209,6 +209,8 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                    help="OpenSCENARIO version (1.0: CARLA ScenarioRunner's; --to carla always writes 1.0)")
     p.add_argument("--hero", default=None, help="actor id that becomes CARLA's hero (default: the ego, else "
                                                 "the first car of the first collision)")
+    p.add_argument("--samples", default="0", help="also export the scene's first N joint samples as "
+                                                  "variant-000/ ... (the scene must hold them: popup scene --samples)")
     p.set_defaults(run=_run_export)
 
 
@@ -217,7 +219,7 @@ def _run_export(args: argparse.Namespace) -> int:
 
     for name, path in export_scene(args.scene, args.out, [t.strip() for t in args.to.split(",") if t.strip()],
                                    force=args.force, usd_format=args.usd_format, osc_version=args.osc_version,
-                                   hero=args.hero):
+                                   hero=args.hero, samples=_count(args.samples)):
         print(f"{name}: {path}")
     return 0
 

@@ -13,6 +13,14 @@ functions; :func:`require` turns a missing one into a one-line error naming
 the extra to install.  Each export folder gets a ``popup_export.json`` marker
 naming its exporter, so :func:`replay_export` and :mod:`popup.verify` know
 which module reads it back.
+
+With ``samples`` (a scene holding joint posterior samples, ``popup scene
+--samples``), :func:`export_scene` also writes one variant per sample, laid
+out as the mean export is: ``out/variant-000/scene.json`` (that sample's
+scene, :func:`popup.scene_builder.builder.variant`) and
+``out/variant-000/<exporter>/``, so every tool that reads an export reads a
+variant; an exporter with a ``variants`` hook (OpenSCENARIO: a
+ParameterValueDistribution) also gets one file that enumerates them all.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import output_folder, read_json, write_json
-from .scene import ActorPoses, CameraTrack, Collision, Scene, load_scene
+from .scene import ActorPoses, CameraTrack, Collision, Scene, load_scene, save_scene
 
 MARKER = "popup_export.json"
 GROUP = "popup.exporters"
@@ -60,6 +68,12 @@ class CollisionsFn(Protocol):
         """First contacts as the simulator reports them, by reporter name (after :attr:`Exporter.replay`)."""
 
 
+class VariantsFn(Protocol):
+    def __call__(self, out: Path, mean: Path, variants: list[Path], **options: Any) -> Path:
+        """Write into the empty folder ``out`` one file that enumerates the variant exports ``variants``
+        (its own folders, beside the mean export ``mean``); return it."""
+
+
 class CameraReadBackFn(Protocol):
     def __call__(self, out: Path) -> CameraTrack:
         """The exported source camera at every scene time."""
@@ -80,6 +94,8 @@ class Exporter:
     render_frames: RenderFramesFn | None = None
     collisions: CollisionsFn | None = None
     camera_read_back: CameraReadBackFn | None = None
+    variants: VariantsFn | None = None
+    """Enumerate variant exports in one file a scenario runner sweeps (``out/<name>-variants/``)."""
     options: tuple[str, ...] = ()
     """Keyword options of :attr:`export` that :func:`export_scene` may pass."""
     title: str = ""
@@ -139,8 +155,10 @@ def exporters_with(capability: str) -> list[Exporter]:
 
 def export_scene(scene_path: str | Path, out: str | Path, names: list[str], force: bool = False,
                  usd_format: str = "usda", osc_version: str = "1.2", hero: str | None = None,
-                 ) -> list[tuple[str, Path]]:
-    """Write ``out/<name>/`` for each exporter and a copy of the scene as ``out/scene.json``.
+                 samples: int = 0) -> list[tuple[str, Path]]:
+    """Write ``out/<name>/`` for each exporter and a copy of the scene as ``out/scene.json``; with
+    ``samples``, also ``out/variant-XXX/`` (scene and exports) for the scene's first ``samples`` joint
+    samples, and ``out/<name>-variants/`` for each exporter that enumerates them.
 
     The whole of ``out`` is built under a temporary name and moved into
     place at the end, so a failure leaves nothing behind; an existing ``out``
@@ -153,6 +171,10 @@ def export_scene(scene_path: str | Path, out: str | Path, names: list[str], forc
         raise InputError(None, "--to", f"an exporter is named twice in '{','.join(names)}'")
     chosen = {name: exporter(name) for name in names}
     scene = load_scene(scene_path)
+    held = 0 if scene.samples is None else scene.samples.size
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0 or samples > held:
+        raise InputError(scene_path, "samples", f"--samples {samples}: the scene holds {held} joint samples "
+                                                "(popup scene --samples N keeps them)")
     given: dict[str, Any] = {"usd_format": usd_format, "osc_version": osc_version,
                              **({"hero": hero} if hero is not None else {})}
     written = []
@@ -162,12 +184,41 @@ def export_scene(scene_path: str | Path, out: str | Path, names: list[str], forc
         if scene.road.source is not None and Path(scene.road.source).is_file():  # the copy reads it from beside it
             shutil.copyfile(scene.road.source, tmp / Path(scene.road.source).name)
         for name, e in chosen.items():
-            folder = tmp / name
-            folder.mkdir()
-            main = Path(e.export(scene, folder, **{k: v for k, v in given.items() if k in e.options}))
-            write_json(folder / MARKER, {"exporter": name, "main": main.name, "scene": "../scene.json"})
-            written.append((name, out / name / main.relative_to(folder)))
+            main = _export_one(e, scene, tmp, given)
+            written.append((name, out / name / main.relative_to(tmp / name)))
+        if samples:
+            from .scene_builder.builder import variant
+
+            for k in range(samples):
+                v = tmp / variant_name(k)
+                v.mkdir()
+                vscene = variant(scene, k)
+                save_scene(vscene, v / "scene.json")
+                if scene.road.source is not None and Path(scene.road.source).is_file():
+                    shutil.copyfile(scene.road.source, v / Path(scene.road.source).name)
+                for e in chosen.values():
+                    _export_one(e, vscene, v, given)
+            for name, e in chosen.items():
+                if e.variants is not None:
+                    folder = tmp / f"{name}-variants"
+                    folder.mkdir()
+                    main = Path(e.variants(folder, tmp / name, [tmp / variant_name(k) / name for k in range(samples)]))
+                    written.append((f"{name}-variants", out / folder.name / main.relative_to(folder)))
     return written
+
+
+def variant_name(k: int) -> str:
+    """The folder of joint sample ``k``'s export: ``variant-000``."""
+    return f"variant-{k:03d}"
+
+
+def _export_one(e: Exporter, scene: Scene, root: Path, given: dict[str, Any]) -> Path:
+    """``root/<e.name>/`` from ``scene`` (whose copy is ``root/scene.json``), with its marker; the main file."""
+    folder = root / e.name
+    folder.mkdir()
+    main = Path(e.export(scene, folder, **{k: v for k, v in given.items() if k in e.options}))
+    write_json(folder / MARKER, {"exporter": e.name, "main": main.name, "scene": "../scene.json"})
+    return main
 
 
 def folder_exporter(folder: Path) -> Exporter:

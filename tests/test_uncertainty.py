@@ -4,6 +4,7 @@ probabilities, and variants in every exporter, on the two shipped sample scenes.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -138,3 +139,85 @@ def test_bad_samples_are_one_line_errors(bad, crash_tracks, tmp_path):
                         "--samples", bad, "--out", str(out)], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--samples" in r.stderr
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def variant_export(crash_scene):
+    from popup.export import export_scene
+
+    out = crash_scene.parent / "export"
+    written = dict(export_scene(crash_scene, out, ["sumo", "mujoco", "openscenario"], samples=3))
+    return out, written
+
+
+def test_every_variant_passes_the_same_read_back_as_the_mean(variant_export):
+    from popup.verify import verify_export
+
+    out, written = variant_export
+    assert sorted(p.name for p in out.iterdir()) == ["mujoco", "openscenario", "openscenario-variants", "scene.json",
+                                                    "sumo", "variant-000", "variant-001", "variant-002"]
+    mean = verify_export(out, progress=False)[0]
+    assert mean.ok
+    for k in range(3):
+        folder = out / f"variant-{k:03d}"
+        v, scene, folders = verify_export(folder, progress=False)
+        assert v.ok and set(folders) == {"sumo", "mujoco", "openscenario"}, k
+        assert scene.source["variant"] == k and scene.samples is None
+        # The variant is its sample, not the mean: the read-back follows the sample.
+        full = load_scene(out / "scene.json")
+        np.testing.assert_array_equal(scene.actor("car-1").pose[:, :2], full.actor("car-1").samples[k][:, :2])
+
+
+def test_openscenario_distribution_enumerates_the_variants(variant_export):
+    import functools
+    import os
+    import xml.etree.ElementTree as ET
+
+    scenariogeneration = pytest.importorskip("scenariogeneration")
+    xmlschema = pytest.importorskip("xmlschema")
+    from popup_exporters import openscenario
+
+    out, written = variant_export
+    folder = out / "openscenario-variants"
+    assert written["openscenario-variants"] == folder / "distribution.xosc"
+    schemas = os.path.join(os.path.dirname(os.path.dirname(scenariogeneration.__file__)), "schemas")
+    schema = functools.cache(lambda name: xmlschema.XMLSchema(os.path.join(schemas, name)))
+    for f in ("distribution.xosc", "variants.xosc", "catalogs/popup_variants.xosc"):
+        assert list(schema("OpenSCENARIO_1_2.xsd").iter_errors(str(folder / f))) == [], f
+    sets = ET.parse(folder / "distribution.xosc").getroot().findall(".//ParameterValueSet")
+    assert len(sets) == 3
+    catalog = {t.get("name"): t for t in ET.parse(folder / "catalogs" / "popup_variants.xosc").getroot().iter(
+        "Trajectory")}
+    for k, vs in enumerate(sets):
+        # Resolve the parameters and catalog references as a player does: the template then plays variant k.
+        values = {a.get("parameterRef"): a.get("value") for a in vs.findall("ParameterAssignment")}
+        root = ET.parse(folder / "variants.xosc").getroot()
+        for el in root.iter():
+            for key, value in el.attrib.items():
+                if value.startswith("$") and el.tag != "CatalogReference":
+                    el.set(key, values[value[1:]])
+        for follow in root.iter("FollowTrajectoryAction"):
+            wrap = follow.find("TrajectoryRef")
+            entry = values[wrap.find("CatalogReference").get("entryName")[1:]]
+            assert entry.startswith(f"variant-{k:03d}_")
+            follow.remove(wrap)
+            trajectory = catalog[entry]
+            follow.insert(0, trajectory)
+        played = out / f"resolved-{k}"
+        played.mkdir()
+        ET.ElementTree(root).write(played / "scene.xosc")
+        shutil.copyfile(out / f"variant-{k:03d}" / "openscenario" / "popup_openscenario.json",
+                        played / "popup_openscenario.json")
+        got = openscenario.read_back(played)
+        want = openscenario.read_back(out / f"variant-{k:03d}" / "openscenario")
+        for actor, poses in want.items():
+            np.testing.assert_allclose(got[actor].pose, poses.pose, atol=1e-9)
+        mean = openscenario.read_back(out / "openscenario")
+        assert max(np.abs(mean[a].pose[:, :2] - want[a].pose[:, :2]).max() for a in want) > 0.05  # not the mean
+
+
+def test_export_samples_must_be_held_by_the_scene(crash_scene, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "popup.cli", "export", str(crash_scene), "--to", "sumo",
+                        "--samples", "21", "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "holds 20 joint samples" in r.stderr
+    assert not (tmp_path / "x").exists()

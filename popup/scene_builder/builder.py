@@ -353,7 +353,9 @@ def variant(scene: Scene, k: int) -> Scene:
         elif len(idx):
             speed[idx], yaw_rate[idx] = 0.0, 0.0
         actors.append(a._replace(pose=pose, speed=speed, yaw_rate=yaw_rate, samples=None))
-    src = {**scene.source, "variant": k, "samples_seed": scene.samples.seed}
+    # Not the tracks' mean: a variant is checked against its own scene only (popup verify).
+    src = {**scene.source, "tracks": None, "variant_of": scene.source.get("tracks"), "variant": k,
+           "samples_seed": scene.samples.seed}
     return scene._replace(actors=tuple(actors), collisions=scene_collisions(actors, scene.times), source=src,
                           samples=None)
 
