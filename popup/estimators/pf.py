@@ -172,6 +172,7 @@ class TargetEstimate(NamedTuple):
     ok: NDArray[np.bool_]
     ground_y: NDArray[np.float64]  # (K,) depth of the bottom centre below the camera, along the ground normal [m]
     ground_y_std: NDArray[np.float64]  # (K,)
+    forward_pass: ForwardPass | None = None  # the filter's own pass (ground frame), None without lines
 
 
 def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -505,7 +506,7 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
             # Positions scale with f for a box of known size: carry f's uncertainty over.
             std[:, :3] = np.hypot(std[:, :3], states[:, :3] * f_std / f)
             ground_y_std = np.hypot(ground_y_std, ground_y * f_std / f)
-    return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std)
+    return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std, fp)
 
 
 def _focal_log_bf(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,

@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..estimators.engine import kernels
 from ..estimators.observations import frame_lines
 from ..estimators.pf import PFConfig, VideoEstimate, estimate_video
-from ..estimators.reconstruct import method_config, reconstruct
+from ..estimators.reconstruct import ESTIMATORS, method_config, reconstruct
 from ..files import output_folder, write_json, write_text
 from ..filtering import filter_outliers
 from ..geometry import orientation_error, paper_angular_diff
@@ -143,7 +143,9 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
         camera = {"f": float(cam.f if cam.f is not None else np.nan), "pitch": cam.pitch, "roll": cam.roll,
                   "height": cam.height}
     else:
-        rec = reconstruct(annotations, method, window=window, particles=particles, seed=seed, progress=False,
+        # The baseline has no particles (reconstruct refuses them).
+        n = particles if "particles" in ESTIMATORS[method].config._fields else None
+        rec = reconstruct(annotations, method, window=window, particles=n, seed=seed, progress=False,
                           options=options)
         est = rec.tracks.tracks[0]
         ok, states, f_est = est.ok, est.states, rec.tracks.camera.f
