@@ -211,7 +211,8 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     visibility = {}
     for t in tracks:
         for fr, state in zip(t.frames, t.states):
-            px = project_points(ground_cuboid_corners(*state[:4], dims=t.dimensions, ground=rot), cam.f, cam.cx, cam.cy)
+            corners = ground_cuboid_corners(state[0], state[1], state[2], state[3], t.dimensions, rot)
+            px = project_points(corners, cam.f, cam.cx, cam.cy)
             lo, hi = px.min(0), px.max(0)
             inside = np.clip(hi, 0, (W, H)) - np.clip(lo, 0, (W, H))
             area = float(np.prod(hi - lo)) if np.all(np.isfinite(px)) else np.inf
@@ -221,8 +222,8 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     distractors = {}
     for fr, others in clip.distractors.items():
         moved = [Distractor(move(d.state), d.dimensions) for d in others]
-        distractors[fr] = tuple(d for d in moved
-                                if np.all(ground_cuboid_corners(*d.state, dims=d.dimensions, ground=rot)[:, 2] > 0.5))
+        distractors[fr] = tuple(d for d in moved if np.all(ground_cuboid_corners(
+            d.state[0], d.state[1], d.state[2], d.state[3], d.dimensions, rot)[:, 2] > 0.5))
     return clip._replace(camera=cam, truth=truth, visibility=visibility, distractors=distractors, frame_images={},
                          attitude=(view.pitch, view.roll), viewpoint=view.name)
 

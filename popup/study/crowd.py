@@ -221,8 +221,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
         for i in np.flatnonzero(track.ok):
             frame = int(track.frames[i])
             vis = visibility.get((track.target, frame), Visibility(0.0, 0))
-            true_corners = project_ground_cuboid(*track.states[i, :4], dims=track.dimensions, f=cam.f, cx=cam.cx,
-                                                 cy=cam.cy, ground=ground)
+            x, y, z, yaw = track.states[i, :4]
+            true_corners = project_ground_cuboid(x, y, z, yaw, track.dimensions, cam.f, cam.cx, cam.cy, ground)
             box_height = np.ptp(true_corners[:, 1])
             shared = (model.shared_px + model.shared_rel * box_height) * draw_rng.standard_normal((8, 2))
             for k, worker in enumerate(workers):
@@ -233,10 +233,10 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                 if others and draw_rng.random() < model.wrong_vehicle:
                     other = others[draw_rng.integers(len(others))]
                     state, dims, offset = other.state, other.dimensions, np.zeros((8, 2))
-                corners_cam = ground_cuboid_corners(*state, dims=dims, ground=ground)
+                corners_cam = ground_cuboid_corners(state[0], state[1], state[2], state[3], dims, ground)
                 corners = project_points(corners_cam, cam.f, cam.cx, cam.cy)
                 # (3, 4): the edges the worker sees.
-                visible = ground_visible_faces(*state, dims=dims, ground=ground)[EDGE_FACES].any(-1)
+                visible = ground_visible_faces(state[0], state[1], state[2], state[3], dims, ground)[EDGE_FACES].any(-1)
                 crop = _crop(corners, image_size, model, draw_rng)
                 for entry in range(3):
                     entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, visible, crop, vis,
