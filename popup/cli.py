@@ -267,6 +267,8 @@ def _add_overlay(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--interpolate", action="store_true", help="also draw the frames between annotated ones")
     p.add_argument("--scene", type=Path, default=None, help="scene for the bird's-eye plot (default: scene.json "
                    "beside the tracks, if any)")
+    p.add_argument("--uncertainty", action="store_true", help="also draw 20 joint posterior samples' boxes "
+                                                              "(pf tracks)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.set_defaults(run=_run_overlay)
@@ -276,7 +278,8 @@ def _run_overlay(args: argparse.Namespace) -> int:
     from .render.overlay import overlay_cli
 
     for line in overlay_cli(args.tracks, args.out, annotations=args.annotations, truth=args.truth,
-                            interpolate=args.interpolate, scene=args.scene, force=args.force):
+                            interpolate=args.interpolate, scene=args.scene, force=args.force,
+                            uncertainty=args.uncertainty):
         print(line)
     return 0
 

@@ -221,3 +221,42 @@ def test_export_samples_must_be_held_by_the_scene(crash_scene, tmp_path):
                         "--samples", "21", "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "holds 20 joint samples" in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_overlay_draws_the_sampled_boxes_spread(crash_tracks, tmp_path):
+    import cv2
+
+    from popup.render.overlay import box_pixels, overlay, sample_tracks
+
+    tracks = load_tracks(crash_tracks)
+    ann = load_annotations(CRASH / "annotations.json")
+    plain = overlay(tracks, ann, tmp_path / "plain", progress=False)
+    spread = overlay(tracks, ann, tmp_path / "spread", progress=False, uncertainty=20)
+    frame = plain.frames[4]
+    a, b = (cv2.imread(str(r.folder / "frames" / f"{frame:06d}.png")).astype(int) for r in (plain, spread))
+    changed = np.argwhere(np.abs(a - b).sum(axis=2) > 0)
+    assert len(changed) > 200
+    # Every changed pixel is inside the sampled boxes' projections (a few px of line width around them).
+    corners = np.concatenate([box_pixels(t.states[list(t.frames).index(frame)], t.dimensions, tracks.camera)
+                              for s in sample_tracks(tracks, 20) for t in s.tracks])
+    lo, hi = corners.min(axis=0) - 4, corners.max(axis=0) + 4
+    assert np.all((changed[:, 1] >= lo[0]) & (changed[:, 1] <= hi[0]) & (changed[:, 0] >= lo[1])
+                  & (changed[:, 0] <= hi[1]))
+    with pytest.raises(InputError, match="--uncertainty.*no posterior"):
+        sample_tracks(tracks._replace(posterior=None), 5)
+
+
+def test_birdseye_shows_the_fan_and_the_contact_probability(crash_scene, tmp_path):
+    import cv2
+
+    from popup.render.birdseye import ellipse, plot_birdseye
+
+    scene = load_scene(crash_scene)
+    with_fan = cv2.imread(str(plot_birdseye(scene, tmp_path / "fan.png")))
+    bare = scene._replace(samples=None, actors=tuple(a._replace(samples=None) for a in scene.actors))
+    without = cv2.imread(str(plot_birdseye(bare, tmp_path / "bare.png")))
+    assert with_fan.shape == without.shape
+    assert (np.abs(with_fan.astype(int) - without).sum(axis=2) > 0).sum() > 1000
+    # The 2-sigma ellipse of a covariance: its semi-axes are twice the principal std.
+    ring = ellipse(np.array([[4.0, 0.0], [0.0, 1.0]]))
+    np.testing.assert_allclose(np.abs(ring).max(axis=1), [4.0, 2.0], atol=0.01)

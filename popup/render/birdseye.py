@@ -5,6 +5,12 @@ the road's carriageway (grey, lane lines dashed), each actor's path in its
 track colour with its box outline every second (its position at the first
 time filled), the camera's path with a view wedge at the first time, and
 each collision as a red cross labelled with its time and actors.
+
+A scene with joint posterior samples also shows, per actor, a fan of up to
+:data:`FAN` sample paths (thin, translucent) and the 2-sigma ellipse of its
+bottom centre over the samples every second; its contacts are labelled with
+their probability and first-contact range (a contact of the mean alone, of
+unknown probability, says so).
 """
 
 from __future__ import annotations
@@ -21,6 +27,17 @@ from .style import TRACK_COLOURS
 EGO_COLOUR = "#4060ff"
 BOX_EVERY = 1.0
 """Seconds between drawn box outlines."""
+FAN = 30
+"""Most sample paths drawn per actor."""
+SIGMAS = 2.0
+"""The uncertainty ellipses' size: this many standard deviations."""
+
+
+def ellipse(cov: NDArray, sigmas: float = SIGMAS, points: int = 48) -> NDArray[np.float64]:
+    """The ``sigmas`` ellipse ``(points, 2)`` [m] about the origin of a 2-D covariance ``cov`` [m^2]."""
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    a = np.linspace(0, 2 * np.pi, points)
+    return (v * (sigmas * np.sqrt(np.maximum(w, 0.0)))) @ np.stack([np.cos(a), np.sin(a)])  # (2, points)
 
 
 def _offset(line: NDArray, d: float) -> NDArray[np.float64]:
@@ -59,6 +76,14 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
             continue
         xy = actor.pose[present, :2]
         ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.5, zorder=3, path_effects=_outline(3.0), label=actor.id)
+        cov = actor.cov_xy()
+        if actor.samples is not None and cov is not None:
+            for sample in actor.samples[:FAN]:
+                ax.plot(sample[present, 0], sample[present, 1], color=colour, lw=0.6, alpha=0.3, zorder=2.5)
+            for k in present[::every]:
+                ring = ellipse(cov[k]).T + actor.pose[k, :2]
+                ax.plot(ring[:, 0], ring[:, 1], color=colour, lw=1.0, ls="-", zorder=4.5,
+                        path_effects=_outline(1.8))
         prints = footprints(actor)
         for j, k in enumerate(present[::every]):
             ax.add_patch(Polygon(prints[k], closed=True, fill=j == 0, facecolor=colour, edgecolor="black"
@@ -77,12 +102,24 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
     ax.plot(*cam[0], marker="^", color="black", ms=8, zorder=5, ls="none", label="camera")
     for c in scene.collisions:
         ax.plot(*c.position, marker="x", color="red", ms=12, mew=3, zorder=7, ls="none")
-        ax.annotate(f"collision {c.actors[0]} / {c.actors[1]}\nt = {c.time:.1f} s", tuple(c.position),
-                    textcoords="offset points", xytext=(8, -18), color="red", fontsize=8, zorder=7)
+        if c.probability is None:
+            label = f"contact {c.actors[0]} / {c.actors[1]} (mean only, probability unknown)\nt = {c.time:.1f} s"
+        else:
+            lo, hi = c.time_range or (c.time, c.time)
+            label = (f"contact {c.actors[0]} / {c.actors[1]}: p = {c.probability:.2f}\n"
+                     f"t = {c.time:.2f} s (10-90%: {lo:.2f}-{hi:.2f} s)")
+            if c.position_std is not None:
+                ring = ellipse(np.diag(np.asarray(c.position_std) ** 2)).T + c.position
+                ax.plot(ring[:, 0], ring[:, 1], color="red", lw=1.0, ls=":", zorder=7)
+        ax.annotate(label, tuple(c.position), textcoords="offset points", xytext=(8, -18), color="red", fontsize=8,
+                    zorder=7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (camera forward at the first frame)")
     ax.set_ylabel("y [m] (left)")
-    ax.set_title(title or f"bird's-eye view, boxes every {BOX_EVERY:g} s")
+    sampled = scene.samples is not None
+    ax.set_title(title or f"bird's-eye view, boxes every {BOX_EVERY:g} s" +
+                 (f"; {min(FAN, scene.samples.size)} of {scene.samples.size} joint samples and "
+                  f"{SIGMAS:g}-sigma ellipses" if sampled and scene.samples is not None else ""))
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     ax.grid(True, lw=0.3)
     fig.tight_layout()

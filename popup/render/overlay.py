@@ -22,6 +22,10 @@ one output folder (built under a temporary name, then moved into place):
 ``birdseye.png``
     The scene's bird's-eye plot (:mod:`popup.render.birdseye`) when a scene is known.
 
+With ``uncertainty`` (``popup overlay --uncertainty``, ``pf`` tracks with their posterior) every frame
+also shows :data:`UNCERTAINTY_SAMPLES` joint posterior samples' boxes, thin and translucent in the
+track's colour, under the mean box: the spread of what the lines allow.
+
 Interpolated frames take each track's state from a monotone cubic (PCHIP)
 through its ``ok`` states: position and focal length directly, yaw unwrapped
 modulo pi (a box looks the same turned by pi, so an estimator's front/back
@@ -112,6 +116,25 @@ class OverlayResult(NamedTuple):
         out.append(f"wrote {len(self.frames)} frames, contact sheet, video and reprojection.csv to {self.folder} "
                    f"in {self.seconds:.1f} s")
         return out
+
+
+UNCERTAINTY_SAMPLES = 20
+"""Joint samples whose boxes ``--uncertainty`` draws."""
+UNCERTAINTY_ALPHA = 0.45
+"""Opacity of the sampled boxes."""
+
+
+def sample_tracks(tracks: Tracks, n: int, seed: int = 0) -> list[Tracks]:
+    """``n`` joint posterior samples of ``tracks`` (:func:`popup.estimators.posterior.joint_samples`), each
+    as tracks; a one-line error when the tracks carry no posterior."""
+    from ..estimators.posterior import joint_samples
+
+    if tracks.posterior is None:
+        raise InputError(None, "--uncertainty", f"the tracks carry no posterior (method {tracks.method!r}; "
+                                                "popup reconstruct --method pf keeps it)")
+    js = joint_samples(tracks, n, seed)
+    return [tracks._replace(tracks=tuple(t._replace(states=js.states[t.target][k]) for t in tracks.tracks
+                                         if t.target in js.states)) for k in range(n)]
 
 
 def states_at(track: Track, frames: NDArray) -> NDArray[np.float64]:
@@ -217,8 +240,8 @@ def _place_label(taken: list[tuple[int, int, int, int]], x: int, y: int, w: int,
 
 def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Annotations, drops: _Drops,
                truth: Tracks | None, colours: dict[str, tuple[int, int, int]],
-               residuals: list[LineResidual]) -> NDArray[np.uint8]:
-    """One overlay image (drawn on a copy of ``img``): crops, truth, boxes, then the lines on top."""
+               residuals: list[LineResidual], samples: list[Tracks] | None = None) -> NDArray[np.uint8]:
+    """One overlay image (drawn on a copy of ``img``): crops, truth, sampled boxes, boxes, then the lines."""
     img = img.copy()
     subs = [s for s in ann.submissions if s.frame == frame]
     for s in subs:
@@ -228,6 +251,14 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
     if truth is not None:
         for true_corners in projected_boxes(truth, frame).values():
             draw_box(img, true_corners, TRUTH_COLOUR, 1, front=False, lens=lens)
+    if samples:
+        layer = img.copy()
+        for sampled in samples:
+            for t in sampled.tracks:
+                corners = box_pixels(states_at(t, np.array([frame]))[0], t.dimensions, tracks.camera)
+                if corners is not None:
+                    draw_box(layer, corners, colours[t.target], 1, front=False, lens=lens)
+        img = cv2.addWeighted(layer, UNCERTAINTY_ALPHA, img, 1 - UNCERTAINTY_ALPHA, 0)
     labels = []
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
@@ -346,9 +377,11 @@ def write_video(path: Path, images: Iterable[NDArray], size: tuple[int, int], fp
 
 
 def overlay(tracks: Tracks, ann: Annotations, out: Path, *, truth: Tracks | None = None, interpolate: bool = False,
-            scene: Scene | None = None, force: bool = False, progress: bool = True) -> OverlayResult:
-    """Write the overlay folder ``out`` (see the module docstring)."""
+            scene: Scene | None = None, force: bool = False, progress: bool = True,
+            uncertainty: int = 0) -> OverlayResult:
+    """Write the overlay folder ``out`` (see the module docstring); ``uncertainty`` joint samples' boxes too."""
     start = time.perf_counter()
+    samples = sample_tracks(tracks, uncertainty) if uncertainty else None
     known = {t.id for t in ann.targets}
     colours = {t.target: TRACK_COLOURS[i % len(TRACK_COLOURS)] for i, t in enumerate(tracks.tracks)}
     for target in known - colours.keys():
@@ -368,7 +401,7 @@ def overlay(tracks: Tracks, ann: Annotations, out: Path, *, truth: Tracks | None
     def drawn(folder: Path) -> Iterator[NDArray]:
         for frame in tqdm(frames, desc="overlay", unit="frame", file=sys.stderr, disable=not progress, leave=False):
             img = draw_frame(read_frame(frame_image(ann, frame), size), frame, time_of[frame], tracks, ann, drops,
-                             truth, colours, residuals)
+                             truth, colours, residuals, samples)
             cv2.imwrite(str(folder / f"{frame:06d}.png"), img, PNG_PARAMS)
             if frame in annotated:
                 sheet[frame] = img
@@ -386,7 +419,8 @@ def overlay(tracks: Tracks, ann: Annotations, out: Path, *, truth: Tracks | None
 
 
 def overlay_cli(tracks_path: Path, out: Path, annotations: Path | None = None, truth: Path | None = None,
-                interpolate: bool = False, scene: Path | None = None, force: bool = False) -> list[str]:
+                interpolate: bool = False, scene: Path | None = None, force: bool = False,
+                uncertainty: bool = False) -> list[str]:
     """``popup overlay``: find the annotations, truth and scene, draw, and return the summary lines."""
     tracks_path = Path(tracks_path)
     tracks = load_tracks(tracks_path)
@@ -407,6 +441,8 @@ def overlay_cli(tracks_path: Path, out: Path, annotations: Path | None = None, t
     if scene is None and (tracks_path.parent / "scene.json").exists():
         scene = tracks_path.parent / "scene.json"
     the_scene = load_scene(scene) if scene is not None else None
+    if uncertainty:
+        sample_tracks(tracks, 1)  # no posterior: refused before anything is drawn
     result = overlay(tracks, ann, Path(out), truth=truth_tracks, interpolate=interpolate, scene=the_scene,
-                     force=force)
+                     force=force, uncertainty=UNCERTAINTY_SAMPLES if uncertainty else 0)
     return result.summary()
