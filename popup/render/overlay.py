@@ -258,7 +258,7 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
                 corners = box_pixels(states_at(t, np.array([frame]))[0], t.dimensions, tracks.camera)
                 if corners is not None:
                     draw_box(layer, corners, colours[t.target], 1, front=False, lens=lens)
-        img = cv2.addWeighted(layer, UNCERTAINTY_ALPHA, img, 1 - UNCERTAINTY_ALPHA, 0)
+        img = np.asarray(cv2.addWeighted(layer, UNCERTAINTY_ALPHA, img, 1 - UNCERTAINTY_ALPHA, 0), dtype=np.uint8)
     labels = []
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
