@@ -25,7 +25,10 @@ Conventions converted:
   [-0.5, 0.5]^2 x [0, 1], x forward) and scales it by (length, width, height).
   ``customData``: ``trackId``, ``kind``, ``dimensions`` (length, width,
   height [m]), ``meanStd`` (mean 1-sigma x, y [m], yaw [rad]); the per-step
-  1-sigma is the time-sampled attribute ``popup:std`` (double3).
+  1-sigma is the time-sampled attribute ``popup:std`` (double3).  A scene with
+  joint posterior samples also gives each sampled actor the time-sampled
+  ``popup:covXY`` (matrix2d: the world covariance of the bottom centre over the
+  samples [m^2]) and ``customData.posteriorSamples`` (how many).
 - ``/World/Camera`` reproduces the source pinhole (f, cx, cy [px], W x H) with
   ``horizontalAperture = 20.955``, ``verticalAperture = 20.955 H / W``,
   ``focalLength = f * 20.955 / W``, ``horizontalApertureOffset = (W/2 - cx) *
@@ -170,12 +173,19 @@ def _add_actor(stage, parent, actor, codes: NDArray, asset: str, rgb) -> None:
     translate = xform.AddTranslateOp(precision=UsdGeom.XformOp.PrecisionDouble)
     orient = xform.AddOrientOp()
     std = prim.CreateAttribute("popup:std", Sdf.ValueTypeNames.Double3)
+    cov = actor.cov_xy()
+    cov_attr = None
+    if cov is not None:
+        cov_attr = prim.CreateAttribute("popup:covXY", Sdf.ValueTypeNames.Matrix2d)
+        prim.SetCustomDataByKey("posteriorSamples", int(len(actor.samples)))
     visibility = xform.CreateVisibilityAttr()
     for k in np.flatnonzero(actor.present):
         x, y, z, yaw = (float(v) for v in actor.pose[k])
         translate.Set(Gf.Vec3d(x, y, z), codes[k])
         orient.Set(Gf.Quatf(np.cos(yaw / 2), Gf.Vec3f(0.0, 0.0, np.sin(yaw / 2))), codes[k])
         std.Set(Gf.Vec3d(*(float(v) for v in actor.std[k])), codes[k])
+        if cov_attr is not None and cov is not None:
+            cov_attr.Set(Gf.Matrix2d(*(float(v) for v in cov[k].ravel())), codes[k])
     changes = np.flatnonzero(np.diff(actor.present.astype(int), prepend=-1))
     for k in changes:
         visibility.Set(UsdGeom.Tokens.inherited if actor.present[k] else UsdGeom.Tokens.invisible, codes[k])

@@ -260,3 +260,26 @@ def test_birdseye_shows_the_fan_and_the_contact_probability(crash_scene, tmp_pat
     # The 2-sigma ellipse of a covariance: its semi-axes are twice the principal std.
     ring = ellipse(np.array([[4.0, 0.0], [0.0, 1.0]]))
     np.testing.assert_allclose(np.abs(ring).max(axis=1), [4.0, 2.0], atol=0.01)
+
+
+def test_usd_carries_the_per_state_covariance(crash_scene, tmp_path):
+    pytest.importorskip("pxr")
+    from pxr import Usd
+
+    from popup_exporters import usd
+
+    scene = load_scene(crash_scene)
+    main = usd.export(scene, tmp_path)
+    stage = Usd.Stage.Open(str(main))
+    for a in scene.actors:
+        prim = next(p for p in stage.Traverse() if p.GetCustomDataByKey("trackId") == a.id)
+        assert prim.GetCustomDataByKey("posteriorSamples") == 20
+        attr = prim.GetAttribute("popup:covXY")
+        cov = a.cov_xy()
+        for k in np.flatnonzero(a.present)[::7]:
+            got = np.array(attr.Get(Usd.TimeCode(scene.times[k] * scene.rate)))
+            np.testing.assert_allclose(got, cov[k], rtol=1e-9, atol=1e-12)
+    # The mean's read-back is unchanged by the extra attribute.
+    back = usd.read_back(tmp_path)
+    np.testing.assert_allclose(back["car-1"].pose[:, :2], scene.actor("car-1").pose[scene.actor("car-1").present, :2],
+                               atol=1e-6)
