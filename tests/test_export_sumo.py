@@ -137,8 +137,8 @@ def test_export_and_replay_commands(scene, tmp_path):
 
 def test_unknown_exporter_writes_nothing(scene, tmp_path):
     path = save_scene(scene, tmp_path / "scene.json")
-    with pytest.raises(InputError, match="unknown exporter 'carla'"):
-        export_scene(path, tmp_path / "out", ["sumo", "carla"])
+    with pytest.raises(InputError, match="unknown exporter 'esmini'"):
+        export_scene(path, tmp_path / "out", ["sumo", "esmini"])
     assert not (tmp_path / "out").exists()
 
 
