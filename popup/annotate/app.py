@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 from starlette.applications import Starlette
@@ -112,6 +114,15 @@ ROUTES = [
 ]
 
 
+@asynccontextmanager
+async def _lifespan(app: Starlette) -> AsyncIterator[None]:
+    yield
+    pool = getattr(app.state, "export_pool", None)
+    if pool is not None:  # the export process ends with the server
+        pool.shutdown(wait=False, cancel_futures=True)
+    app.state.db.close()
+
+
 def create_app(db_target: str | Path, public_url: str | None = None,
                submit_origins: tuple[str, ...] = (), write_wait_s: float = SQLITE_WRITE_WAIT_S) -> Starlette:
     """The app over the database at ``db_target`` (SQLite path or PostgreSQL URL).
@@ -124,7 +135,7 @@ def create_app(db_target: str | Path, public_url: str | None = None,
     """
     db = open_db(db_target, write_wait_s)
     app = Starlette(routes=ROUTES, exception_handlers={HTTPException: _not_found},
-                    middleware=[Middleware(SecurityHeaders)])
+                    middleware=[Middleware(SecurityHeaders)], lifespan=_lifespan)
     app.state.db = db
     app.state.requester_token = db.requester_token()
     app.state.public_url = public_url.rstrip("/") if public_url else None

@@ -8,14 +8,17 @@ into ``{"error": message}`` with its status.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import hashlib
 import hmac
 import html
 import json
+import multiprocessing as mp
 import re
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlsplit
@@ -218,21 +221,38 @@ def _target_or_404(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
 
 
 EXPORT_CHUNK_BYTES = 256 * 1024
+"""The export is sent in pieces of this size."""
 
 
-def _json_chunks(doc: Any) -> Iterator[bytes]:
-    """``doc`` as compact JSON in pieces of about :data:`EXPORT_CHUNK_BYTES` (encoded on a read thread)."""
-    enc = json.JSONEncoder(ensure_ascii=False, allow_nan=False, separators=(",", ":"))
-    parts: list[str] = []
-    size = 0
-    for piece in enc.iterencode(doc):
-        parts.append(piece)
-        size += len(piece)
-        if size >= EXPORT_CHUNK_BYTES:
-            yield "".join(parts).encode()
-            parts, size = [], 0
-    if parts:
-        yield "".join(parts).encode()
+def _export_pool(request: Request) -> ProcessPoolExecutor:
+    """The process exports are built in (one per server process, started on the first export)."""
+    pool = getattr(request.app.state, "export_pool", None)
+    if pool is None:
+        pool = request.app.state.export_pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+    return pool
+
+
+async def exported(request: Request, job_id: str) -> tuple[bytes, list[dict[str, Any]]]:
+    """The job's export as JSON bytes, and what it leaves out, built in the export process.
+
+    Validating every submission is CPU work for seconds on a big job; in a thread it would hold the GIL
+    against the event loop (health checks and workers), in its own process it does not.
+    """
+    db = db_of(request)
+    await read(request, _job_or_404, db, job_id)
+    return await asyncio.get_running_loop().run_in_executor(_export_pool(request), export_bytes, db.target, job_id)
+
+
+_EXPORT_DBS: dict[str, Database] = {}
+
+
+def export_bytes(db_target: str, job_id: str) -> tuple[bytes, list[dict[str, Any]]]:
+    """In the export process: :func:`~popup.annotate.jobs.export_job` as compact JSON bytes."""
+    db = _EXPORT_DBS.get(db_target)
+    if db is None:
+        db = _EXPORT_DBS[db_target] = Database(db_target)
+    doc, left_out = export_job(db, job_id)
+    return json.dumps(doc, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode(), left_out
 
 
 # --- pages -------------------------------------------------------------------------------
@@ -286,16 +306,16 @@ async def api_workers(request: Request) -> Response:
 async def api_annotations(request: Request) -> Response:
     require_requester(request)
     job_id = request.path_params["job"]
-    doc, left_out = await read(request, export_job, db_of(request), job_id)
+    data, left_out = await exported(request, job_id)
     headers = dict(SECURITY_HEADERS)
     headers["X-Popup-Left-Out"] = str(len(left_out))
     if request.query_params.get("download"):
         headers["Content-Disposition"] = f'attachment; filename="{job_id}-annotations.json"'
-    chunks = _json_chunks(doc)
 
     async def body() -> AsyncIterator[bytes]:
-        while (chunk := await read(request, next, chunks, b"")):
-            yield chunk
+        view = memoryview(data)
+        for at in range(0, len(view), EXPORT_CHUNK_BYTES):
+            yield bytes(view[at:at + EXPORT_CHUNK_BYTES])
     return StreamingResponse(body(), headers=headers, media_type="application/json")
 
 
@@ -309,7 +329,7 @@ async def api_frame(request: Request) -> Response:
 
 async def api_left_out(request: Request) -> Response:
     require_requester(request)
-    _, left_out = await read(request, export_job, db_of(request), request.path_params["job"])
+    _, left_out = await exported(request, request.path_params["job"])
     return ok({"left_out": left_out})
 
 

@@ -364,19 +364,25 @@ def export_job(db: Database, job_id: str, relative_to: Path | None = None) -> tu
         "submissions": [],
     }
     left_out: list[dict[str, Any]] = []
+    # each submission is checked alone against a document holding only its frame (O(1) each, not O(frames))
+    by_frame = {fr["index"]: fr for fr in doc["video"]["frames"]}
+    alone: dict[int, dict[str, Any]] = {}
+    parsed = []
     for s in db.submissions(job_id):
         who = {"id": s["id"], "worker": s["worker"], "frame": s["frame"], "target": s["target"]}
         if s["rejected"] is not None:
             left_out.append({**who, "why": f"rejected by the requester: {s['rejected']}"})
             continue
         entry = _export_entry(s)
+        if s["frame"] not in alone:
+            frames_here = [by_frame[s["frame"]]] if s["frame"] in by_frame else []
+            alone[s["frame"]] = {**doc, "video": {**doc["video"], "frames": frames_here}}
         try:
-            parse_annotations({**doc, "submissions": [entry]}, None)
+            parsed.append(parse_annotations({**alone[s["frame"]], "submissions": [entry]}, None).submissions[0])
         except InputError as exc:
             left_out.append({**who, "why": f"invalid: {exc.path.replace('submissions[0].', '')}: {exc.message}"})
-            continue
-        doc["submissions"].append(entry)
-    ann = parse_annotations(doc, None)
+    # the database holds one submission per worker, frame and target: the checked ones make the document as they are
+    ann = parse_annotations(doc, None)._replace(submissions=tuple(parsed))
     return annotations_to_json(ann, relative_to=relative_to), left_out
 
 
