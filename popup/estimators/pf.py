@@ -130,6 +130,9 @@ class PFConfig(NamedTuple):
     """Particles of each fine pitch's and roll's filter in the ground search."""
     height_sigma: float = 0.15
     """Spread of a bottom centre's depth below a camera of known height [m]."""
+    shared_height: bool = True
+    """With a shared ground and two or more targets, run them again tied to the camera height they imply
+    together (:func:`camera_height`), so all stand on one plane."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -770,4 +773,10 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     targets = [estimate_target(obs, dims, f_use, cx, cy, config, np.random.default_rng([seed, i]), kernels,
                                f_std, ground, height) for i, (obs, dims) in enumerate(observations)]
     h, h_std = (float(height), 0.0) if height is not None else camera_height(targets)
+    if (height is None and ground is not None and config.shared_height
+            and sum(e.ok.any() for e in targets) >= 2 and np.isfinite(h) and h > config.min_height):
+        # One plane for all: every target again, its bottom centres tied to the height the others agree on.
+        tied = config._replace(height_sigma=float(np.hypot(config.height_sigma, h_std)))
+        targets = [estimate_target(obs, dims, f_use, cx, cy, tied, np.random.default_rng([seed, i]), kernels,
+                                   f_std, ground, h) for i, (obs, dims) in enumerate(observations)]
     return VideoEstimate(targets, CameraEstimate(f_use, f_std, pitch_, p_std, roll_, r_std, h, h_std), search)
