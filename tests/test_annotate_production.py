@@ -493,3 +493,35 @@ def test_postgres_pg_dump_and_restore(tmp_path):
         auth = {"Authorization": f"Bearer {server.token}"}
         subs = httpx.get(server.url + "/api/jobs/load/submissions", headers=auth).json()["submissions"]
     assert sorted(s["id"] for s in subs) == before
+
+
+@pytest.mark.parametrize("how", ["terminate", "sigkill"])
+def test_the_export_process_ends_with_the_server(tmp_path, how):
+    import signal
+
+    db = tmp_path / "e.db"
+    make_load_job(db, 2, 2, tmp_path / "frames")
+    server = ServerProcess(db, log=tmp_path / "server.log").start()
+    assert server.proc is not None
+    try:
+        r = httpx.get(server.url + "/api/jobs/load/annotations", headers={"Authorization": f"Bearer {server.token}"})
+        assert r.status_code == 200
+        kids = _children(server.proc.pid)
+        assert len(kids) == 1  # the export process
+        if how == "terminate":
+            server.stop()
+        else:
+            os.kill(server.proc.pid, signal.SIGKILL)  # the server alone, not its process group
+            server.proc.wait()
+        assert wait_for(lambda: not any(os.path.exists(f"/proc/{k}") and _running(k) for k in kids), 10.0)
+    finally:
+        server.kill()
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

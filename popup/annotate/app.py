@@ -119,7 +119,7 @@ async def _lifespan(app: Starlette) -> AsyncIterator[None]:
     yield
     pool = getattr(app.state, "export_pool", None)
     if pool is not None:  # the export process ends with the server
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(wait=True, cancel_futures=True)
     app.state.db.close()
 
 

@@ -15,7 +15,9 @@ import hmac
 import html
 import json
 import multiprocessing as mp
+import os
 import re
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -228,8 +230,18 @@ def _export_pool(request: Request) -> ProcessPoolExecutor:
     """The process exports are built in (one per server process, started on the first export)."""
     pool = getattr(request.app.state, "export_pool", None)
     if pool is None:
-        pool = request.app.state.export_pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        pool = request.app.state.export_pool = ProcessPoolExecutor(
+            max_workers=1, mp_context=mp.get_context("spawn"), initializer=_end_with_parent, initargs=(os.getpid(),))
     return pool
+
+
+def _end_with_parent(parent: int) -> None:
+    """In the export process: exit when the server process is gone (even after its SIGKILL)."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+    threading.Thread(target=watch, daemon=True).start()
 
 
 async def exported(request: Request, job_id: str) -> tuple[bytes, list[dict[str, Any]]]:
