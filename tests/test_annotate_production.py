@@ -525,3 +525,16 @@ def _running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_an_unreachable_postgres_is_one_line_without_the_password(tmp_path):
+    import subprocess
+    import sys
+
+    pytest.importorskip("psycopg_pool")
+    r = subprocess.run([sys.executable, "-m", "popup.cli", "serve", "--db",
+                        "postgresql://popup:s3cret-pw@127.0.0.1:1/popup", "--token-file", str(tmp_path / "t")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "cannot connect to PostgreSQL" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "s3cret-pw" not in r.stdout + r.stderr
