@@ -283,3 +283,13 @@ def test_usd_carries_the_per_state_covariance(crash_scene, tmp_path):
     back = usd.read_back(tmp_path)
     np.testing.assert_allclose(back["car-1"].pose[:, :2], scene.actor("car-1").pose[scene.actor("car-1").present, :2],
                                atol=1e-6)
+
+
+def test_a_static_variant_sees_through_its_own_camera(crash_scene):
+    from popup.geometry import world_from_camera_rotation
+
+    scene = load_scene(crash_scene)
+    v = variant(scene, 5)
+    want = world_from_camera_rotation(float(scene.samples.pitch[5]), float(scene.samples.roll[5]))
+    np.testing.assert_allclose(v.camera.rotation[0], want, atol=1e-9)
+    np.testing.assert_allclose(v.camera.position, scene.camera.position)

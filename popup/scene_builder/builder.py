@@ -334,7 +334,8 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
 
 def variant(scene: Scene, k: int) -> Scene:
     """The scene of joint sample ``k``: every sampled actor on its sample's trajectory (speed along the
-    heading and yaw rate by central differences at the scene rate), no samples, its own collisions."""
+    heading and yaw rate by central differences at the scene rate), a static camera at the sample's
+    attitude, no samples, its own collisions."""
     if scene.samples is None or not 0 <= k < scene.samples.size:
         raise ValueError(f"the scene has no sample {k}")
     actors = []
@@ -353,11 +354,17 @@ def variant(scene: Scene, k: int) -> Scene:
         elif len(idx):
             speed[idx], yaw_rate[idx] = 0.0, 0.0
         actors.append(a._replace(pose=pose, speed=speed, yaw_rate=yaw_rate, samples=None))
+    camera = scene.camera
+    sc = scene.samples
+    if sc.pitch is not None and sc.roll is not None and np.isfinite(sc.pitch[k]) and np.isfinite(sc.roll[k]):
+        # The static camera of this sample's hypothesis (its attitude fitted to the sample's boxes).
+        rot = world_from_camera_rotation(float(sc.pitch[k]), float(sc.roll[k]))
+        camera = camera._replace(rotation=np.repeat(rot[None], len(scene.times), axis=0))
     # Not the tracks' mean: a variant is checked against its own scene only (popup verify).
     src = {**scene.source, "tracks": None, "variant_of": scene.source.get("tracks"), "variant": k,
            "samples_seed": scene.samples.seed}
     return scene._replace(actors=tuple(actors), collisions=scene_collisions(actors, scene.times), source=src,
-                          samples=None)
+                          samples=None, camera=camera)
 
 
 def _fps(times: NDArray, frames: NDArray) -> float | None:
