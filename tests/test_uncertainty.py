@@ -293,3 +293,16 @@ def test_a_static_variant_sees_through_its_own_camera(crash_scene):
     want = world_from_camera_rotation(float(scene.samples.pitch[5]), float(scene.samples.roll[5]))
     np.testing.assert_allclose(v.camera.rotation[0], want, atol=1e-9)
     np.testing.assert_allclose(v.camera.position, scene.camera.position)
+
+
+def test_the_kept_posterior_is_the_pass_the_estimate_came_from(crash_tracks):
+    from popup.estimators.posterior import motion_config, smoothed
+
+    tracks = load_tracks(crash_tracks)
+    assert tracks.posterior is not None and tracks.posterior.f_std == 0.0  # the crash's f is given
+    for t in tracks.tracks:
+        m, P, _, _ = smoothed(t.posterior, motion_config(tracks.posterior.transition))
+        pose = t.has_pose
+        # The file rounds states to 1e-6: the smoothed summaries are the track's states and std.
+        np.testing.assert_allclose(m[pose, :3], t.states[pose, :3], atol=2e-6)
+        np.testing.assert_allclose(np.sqrt(np.diagonal(P, axis1=1, axis2=2))[pose, :3], t.std[pose, :3], atol=2e-6)

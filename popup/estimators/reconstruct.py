@@ -40,7 +40,7 @@ from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
 from .observations import FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
-from .pf import PFConfig, estimate_target, focal_search, forward
+from .pf import ForwardPass, PFConfig, estimate_target, focal_search, forward
 from .posterior import TRANSITION_FIELDS, summary_of
 
 
@@ -143,21 +143,23 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
             est = estimate_target(obs, target.dimensions, f_use, problem.cx, problem.cy, cfg, rng, problem.kernels,
                                   f_std)
             out.append((est.states, est.std, est.ok))
-            summaries.append(_summary(obs, target, f_use, problem, cfg, i) if est.ok.any() else None)
+            summaries.append(_summary(obs, target, f_use, problem, cfg, i, getattr(est, "forward", None))
+                             if est.ok.any() else None)
             bar.update(n_frames)
     return Estimates(out, f_use, f_std, summaries)
 
 
 def _summary(obs: list[FrameLines], target: Target, f: float | None, problem: Problem, cfg: PFConfig,
-             i: int) -> FilterSummary | None:
-    """The forward pass :func:`estimate_target` ran, run again from the same seed (it draws the same
-    random numbers first, so it is the same pass): its summaries are what joint samples need.  This
-    doubles the final pass's cost until :class:`~popup.estimators.pf.TargetEstimate` returns its pass.
-    Only for the smoothed constant-velocity model on a level camera, which the samples are exact for."""
+             i: int, fp: ForwardPass | None = None) -> FilterSummary | None:
+    """The summaries of the forward pass :func:`estimate_target` ran (``fp``, when its estimate returns
+    it), else of that pass run again from the same seed (it draws the same random numbers first, so it
+    is the same pass, at twice the final pass's cost): what joint samples need.  Only for the smoothed
+    model on a level camera with one shared f, which the samples are exact for."""
     if not cfg.smoother or f is None:
         return None
-    fp = forward(obs, target.dimensions, f, problem.cx, problem.cy, cfg.particles, cfg,
-                 np.random.default_rng([problem.seed, i]), problem.kernels)
+    if fp is None:
+        fp = forward(obs, target.dimensions, f, problem.cx, problem.cy, cfg.particles, cfg,
+                     np.random.default_rng([problem.seed, i]), problem.kernels)
     return summary_of(fp, np.array([o.time for o in obs]))
 
 
