@@ -123,7 +123,8 @@ class PFConfig(NamedTuple):
     """Particles of each coarse pitch's filter in the ground search."""
     level_prior_nats: float = 5.0
     """Log prior odds plus Occam factor of a level camera (pitch = roll = 0) against a tilted one [nats]:
-    a ground search keeps the level camera unless an attitude's evidence beats it by more (0: never)."""
+    a ground search keeps the level camera, and otherwise roll = 0, unless an attitude's evidence beats
+    it by more (0: never)."""
     frame_cap: float = 50.0
     """[nats] a frame's evidence counts at most this far below the best attitude's (:func:`robust_log_evidence`)."""
     fine_particles: int = 5_000
@@ -700,6 +701,9 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         roll_terms = terms([(float(pitch), a) for a in rolls], fine)
         roll_ll = robust_log_evidence(roll_terms, config.frame_cap)
         roll, r_std = _parabola(rolls, roll_ll, len(rolls))
+        square = np.flatnonzero(rolls == 0.0)
+        if len(square) and roll_ll[square[0]] >= roll_ll.max() - config.level_prior_nats:
+            roll = 0.0  # a camera mounted square to the road is kept unless the lines say otherwise
         if len(coarse_ll) and np.any(coarse == 0.0) and config.level_prior_nats > 0:
             # A level camera (a dash-cam, a tripod) is a hypothesis of its own: kept unless some attitude
             # explains the lines better by more than its prior odds and Occam factor.
