@@ -5,6 +5,8 @@ For each sequence: the study's clip and simulated crowd (``popup.study.clips``, 
 error against the truth in units of the reported std, for x, z [m], yaw (mod pi) and the shared f; and the
 same coverage from 200 joint samples' central intervals (:func:`popup.estimators.posterior.joint_samples`),
 which must agree with the std's since the samples have the smoother's marginals.  Prints a table.
+Then the contact probabilities of the two sample scenes' vehicle pairs against their truth (the
+synthetic crash: contact; kitti-0001's parked cars: none), with their Brier score.
 
     .venv/bin/python bench/bench_calibration.py [--kitti ../shared/data/kitti_tracking] [--sequences 0000,0002]
 """
@@ -79,6 +81,37 @@ def main() -> None:
         by_std = [100 * np.mean(v[:, 0] <= s) for s in SIGMAS]
         by_samples = [100 * np.mean(v[:, 1] <= g / 100) for g in GAUSSIAN]
         print(f"  {k:4s} n={len(v):4d}: " + " / ".join(f"{a:.1f} ({b:.1f})" for a, b in zip(by_std, by_samples)))
+    contact_calibration()
+
+
+def contact_calibration() -> None:
+    """Each vehicle pair's contact probability in the sample scenes against whether the truth touches."""
+    from popup.annotations import load_annotations
+    from popup.samples import synthetic_crash
+    from popup.scene_builder import build_scene
+    from popup.scene_builder.placement import read_ego_poses
+    from popup.tracks import load_tracks
+
+    scenes = Path(__file__).resolve().parents[1] / "scenes"
+    cases = {"synthetic-crash": {"camera_height": synthetic_crash.CAMERA_HEIGHT},
+             "kitti-0001": {"ego_poses": read_ego_poses(scenes / "kitti-0001" / "oxts.txt",
+                                                        scenes / "kitti-0001" / "calib.txt")}}
+    scores = []
+    print("\ncontact probability of each vehicle pair against the truth")
+    for name, opts in cases.items():
+        tracks = reconstruct(load_annotations(scenes / name / "annotations.json"), "pf", progress=False).tracks
+        truth = load_tracks(scenes / name / "truth.json", family="popup.truth")
+        est = {c.actors: c for c in build_scene(tracks, **opts).collisions}
+        true = {c.actors for c in build_scene(truth, **opts).collisions}
+        ids = sorted(t.target for t in tracks.tracks)
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                c = est.get((a, b))
+                p = c.probability if c is not None and c.probability is not None else 0.0
+                hit = (a, b) in true
+                scores.append((p - hit) ** 2)
+                print(f"  {name} {a}/{b}: p = {p:.2f}, truth {'contact' if hit else 'none'}")
+    print(f"  Brier score over {len(scores)} pairs: {np.mean(scores):.3f} (always 0.5: 0.25)")
 
 
 if __name__ == "__main__":
