@@ -306,3 +306,18 @@ def test_the_kept_posterior_is_the_pass_the_estimate_came_from(crash_tracks):
         # The file rounds states to 1e-6: the smoothed summaries are the track's states and std.
         np.testing.assert_allclose(m[pose, :3], t.states[pose, :3], atol=2e-6)
         np.testing.assert_allclose(np.sqrt(np.diagonal(P, axis1=1, axis2=2))[pose, :3], t.std[pose, :3], atol=2e-6)
+
+
+def test_kitti_variants_keep_the_ego_and_pass_the_read_back(kitti_scene):
+    from popup.export import export_scene
+    from popup.verify import verify_export
+
+    out = kitti_scene.parent / "export"
+    export_scene(kitti_scene, out, ["sumo", "openscenario"], samples=2)
+    for k in range(2):
+        v, scene, _ = verify_export(out / f"variant-{k:03d}", progress=False)
+        assert v.ok, k
+        mean = load_scene(kitti_scene)
+        np.testing.assert_array_equal(scene.actor("ego").pose, mean.actor("ego").pose)  # the ego's poses are known
+        car, car_mean = scene.actor("kitti-6"), mean.actor("kitti-6")
+        assert np.abs(car.pose - car_mean.pose)[car_mean.present].max() > 0.05
