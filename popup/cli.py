@@ -194,6 +194,9 @@ def _run_scene(args: argparse.Namespace) -> int:
         print(f"popup scene: warning: {warning}", file=sys.stderr)
     for c in scene.collisions:
         print(c.describe())
+    drawn = scene.source.get("samples")
+    if isinstance(drawn, dict) and not scene.collisions:
+        print(f"no contact in any of {drawn.get('kept')} joint samples")
     print(f"wrote {path}")
     return 0
 
