@@ -264,4 +264,8 @@ def _params(method: str, cfg: Any) -> dict[str, Any]:
     """The configuration written into ``tracks.json``'s ``params``."""
     if method == "paper-pf":
         return {"particles": cfg.particles, "window": cfg.window, "sigma_px": cfg.sigma_px}
+    if method == "pf":
+        # popup reconstruct runs each target on a level camera (the shared ground of estimate_video is
+        # measured in the study, not yet used here): say so rather than echo the config's default.
+        return {**cfg._asdict(), "shared_ground": False}
     return dict(cfg._asdict())
