@@ -19,3 +19,7 @@ class InputError(Exception):
         if path:
             where += f": {path}"
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self) -> tuple[type, tuple[str | None, str, str]]:
+        # Rebuilt from its three fields, so the error crosses a process pool (popup evaluate's workers).
+        return (type(self), (self.file, self.path, self.message))

@@ -181,3 +181,10 @@ def test_a_frame_where_everyone_skipped_is_underdetermined_not_dropped(tmp_path,
     assert states[4]["std"]["z"] > 0
     truth = clip_0000.truth.tracks[0].states[4, :3]
     assert np.linalg.norm([states[4][k] - v for k, v in zip("xyz", truth)]) < 0.12 * truth[2]
+
+
+def test_an_input_error_survives_a_worker_process():
+    import pickle
+
+    err = pickle.loads(pickle.dumps(InputError("a.json", "camera.f", "expected a positive number")))
+    assert isinstance(err, InputError) and str(err) == "a.json: camera.f: expected a positive number"
