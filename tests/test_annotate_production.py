@@ -538,3 +538,49 @@ def test_an_unreachable_postgres_is_one_line_without_the_password(tmp_path):
     assert r.returncode == 2
     assert "cannot connect to PostgreSQL" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "s3cret-pw" not in r.stdout + r.stderr
+
+
+def test_sqlite_writes_waiting_together_share_one_commit(tmp_path, monkeypatch):
+    """16 threads submitting at once: fewer commits than submissions; a conflicting write is undone alone."""
+    import random
+
+    from popup.annotate import db as dbm
+    from popup.annotate.loadgen import submission
+    from popup.annotate.validation import check_submission, parse_submission
+
+    _, tokens = make_load_job(tmp_path / "g.db", 16, 12, tmp_path / "frames")
+    db = dbm.Database(tmp_path / "g.db")
+    frames = [r[0] for r in db.query("SELECT id FROM frames ORDER BY idx")]
+    commits = []
+    real = dbm.Database.transaction
+
+    def counted(self, wait_s=None):
+        commits.append(1)
+        return real(self, wait_s)
+    monkeypatch.setattr(dbm.Database, "transaction", counted)
+    conflicts, stored = [], []
+    start = threading.Barrier(16)
+
+    def work(token: str, seed: int) -> None:
+        rng = random.Random(seed)
+        start.wait()
+        for f in frames:
+            for attempt in range(2):  # the second, with another id, is refused; the first is kept
+                body = check_submission(parse_submission(submission(f, "car-1", rng, (640, 360))), 640, 360)
+                sid = f"s{seed:02d}{attempt}{f}"
+                try:
+                    assert db.add_submission(sid, token, f, "car-1", body)
+                    stored.append(sid)
+                except dbm.Conflict:
+                    conflicts.append(sid)
+
+    threads = [threading.Thread(target=work, args=(t, i)) for i, t in enumerate(tokens.values())]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    writes = 16 * 12 * 2
+    print(f"\n{writes} writes in {len(commits)} commits")
+    assert len(stored) == len(conflicts) == 16 * 12 and all(s[3] == "0" for s in stored)
+    assert sorted(stored_ids(tmp_path / "g.db")) == sorted(stored)
+    assert len(commits) < writes * 0.8  # grouped (one commit per write before)

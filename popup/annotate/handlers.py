@@ -57,7 +57,7 @@ TOUCH_EVERY_S = 20.0
 """A worker's last activity is recorded at most this often (a task fetch in between writes nothing)."""
 READ_THREADS = 24
 """Threads for reads (health checks, task fetches, frames, exports) in one server process."""
-WRITE_THREADS = 6
+WRITE_THREADS = 16
 """Threads for writes in one server process: a writer stuck on a lock holds one of these, never a read's."""
 WRITE_QUEUE_S = 10.0
 """How long a write waits for a write thread before a 503 (the database's own lock wait comes after)."""
