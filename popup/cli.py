@@ -105,6 +105,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequences", default="0000-0020")
     p.add_argument("--conditions", default=None, help="comma list, e.g. baseline,paper-pf:w3,pf (default: all)")
     p.add_argument("--quick", action="store_true", help="fewer particles and clips (CI)")
+    p.add_argument("--viewpoints", default=None,
+                   help="comma list of cameras the vehicles are re-seen from, e.g. level,pole-15deg,pole-30deg "
+                        "(default: all)")
     p.add_argument("--particles", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing report folder")
@@ -115,8 +118,10 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from .study.evaluate import evaluate
 
     conditions = args.conditions.split(",") if args.conditions else None
+    viewpoints = [v.strip() for v in args.viewpoints.split(",")] if args.viewpoints else None
     report = evaluate(args.kitti, args.out, sequences=_parse_sequences(args.sequences), conditions=conditions,
-                      quick=args.quick, particles=args.particles, seed=args.seed, force=args.force)
+                      quick=args.quick, particles=args.particles, seed=args.seed, force=args.force,
+                      viewpoints=viewpoints)
     print(f"wrote {report}")
     return 0
 
