@@ -341,7 +341,14 @@ class Database:
             except BaseException:
                 con.execute("ROLLBACK")
                 raise
-            con.execute("COMMIT")
+            try:
+                con.execute("COMMIT")
+            except sqlite3.OperationalError as exc:  # nothing was committed: leave the connection usable
+                with suppress(sqlite3.Error):
+                    con.execute("ROLLBACK")
+                if "locked" in str(exc) or "busy" in str(exc):
+                    raise busy from None
+                raise
         finally:
             self._write_lock.release()
 
@@ -595,9 +602,10 @@ class Database:
     def grouped_write(self, fn: Callable[[Any], T]) -> T:
         """``fn(execute)`` in a write transaction, on SQLite shared with the other threads' waiting writes.
 
-        One commit (an fsync: 0.9-2 ms on the test machine, and 84% of the time a submission held the lock
-        under load) then makes a whole group durable; each write runs in its own savepoint, so one that raises is undone alone
-        and gets its exception, the others are committed.  It returns only after the commit.
+        One commit (an fsync: 0.9-2 ms on the test machine, and 84% of the time a submission held the
+        lock under load) then makes a whole group durable; each write runs in its own savepoint, so one
+        that raises is undone alone and gets its exception, the others are committed.  It returns only
+        after the commit.
         """
         if self.postgres:
             with self.transaction() as ex:
