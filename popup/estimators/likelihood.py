@@ -70,7 +70,7 @@ def line_residuals(
             swap = ((ax - qx) ** 2 + (ay - qy) ** 2) + ((bx - px_) ** 2 + (by - py_) ** 2)
             both = np.minimum(same, swap)
             if hidden_px2:
-                both += hidden[:, e, :, None]
+                both += hidden[:, e, :, None]  # type: ignore[index]  # an array whenever hidden_px2 is set
             if not lengths:
                 r2[lo:hi, cols] = both.min(axis=1)
                 continue
@@ -78,7 +78,8 @@ def line_residuals(
             r2[lo:hi, cols] = np.take_along_axis(both, best[:, None, :], axis=1)[:, 0, :]
             d = edges[:, :, 1, :] - edges[:, :, 0, :]
             edge_len = np.sqrt((d**2).sum(-1))  # (C, 4)
-            dlen[lo:hi, cols] = np.abs(np.take_along_axis(edge_len, best, axis=1) - line_len[cols])
+            dlen[lo:hi, cols] = np.abs(  # type: ignore[index]  # allocated whenever lengths are asked for
+                np.take_along_axis(edge_len, best, axis=1) - line_len[cols])
     return r2, dlen
 
 

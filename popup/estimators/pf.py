@@ -217,6 +217,7 @@ def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx:
                             config.sigma_px, config.outlier_prob, config.outlier_px, **extra)
     else:
         r2, dlen = kernels.residuals(x, y, z, p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden, **extra)
+        assert dlen is not None  # residuals computes lengths by default
         ll = np.log(paper_err(r2, dlen) + 1e-300)
     if height is not None:
         ll = ll - 0.5 * ((p[Y] - height) / config.height_sigma) ** 2
@@ -361,9 +362,10 @@ def summarise(cloud: Cloud) -> Summary:
     mean = p[:LINEAR] @ wl
     d = p[:LINEAR] - mean[:, None]
     c2 = np.sum(wl * np.exp(2j * p[YAW]))
+    f_var = max(float(((fs - fs @ w) ** 2) @ w), 0.0)
     return Summary(np.array([*p[:, i], fs[i]]), mean, (d * wl) @ d.T, float(np.mod(0.5 * np.angle(c2), np.pi)),
-                   max(-0.5 * np.log(max(abs(c2), 1e-12)), 1e-8),  # axial variance
-                   np.array([fs @ w, np.sqrt(max(((fs - fs @ w) ** 2) @ w, 0.0))]))
+                   max(-0.5 * float(np.log(max(float(abs(c2)), 1e-12))), 1e-8),  # axial variance
+                   np.array([fs @ w, np.sqrt(f_var)]))
 
 
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,

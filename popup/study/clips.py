@@ -162,6 +162,7 @@ def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None
         frames = list(choice.frames)
     if not track_ids:
         return KittiClip(seq, calib.camera, choice, None, {}, {}, {})
+    assert frames is not None  # given with track_ids, or the chosen target's
     truth = truth_tracks(labels, calib, track_ids, frames, fps=KITTI_FPS)
     visibility, distractors, images = {}, {}, {}
     for fr in frames:
@@ -174,7 +175,7 @@ def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None
         for k in np.flatnonzero(others):
             state = np.append(here.location[k] + calib.t_cam2, here.rotation_y[k])
             dims = Dimensions(*here.dimensions[k])
-            if np.all(cuboid_corners(*state, dims)[:, 2] > 0.5):
+            if np.all(cuboid_corners(state[0], state[1], state[2], state[3], dims)[:, 2] > 0.5):
                 found.append(Distractor(state, dims))
         distractors[fr] = tuple(found)
         image = paths.images / f"{fr:06d}.png"
@@ -252,6 +253,8 @@ def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Pa
     sim = simulate_clip(clip, replace(CrowdModel.paper(), self_filter=self_filter), seed)
     out = Path(out)
     truth_path = out.parent / "truth.json"
+    if clip.truth is None:
+        raise InputError(out, "", f"no target in sequence {clip.sequence}: {clip.choice.reason}")
     save_annotations(sim.annotations, out)
     save_tracks(clip.truth, truth_path)
     return [out, truth_path]

@@ -236,7 +236,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                 corners_cam = ground_cuboid_corners(state[0], state[1], state[2], state[3], dims, ground)
                 corners = project_points(corners_cam, cam.f, cam.cx, cam.cy)
                 # (3, 4): the edges the worker sees.
-                visible = ground_visible_faces(state[0], state[1], state[2], state[3], dims, ground)[EDGE_FACES].any(-1)
+                faces = np.asarray(ground_visible_faces(state[0], state[1], state[2], state[3], dims, ground))
+                visible = np.asarray(faces[EDGE_FACES].any(-1))
                 crop = _crop(corners, image_size, model, draw_rng)
                 for entry in range(3):
                     entries.append(_draw_entry(len(sets), entry, corners, offset, corners_cam, visible, crop, vis,
@@ -253,7 +254,7 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
         withheld.append(Submission(worker, frame, target, crop, tuple(ln for e, sk in mine if sk for ln in e.lines)))
 
     images = frame_images or {}
-    video = Video(video_id, fps, tuple(image_size),
+    video = Video(video_id, fps, (int(image_size[0]), int(image_size[1])),
                   tuple(Frame(int(fr), float((fr - frames[0]) / fps), images.get(int(fr))) for fr in frames))
     targets = tuple(Target(t.target, t.dimensions) for t in truth.tracks)
     ann = Annotations(video, CameraSpec(None, cam.cx, cam.cy), targets, tuple(submissions))
@@ -281,7 +282,7 @@ def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, c
     frame's shared perception error of each corner [px]."""
     seconds = float(model.seconds_median * np.exp(0.4 * rng.standard_normal() + 0.5 * vis.occluded / 3))
     edges_px = corners[EDGES]  # (3, 4, 2, 2)
-    drawable = _inside(edges_px, size).all(-1)  # (3, 4)
+    drawable = np.asarray(_inside(edges_px, size).all(-1))  # (3, 4)
     if not drawable[entry].any():
         return _Entry(set_index, entry, (), 1.0, OTHER_REASONS["truncated"], seconds)
     lengths = np.linalg.norm(edges_px[..., 1, :] - edges_px[..., 0, :], axis=-1)
@@ -310,16 +311,17 @@ def _draw_entry(set_index: int, entry: int, corners: NDArray, offset: NDArray, c
     if rng.random() < model.entry_swap:
         drawn_entry = int(rng.choice([e for e in range(3) if e != entry and drawable[e].any()] or [entry]))
     first = pick(drawn_entry)
-    lines = [draw(drawn_entry, first)]
+    assert first is not None  # the entry has a drawable edge (checked above, or swapped to one that has)
+    drawn = [draw(drawn_entry, first)]
     if rng.random() < model.second_line:
         second = pick(entry, exclude=first if drawn_entry == entry else None)
         if second is not None:
-            lines.append(draw(entry, second))
+            drawn.append(draw(entry, second))
     if rng.random() < model.stray_line:
         stray = rng.uniform(crop[:2], crop[2:], (2, 2))
         if np.hypot(*(stray[1] - stray[0])) >= 1.0:
-            lines.append(DimensionLine(entry, stray, None, float(seconds * 0.3)))
-    lines = tuple(ln for ln in lines if ln is not None)
+            drawn.append(DimensionLine(entry, stray, None, float(seconds * 0.3)))
+    lines = tuple(ln for ln in drawn if ln is not None)
 
     short = bool(np.all(lengths[entry][drawable[entry]] < model.short_px))
     p = (model.skip_base + model.skip_truncated * vis.truncated + model.skip_occluded * vis.occluded / 3

@@ -55,7 +55,7 @@ TUNING = tuple(f"{s:04d}" for s in range(0, 11))
 HELD_OUT = tuple(f"{s:04d}" for s in range(11, 21))
 SPLITS = {"tuning (0000-0010)": TUNING, "held-out (0011-0020)": HELD_OUT, "all": TUNING + HELD_OUT}
 
-ABLATIONS = {
+ABLATIONS: dict[str, dict[str, Any]] = {
     "pf:no-shared-focal": {"shared_focal": False},
     "pf:no-cv-motion": {"motion": "random-walk"},
     "pf:no-smoother": {"smoother": False},
@@ -144,7 +144,7 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
                   "height": cam.height}
     else:
         # The baseline has no particles (reconstruct refuses them).
-        n = particles if "particles" in ESTIMATORS[method].config._fields else None
+        n = particles if "particles" in getattr(ESTIMATORS[method].config, "_fields", ()) else None
         rec = reconstruct(annotations, method, window=window, particles=n, seed=seed, progress=False,
                           options=options)
         est = rec.tracks.tracks[0]
@@ -285,7 +285,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
                 bar.update()
     wall = time.perf_counter() - started
 
-    stats = crowd_statistics([(sims[c.sequence, None], c.truth) for c in chosen])
+    stats = crowd_statistics([(sims[c.sequence, None], c.truth) for c in chosen if c.truth is not None])
     splits = {k: tuple(s for s in v if s in {c.sequence for c in chosen}) for k, v in SPLITS.items()}
     splits = {k: v for k, v in splits.items() if v}
     summary = summary_tables(runs, conds, splits)
