@@ -88,7 +88,16 @@ def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
         assert median["pf"] < 5.0 and median["pf"] < 0.5 * median["paper-pf:w1"], (seq, median)
         assert all(r["f_error_px"] < 72.0 for r in runs
                    if r["sequence"] == seq and r["condition"] == "pf" and r["self_filter"] is None)
+    # Front and back told apart, reported beside the mod-pi error (issue 11): every estimated frame has a
+    # full-circle heading error, and the study's moving targets mostly face their travel.
+    for r in runs:
+        assert [h is None for h in r["heading_error_rad"]] == [e is None for e in r["orientation_error_rad"]]
+        assert all(o - 1e-9 <= h <= np.pi + 1e-9 for h, o in zip(r["heading_error_rad"], r["orientation_error_rad"])
+                   if h is not None)
+    share = results["summary"]["all"]["conditions"]["pf"]["heading_correct"]
+    assert 0.5 <= share <= 1.0, share
     report = path.read_text()
+    assert "heading within 90 deg" in report
     assert "popup evaluate --kitti" in report.splitlines()[5]
     assert "| 0000 | KITTI id 0 |" in report and "held-out (0011-0020)" in report
     for png in ("errors_by_condition.png", "height_line_error.png", "error_vs_distance.png",

@@ -45,7 +45,7 @@ from ..estimators.pf import PFConfig, VideoEstimate, estimate_video
 from ..estimators.reconstruct import ESTIMATORS, method_config, reconstruct
 from ..files import output_folder, write_json, write_text
 from ..filtering import filter_outliers
-from ..geometry import orientation_error, paper_angular_diff
+from ..geometry import orientation_error, paper_angular_diff, wrap_angle
 from ..tracks import Tracks
 from .clips import LEVEL, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
 from .crowd import CrowdModel
@@ -155,7 +155,8 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
               np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
               np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
               np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
-              float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan"), seconds)
+              float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan"), seconds,
+              np.where(ok, np.abs(wrap_angle(truth.states[:, 3] - est_states[:, 3])), np.nan))
     return run, camera
 
 
@@ -193,8 +194,12 @@ def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[st
                 continue
             f_err = [r.f_error for r in runs
                      if r.condition == c and r.sequence in seqs and r.self_filter == self_filter]
+            heading = pooled(runs, c, seqs, self_filter, "heading")
             per[c] = {"coverage": float(np.mean(np.isfinite(pos))), "frames": int(len(pos)),
-                      "f_error_median_px": float(np.nanmedian(f_err)) if np.isfinite(f_err).any() else float("nan")}
+                      "f_error_median_px": float(np.nanmedian(f_err)) if np.isfinite(f_err).any() else float("nan"),
+                      # Front and back told apart: the share of estimated frames within 90 deg of the true heading.
+                      "heading_correct": float(np.mean(heading[np.isfinite(heading)] < np.pi / 2))
+                      if np.isfinite(heading).any() else float("nan")}
             for drop in (False, True):
                 key = "iqr_dropped" if drop else "all_points"
                 per[c][key] = {m: summarise(pooled(runs, c, seqs, self_filter, m), drop)
@@ -305,6 +310,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
         "runs": [{"sequence": r.sequence, "condition": r.condition, "self_filter": r.self_filter,
                   "frames": r.frames.tolist(), "distance_m": _list(r.distance), "position_error_m": _list(r.position),
                   "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
+                  "heading_error_rad": _list(r.heading) if r.heading is not None else None,
                   "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2),
                   "camera": {k: _num(v) for k, v in cam.items()}}
                  for r, cam in zip(runs, cameras)],
@@ -433,7 +439,8 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
         lines += [f"## Results: {split}", "",
                   "| condition | coverage | position median / mean [m] (all points) | position median / mean [m] "
                   "(IQR-dropped) | orientation median / mean [deg] (IQR-dropped) | AngularDiff mean [deg] | "
-                  "f error median [px] |", "|---|---:|---:|---:|---:|---:|---:|"]
+                  "f error median [px] | heading within 90 deg (moving targets) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for c, st in block["conditions"].items():
             a, d = st["all_points"], st["iqr_dropped"]
             lines.append(
@@ -442,7 +449,8 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                 f"{_f(np.degrees(d['orientation']['median']) if d['orientation']['n'] else None, 1)} / "
                 f"{_f(np.degrees(d['orientation']['mean']) if d['orientation']['n'] else None, 1)} | "
                 f"{_f(np.degrees(d['angular_diff']['mean']) if d['angular_diff']['n'] else None, 1)} | "
-                f"{_f(st['f_error_median_px'], 0)} |")
+                f"{_f(st['f_error_median_px'], 0)} | "
+                f"{_f(100 * st['heading_correct'], 0) + '%' if np.isfinite(st['heading_correct']) else '–'} |")
         lines += ["", "| comparison | position: mean / median reduction, p (IQR-dropped) | same, all points | "
                   "orientation: mean / median reduction, p (IQR-dropped) |", "|---|---:|---:|---:|"]
         for name, cmp in block["comparisons"].items():

@@ -113,6 +113,7 @@ class Run(NamedTuple):
     angular_diff: NDArray[np.float64]  # the paper's formula [rad]
     f_error: float  # [px]
     seconds: float
+    heading: NDArray[np.float64] | None = None  # full-circle heading error [rad], in [0, pi]: front and back apart
 
     @property
     def coverage(self) -> float:
@@ -133,7 +134,8 @@ def pooled(runs: list[Run], condition: str, sequences: tuple[str, ...], self_fil
            field: str) -> NDArray[np.float64]:
     """All per-frame values of ``field`` for a condition over the given clips (NaN kept)."""
     parts = [getattr(r, field) for r in runs
-             if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter]
+             if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter
+             and getattr(r, field) is not None]
     return np.concatenate(parts) if parts else np.array([])
 
 
