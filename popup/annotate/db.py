@@ -187,7 +187,9 @@ class Database:
         except psycopg.Error as exc:
             raise InputError(None, "--db", f"cannot connect to PostgreSQL: {exc}".splitlines()[0]
                              .replace(self.target, self.shown)) from None
+        # autocommit: a read is one round trip (no BEGIN/COMMIT around it); writes open their own transaction
         self._pool = ConnectionPool(self.target, min_size=1, max_size=PG_POOL_MAX, open=True, timeout=PG_POOL_WAIT_S,
+                                    kwargs={"autocommit": True},
                                     reconnect_timeout=24 * 3600.0, num_workers=2, name="popup")
 
     def _connect(self) -> Any:
@@ -258,22 +260,17 @@ class Database:
 
     @contextmanager
     def _pg_connection(self, checked: bool = False) -> Iterator[Any]:
-        """A pooled connection, committed on a clean exit; a lost connection is :class:`ConnectionLost`."""
+        """A pooled (autocommit) connection; a lost connection is :class:`ConnectionLost`."""
         import psycopg
 
         con = self._pg_borrow(checked)
         try:
             yield con
-            con.commit()
-        except BaseException as exc:
-            with suppress(psycopg.Error):
-                con.rollback()
-            if isinstance(exc, psycopg.OperationalError):
-                self._lost(con)
-                con = None
-                raise ConnectionLost(f"the database connection was lost ({str(exc).splitlines()[0]}); "
-                                     f"try again") from None
-            raise
+        except psycopg.OperationalError as exc:
+            self._lost(con)
+            con = None
+            raise ConnectionLost(f"the database connection was lost ({str(exc).splitlines()[0]}); try again") \
+                from None
         finally:
             if con is not None:
                 self._pool.putconn(con)
@@ -305,7 +302,7 @@ class Database:
         then raises :class:`Unavailable`.
         """
         if self.postgres:
-            with self._pg_connection(checked=True) as con:
+            with self._pg_connection(checked=True) as con, con.transaction():
 
                 def pg_execute(sql: str, params: Sequence[Any] = ()) -> list[tuple]:
                     cur = con.execute(self._sql(sql), tuple(params))
