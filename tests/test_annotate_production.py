@@ -584,3 +584,32 @@ def test_sqlite_writes_waiting_together_share_one_commit(tmp_path, monkeypatch):
     assert len(stored) == len(conflicts) == 16 * 12 and all(s[3] == "0" for s in stored)
     assert sorted(stored_ids(tmp_path / "g.db")) == sorted(stored)
     assert len(commits) < writes * 0.8  # grouped (one commit per write before)
+
+
+@pytest.mark.parametrize("option,value,message", [
+    ("--processes", "0", "expected 1 to 64 processes"), ("--processes", "65", "expected 1 to 64 processes"),
+    ("--write-timeout", "0", "expected 0.05 to 3600 seconds"), ("--header-timeout", "1e9", "expected 0.1 to 600"),
+    ("--max-connections", "5", "expected 10 to 100000"),
+])
+def test_bad_serve_limits_are_one_line_errors(tmp_path, capsys, option, value, message):
+    from popup.cli import main
+
+    assert main(["serve", "--db", str(tmp_path / "x.db"), option, value]) == 2
+    err = capsys.readouterr().err
+    assert message in err and option in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.db").exists()  # refused before anything is made
+
+
+def test_backup_refuses_bad_outputs(tmp_path, capsys):
+    from popup.cli import main
+
+    db = tmp_path / "b.db"
+    make_load_job(db, 2, 1, tmp_path / "frames")
+    for out, message in ((tmp_path / "no" / "such" / "x.db", "its folder does not exist"),
+                         (db, "already exists"), (tmp_path, "already exists")):
+        assert main(["job", "backup", "--db", str(db), "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+    assert main(["job", "backup", "--db", str(db), "--out", str(db), "--force"]) == 2
+    assert "is the database itself" in capsys.readouterr().err
+    assert main(["job", "backup", "--db", str(tmp_path / "missing.db"), "--out", str(tmp_path / "c.db")]) == 2
+    assert "database not found" in capsys.readouterr().err
