@@ -4,7 +4,7 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 postgresql
+APT_PACKAGES := chromium libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 postgresql nginx-light openssl
 POSTGRES_URL := postgresql://popup:popup@127.0.0.1/postgres
 
 .PHONY: demo test check check-py310 wheel-demo postgres system-packages install evaluate evaluation-docs bench clean
