@@ -1,5 +1,6 @@
 """Which end is the front (issue 11): the workers' answers fix it; world motion fixes it; else it is flagged."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -66,3 +67,28 @@ def test_a_moving_car_takes_its_front_from_its_travel(clip_0000):
     assert car.heading == "motion"
     err = _heading_errors_deg(scene, truth)[car.id]
     assert err.max() < 20.0, err
+
+
+def test_kitti_0001_end_to_end_a_car_that_leaves_is_gone_and_no_label_is_nan(kitti_0001, tmp_path):
+    """Issue 11 on the sample's real frames: kitti-4 'leaves' after frame 20 (its later sets are withdrawn)."""
+    from popup.export import export_scene
+    from popup.scene import save_scene
+
+    ann, poses, _ = kitti_0001
+    gone = ann._replace(submissions=tuple(s for s in ann.submissions if not (s.target == "kitti-4" and s.frame > 20)))
+    rec = reconstruct(gone, "pf", progress=False)
+    status = dict(zip(rec.tracks.by_target()["kitti-4"].frames.tolist(), rec.tracks.by_target()["kitti-4"].status))
+    assert status[25] == status[30] == "unobserved" and status[20] == "ok"
+    scene = build_scene(rec.tracks, ego_poses=poses)
+    car = scene.actor("kitti-4")
+    assert not car.present[scene.frames > 20 + 1e-6].any() and car.present[scene.frames <= 20].all()
+    save_scene(scene, tmp_path / "scene.json")
+    export_scene(tmp_path / "scene.json", tmp_path / "export", ["kitti"])
+    labels = (tmp_path / "export" / "kitti" / "label_02").glob("*.txt")
+    text = "\n".join(p.read_text() for p in labels)
+    assert text and "nan" not in text.lower()
+    rows = [ln.split() for ln in text.splitlines() if ln.strip()]
+    meta = json.loads((tmp_path / "export" / "kitti" / "popup_kitti.json").read_text())
+    label_id = next(k for k, v in meta["tracks"].items() if v == "kitti-4")
+    frames_labelled = {int(r[0]) for r in rows if r[1] == label_id}
+    assert frames_labelled and max(frames_labelled) <= 20  # labelled while present, never after it left
