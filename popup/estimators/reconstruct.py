@@ -143,7 +143,7 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
             est = estimate_target(obs, target.dimensions, f_use, problem.cx, problem.cy, cfg, rng, problem.kernels,
                                   f_std)
             out.append((est.states, est.std, est.ok))
-            summaries.append(_summary(obs, target, f_use, problem, cfg, i, getattr(est, "forward", None))
+            summaries.append(_summary(obs, target, f_use, problem, cfg, i, est.forward_pass)
                              if est.ok.any() else None)
             bar.update(n_frames)
     return Estimates(out, f_use, f_std, summaries)
@@ -151,10 +151,11 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
 
 def _summary(obs: list[FrameLines], target: Target, f: float | None, problem: Problem, cfg: PFConfig,
              i: int, fp: ForwardPass | None = None) -> FilterSummary | None:
-    """The summaries of the forward pass :func:`estimate_target` ran (``fp``, when its estimate returns
-    it), else of that pass run again from the same seed (it draws the same random numbers first, so it
-    is the same pass, at twice the final pass's cost): what joint samples need.  Only for the smoothed
-    model on a level camera with one shared f, which the samples are exact for."""
+    """The summaries of the forward pass :func:`estimate_target` ran (``fp``, its estimate's
+    ``forward_pass``; reconstruct's camera is level, so its ground frame is the camera frame), else of
+    that pass run again from the same seed (it draws the same random numbers first, so it is the same
+    pass): what joint samples need.  Only for the smoothed model with one shared f, which the samples
+    are exact for."""
     if not cfg.smoother or f is None:
         return None
     if fp is None:
