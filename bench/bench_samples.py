@@ -64,7 +64,7 @@ def main() -> None:
         for name in ("synthetic-crash", "kitti-0001"):
             t = time.perf_counter()
             tracks = reconstruct(load_annotations(ROOT / name / "annotations.json"), "pf", progress=False).tracks
-            print(f"{name}: reconstruct (pf, with the posterior's second forward pass) {time.perf_counter() - t:.1f} s")
+            print(f"{name}: reconstruct (pf, keeping the posterior) {time.perf_counter() - t:.1f} s")
             base = run(tracks, name, 0, to, Path(tmp))
             print("  single scene: " + ", ".join(f"{k} {v:.2f} s" for k, v in base.items()))
             for n in ns:
