@@ -104,6 +104,7 @@ class SceneResult(NamedTuple):
     replay: dict[str, list[str]]
     verified: bool | None
     seconds: float
+    contacts: tuple[str, ...] = ()  # the scene's contacts with their probability (Collision.describe)
 
     def summary(self) -> list[str]:
         lines = [f"{self.name} ({self.seconds:.1f} s):"]
@@ -118,6 +119,7 @@ class SceneResult(NamedTuple):
                 f"{who} {'none' if t is None else f'{t:.2f} s'}" for who, t in c.items()))
         else:
             lines.append(f"  no collision (none reported by {', '.join(c)})")
+        lines += [f"  scene: {line}" for line in self.contacts]
         for name, replay in self.replay.items():
             lines += [f"  {name} replay: {replay[0]}"] + [f"    {line}" for line in replay[1:]]
         if self.verified is not None:
@@ -129,7 +131,8 @@ class SceneResult(NamedTuple):
         return {"outputs": {k: str(v) for k, v in self.outputs.items()},
                 "position_error_m": {"median": float(np.median(e)), "max": float(e.max()), "states": len(e)}
                 if len(e) else None,
-                "collision_time_s": self.collisions.by_reporter(), "verified": self.verified,
+                "collision_time_s": self.collisions.by_reporter(), "contacts": list(self.contacts),
+                "verified": self.verified,
                 "seconds": round(self.seconds, 2)}
 
 
@@ -209,8 +212,8 @@ def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | N
     for e in exporters_with("replay"):
         stage(f"{e.name} replay")
         replay[e.name] = replay_export(export / e.name)
-    collisions = Collisions(true_collision(folder, recipe), _first(load_scene(scene_path).collisions),
-                            simulator_collisions(export))
+    scene_contacts = load_scene(scene_path).collisions
+    collisions = Collisions(true_collision(folder, recipe), _first(scene_contacts), simulator_collisions(export))
 
     stage("overlay")
     overlay_cli(tracks_path, out / "overlay", annotations=ann_path, truth=truth_path if truth_path.exists() else None,
@@ -219,7 +222,8 @@ def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | N
     stage("verify")
     verified, _ = verify_cli(export, out / "verify", annotations=ann_path)
     outputs["verify"] = out / "verify" / "summary.txt"
-    return SceneResult(name, outputs, errors, collisions, replay, verified, time.perf_counter() - start)
+    return SceneResult(name, outputs, errors, collisions, replay, verified, time.perf_counter() - start,
+                       tuple(c.describe() for c in scene_contacts))
 
 
 def _claim(out: Path) -> None:

@@ -55,6 +55,10 @@ def test_key_numbers_are_sane(demo):
         # and the simulators replay the scene's own contact to within one 10 Hz step
         assert times[reporter] == pytest.approx(times["scene"], abs=0.1 + 1e-9), reporter
     assert any("position error vs truth" in line for line in lines)
+    # The scene reports each contact with its probability over the posterior samples (issue 13).
+    crash_contacts = crash["contacts"]
+    assert crash_contacts and "probability" in crash_contacts[0]
+    assert any(line.startswith("  scene: contact ") and "probability" in line for line in lines)
     assert summary["seconds"] < 120
 
 
