@@ -46,6 +46,7 @@ def _errors(video, truth: Tracks) -> tuple[float, float]:
     return float(np.median(pos)), float(np.degrees(np.median(ori)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pitch_deg", [0.0, 25.0])
 def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     pitch = np.radians(pitch_deg)

@@ -32,6 +32,7 @@ def _heading_errors_deg(scene, truth) -> dict[str, np.ndarray]:
     return out
 
 
+@pytest.mark.slow
 def test_parked_cars_face_the_right_way_with_the_workers_front_answers(kitti_0001):
     ann, poses, truth = kitti_0001
     assert all(np.nanmedian(np.abs(truth.actor(a).speed)) < 0.5 for a in ("kitti-4", "kitti-5", "kitti-6"))  # parked
@@ -43,6 +44,7 @@ def test_parked_cars_face_the_right_way_with_the_workers_front_answers(kitti_000
         assert err.max() < 90.0 and np.median(err) < 10.0, (actor, err)
 
 
+@pytest.mark.slow
 def test_without_answers_a_parked_car_keeps_its_ambiguity_visible(kitti_0001):
     ann, poses, truth = kitti_0001
     unanswered = ann._replace(submissions=tuple(
@@ -69,6 +71,7 @@ def test_a_moving_car_takes_its_front_from_its_travel(clip_0000):
     assert err.max() < 20.0, err
 
 
+@pytest.mark.slow
 def test_kitti_0001_end_to_end_a_car_that_leaves_is_gone_and_no_label_is_nan(kitti_0001, tmp_path):
     """Issue 11 on the sample's real frames: kitti-4 'leaves' after frame 20 (its later sets are withdrawn)."""
     from popup.export import export_scene

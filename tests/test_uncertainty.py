@@ -61,6 +61,7 @@ def test_the_crash_is_near_certain_and_its_range_holds_the_true_time(crash_scene
     assert np.linalg.norm(c.position - [22.4, 2.0]) < 1.5  # the true contact point [m]
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="the pf posterior is over-confident: kitti-6's depth at t = 0 is "
                    "42.9 +- 3.7 m (true 52.1) and its speed towards the camera 7.9 +- 1.5 m/s (true 10.9), so "
                    "in most joint samples it closes on kitti-4: contact probability about 0.8")
