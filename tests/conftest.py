@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import secrets
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,3 +35,15 @@ def perfect_annotations(clip: KittiClip, workers: int = 10, seed: int = 0, f_kno
 def position_errors(track, truth_track) -> np.ndarray:
     """Distance of bottom centres [m] per frame (NaN where underdetermined)."""
     return np.linalg.norm(track.states[:, :3] - truth_track.states[:, :3], axis=1)
+
+
+def fresh_postgres_database() -> str:
+    """A new, empty database on the server named by POPUP_TEST_POSTGRES (set by `make test`)."""
+    psycopg = pytest.importorskip("psycopg")
+    server = os.environ.get("POPUP_TEST_POSTGRES")
+    if not server:
+        pytest.skip("no PostgreSQL server: set POPUP_TEST_POSTGRES=postgresql://user:pass@host/db")
+    name = "popup_test_" + secrets.token_hex(4)
+    with psycopg.connect(server, autocommit=True) as con:
+        con.execute(f"CREATE DATABASE {name}")
+    return server.rsplit("/", 1)[0] + "/" + name

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import secrets
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from conftest import fresh_postgres_database
 
 from popup.annotate.db import Database
 from popup.annotate.server import ServerProcess
@@ -19,18 +19,6 @@ from popup.cli import main
 
 DATA = Path(__file__).parent / "data" / "annotate" / "kitti"
 FRAMES = DATA / "image_02" / "0001"
-
-
-def fresh_postgres_database() -> str:
-    """A new, empty database on the server named by POPUP_TEST_POSTGRES (set by `make test`)."""
-    psycopg = pytest.importorskip("psycopg")
-    server = os.environ.get("POPUP_TEST_POSTGRES")
-    if not server:
-        pytest.skip("no PostgreSQL server: set POPUP_TEST_POSTGRES=postgresql://user:pass@host/db")
-    name = "popup_test_" + secrets.token_hex(4)
-    with psycopg.connect(server, autocommit=True) as con:
-        con.execute(f"CREATE DATABASE {name}")
-    return server.rsplit("/", 1)[0] + "/" + name
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])

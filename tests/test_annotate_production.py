@@ -8,28 +8,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import secrets
 import threading
 import time
 from pathlib import Path
 
 import httpx
 import pytest
+from conftest import fresh_postgres_database
 
 from popup.annotate.loadgen import LoadResult, make_load_job, run_load
 from popup.annotate.server import ServerProcess
-
-
-def fresh_postgres_database() -> str:
-    """A new, empty database on the server named by POPUP_TEST_POSTGRES (set by `make test`)."""
-    psycopg = pytest.importorskip("psycopg")
-    server = os.environ.get("POPUP_TEST_POSTGRES")
-    if not server:
-        pytest.skip("no PostgreSQL server: set POPUP_TEST_POSTGRES=postgresql://user:pass@host/db")
-    name = "popup_test_" + secrets.token_hex(4)
-    with psycopg.connect(server, autocommit=True) as con:
-        con.execute(f"CREATE DATABASE {name}")
-    return server.rsplit("/", 1)[0] + "/" + name
 
 
 def terminate_backends(url: str) -> int:
