@@ -15,12 +15,13 @@ demo: install
 test: install postgres
 	MUJOCO_GL=egl POPUP_TEST_POSTGRES=$(POSTGRES_URL) $(PY) -m pytest -q
 
-# Lint, types, the import layering and the fast tests: no apt, no PostgreSQL, well under 2 minutes.
+# Lint, types, the import layering and the fast tests: no apt, no PostgreSQL, well under 2 minutes
+# (the fast tests on two workers, a test file per worker so that module fixtures are built once).
 check: $(VENV)/.installed
 	$(VENV)/bin/ruff check popup exporters tests bench
 	$(VENV)/bin/mypy popup
 	$(VENV)/bin/lint-imports --no-cache
-	MUJOCO_GL=egl $(PY) -m pytest -q -m "not slow and not browser" -p no:cacheprovider
+	MUJOCO_GL=egl $(PY) -m pytest -q -m "not slow and not browser" -p no:cacheprovider -n 2 --dist loadfile
 
 # The fast tests on the lowest Python that pyproject.toml promises (3.10), in a venv of their own.
 # (pyenv's interpreter directly: its shim refuses a version that is not selected.)
@@ -28,7 +29,7 @@ PY310 ?= $(firstword $(wildcard /root/.pyenv/versions/3.10*/bin/python3.10 /usr/
 check-py310:
 	@test -n "$(PY310)" || { echo "SKIPPED: no Python 3.10 on this machine, the lowest supported Python is untested"; exit 0; }
 	@test -z "$(PY310)" || $(MAKE) --no-print-directory .venv310/.installed
-	@test -z "$(PY310)" || MUJOCO_GL=egl .venv310/bin/python -m pytest -q -m "not slow and not browser" -p no:cacheprovider
+	@test -z "$(PY310)" || MUJOCO_GL=egl .venv310/bin/python -m pytest -q -m "not slow and not browser" -p no:cacheprovider -n 2 --dist loadfile
 
 .venv310/.installed: pyproject.toml
 	$(PY310) -m venv .venv310

@@ -66,9 +66,10 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
         cam = read_camera_file(args.camera)
         ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion)
     ann = with_camera(ann, args.f, args.cx, args.cy)
-    result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles, seed=args.seed,
-                         engine=args.engine, progress=not args.quiet)
+    # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
+        result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
+                             seed=args.seed, engine=args.engine, progress=not args.quiet)
         save_reconstruction(result, args.annotations, tmp)
     for line in result.summary():
         print(line)

@@ -181,6 +181,7 @@ def test_calibrate_mp4(mp4_video):
     _check(cal, TRUE_CAMERA, TRUE_LENS, tol_f=3.0, tol_c=3.0, tol_covered=2.0, tol_image=5.0)
 
 
+@pytest.mark.slow
 def test_calibrate_fisheye(tmp_path):
     for k, image in enumerate(render_views(FISHEYE_CAMERA, FISHEYE_LENS, n=20, seed=4)):
         cv2.imwrite(str(tmp_path / f"{k:02d}.png"), image)

@@ -49,6 +49,7 @@ def motion(kitti):
     return estimate_egomotion(frames, camera, camera_height_m=1.65, progress=False)
 
 
+@pytest.mark.slow
 def test_translation_error_on_kitti_0001(kitti, motion):
     """The issue's pass line: translation error under 3% of the distance travelled.
 
@@ -71,6 +72,7 @@ def test_translation_error_on_kitti_0001(kitti, motion):
     assert "31 camera poses, frames 0..30" in summary(motion) and "statistical" in summary(motion)
 
 
+@pytest.mark.slow
 def test_world_frame_convention(motion):
     """First camera on the ground's world frame: at (0, 0, h), looking along +x, level within a degree."""
     first = motion.world_from_camera[0]
@@ -254,6 +256,7 @@ def test_camera_sizes_must_match(tmp_path):
         estimate_egomotion(frames, Camera(500.0, 320.0, 240.0, 640, 480), progress=False)
 
 
+@pytest.mark.slow
 def test_through_a_distorting_lens(kitti, tmp_path):
     """The issue's pass line for lenses: frames 0-10 re-imaged through a strong barrel lens (the
     image's sides bow in by up to 70 px) and the lens given: accuracy within 1.1x of the rectified

@@ -70,6 +70,7 @@ def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
     assert pairs.get(("kitti-4", "kitti-6"), 0.0) < 0.2
 
 
+@pytest.mark.slow
 def test_kitti_contacts_are_reported_with_their_probability_not_as_certain(kitti_scene):
     scene = load_scene(kitti_scene)
     assert scene.collisions and all(c.probability is not None and c.samples >= COLLISION_SAMPLES
@@ -309,6 +310,7 @@ def test_the_kept_posterior_is_the_pass_the_estimate_came_from(crash_tracks):
         np.testing.assert_allclose(np.sqrt(np.diagonal(P, axis1=1, axis2=2))[pose, :3], t.std[pose, :3], atol=2e-6)
 
 
+@pytest.mark.slow
 def test_kitti_variants_keep_the_ego_and_pass_the_read_back(kitti_scene):
     from popup.export import export_scene
     from popup.verify import verify_export
