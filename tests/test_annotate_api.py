@@ -53,7 +53,7 @@ def count(db: Path | str) -> int:
 
 def test_healthz_and_requester_auth(served):
     server, tokens, _ = served
-    assert httpx.get(server.url + "/healthz").json() == {"ok": True, "schema": 2}
+    assert httpx.get(server.url + "/healthz").json() == {"ok": True, "schema": 3}
     for path in ("/api/jobs", "/api/jobs/j1", "/api/jobs/j1/annotations", "/api/jobs/j1/workers"):
         for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Bearer {tokens['w01']}"},
                         {"Authorization": server.token}):
@@ -508,20 +508,31 @@ def test_box_on_a_video_is_followed_over_its_full_rate_frames(tmp_path, capsys, 
 
 
 def test_a_version_1_database_is_migrated(tmp_path, monkeypatch):
-    """A database made before schema 2 keeps its jobs and work, and gains boxes, ranges, rejection and revoking."""
+    """A database made before schema 2 keeps its jobs and work, and gains boxes, ranges, rejection and revoking,
+    and (schema 3) the camera's lens and attitude, unknown for its jobs: their export is what it was."""
     import popup.annotate.db as dbmod
+    from popup.annotate.jobs import export_document, job_status
 
     path = tmp_path / "old.db"
     monkeypatch.setattr(dbmod, "MIGRATIONS", dbmod.MIGRATIONS[:1])
     monkeypatch.setattr(dbmod, "SCHEMA_VERSION", 1)
     old = dbmod.Database(path)
-    old.create_job({"id": "j", "video_id": "v", "fps": 10.0, "width": 100, "height": 50, "f": None, "cx": None,
-                    "cy": None, "source": "test"}, [{"id": "f0", "index": 0, "time": 0.0, "path": "/x.png"}],
-                   [{"id": "car-1", "label": "car", "dimensions": {"length": 4, "width": 2, "height": 1.5},
-                     "source": "test"}], ["w01"], [(0, 0, "car-1")])
+    with old.transaction() as ex:  # the rows a version-1 Popup wrote
+        ex("INSERT INTO jobs (id, video_id, fps, width, height, f, cx, cy, source, created) "
+           "VALUES ('j', 'v', 10.0, 100, 50, 80.0, NULL, NULL, 'test', 0)")
+        ex("INSERT INTO frames (id, job_id, idx, time, path) VALUES ('f0', 'j', 0, 0.0, '/x.png')")
+        ex("INSERT INTO targets (job_id, id, label, length, width, height, source) "
+           "VALUES ('j', 'car-1', 'car', 4, 2, 1.5, 'test')")
+        ex("INSERT INTO workers (token, job_id, name) VALUES ('tok-w01-00000', 'j', 'w01')")
+        ex("INSERT INTO assignments (worker_token, frame_id, target_id, position) "
+           "VALUES ('tok-w01-00000', 'f0', 'car-1', 0)")
     old.close()
     monkeypatch.undo()
     new = Database(path)
-    assert new.schema_version() == 2
+    assert new.schema_version() == 3
     assert new.targets("j")[0]["first"] is None and new.workers_detail("j")[0]["revoked"] is None
-    assert new.job("j")["closed"] is None
+    job = new.job("j")
+    assert job["closed"] is None and job["distortion"] is None and job["camera_moving"] is None
+    assert export_document(new, "j")["camera"] == {"f": 80.0, "cx": 50.0, "cy": 25.0}
+    assert job_status(new, "j")["camera_line"] == "camera: f 80.0 px, cx 50 (image centre) cy 25 (image centre), " \
+                                                 "no lens distortion given"

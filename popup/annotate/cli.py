@@ -68,9 +68,15 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--assignment", choices=("alternate", "all"), default="alternate",
                    help="alternate (the paper's protocol, default): each worker does every other frame, so each "
                         "frame gets half the workers; all: every worker does every frame")
-    c.add_argument("--focal", type=float, default=None, help="known focal length [px] (default: estimated)")
-    c.add_argument("--cx", type=float, default=None, help="principal point x [px] (default: image centre)")
-    c.add_argument("--cy", type=float, default=None, help="principal point y [px] (default: image centre)")
+    c.add_argument("--camera", type=Path, default=None,
+                   help="camera file from popup calibrate (popup.camera/1): f, cx, cy and the lens distortion go "
+                        "into the job and its export (and pitch, roll, height, moving if the file has them)")
+    c.add_argument("--focal", type=float, default=None,
+                   help="known focal length [px] (default: --camera's, else estimated); overrides --camera")
+    c.add_argument("--cx", type=float, default=None,
+                   help="principal point x [px] (default: --camera's, else the image centre); overrides --camera")
+    c.add_argument("--cy", type=float, default=None,
+                   help="principal point y [px] (default: --camera's, else the image centre); overrides --camera")
     c.add_argument("--id", default=None, help="job id (default: generated)")
     c.add_argument("--name", default=None, help="video id in the export (default: the video or folder name)")
     c.add_argument("--store", type=Path, default=None,
@@ -270,14 +276,18 @@ def _sample(args: argparse.Namespace, count: int | None, store: Path) -> dict:
 
 
 def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> int:
+    from . import camera
     from .jobs import check_box, create_job, targets_report
 
     count = _check_source(args)
+    file_cam, calibrated = camera.read_job_camera(args.camera) if args.camera is not None else (None, None)
     db = _open(args.db, must_exist=False)
     if db.job(job_id) is not None:
         raise InputError(None, "--id", f"a job '{job_id}' already exists")
     got = _sample(args, count, store)
     frames, size = got["frames"], got["size"]
+    if calibrated is not None:
+        camera.check_size(args.camera, calibrated, size)
     lo, hi = frames[0]["index"], frames[-1]["index"]
     anchors = {}
     for sp in specs:
@@ -289,7 +299,7 @@ def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> 
     targets = [(sp.id, sp.vehicle) for sp in specs]
     job_id, tokens = create_job(db, frames=frames, size=size, fps=got["fps"], video_id=got["name"],
                                 source=got["source"], targets=targets, workers=args.workers, mode=args.assignment,
-                                camera=(args.focal, args.cx, args.cy), job_id=job_id,
+                                camera=camera.columns(file_cam, args.focal, args.cx, args.cy), job_id=job_id,
                                 follow_source=got["follow_source"], anchors=anchors)
     base = args.url.rstrip("/")
     db.set_public_url(job_id, base)
@@ -297,6 +307,9 @@ def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> 
           + ", ".join(f"{t}={v.label} {v.dimensions.length:g}x{v.dimensions.width:g}x{v.dimensions.height:g} m"
                       for t, v in targets)
           + f", {args.workers} workers ({args.assignment})")
+    job = db.job(job_id)
+    assert job is not None
+    print(camera.summary(job))
     for t in targets_report(db, job_id)["targets"]:
         if t["anchors"]:
             seen = sum(f["box"] is not None for f in t["frames"])
@@ -320,6 +333,7 @@ def _run_status(args: argparse.Namespace) -> int:
     print(f"job {st['job']} ({st['video']}){' [closed]' if st['closed'] else ''}: {st['done']}/{st['assigned']} "
           f"assignments done ({st['frames']} frames x {st['workers']} workers, targets {', '.join(st['targets'])}; "
           f"{st['not_asked_absent']} not asked: the vehicle is not in the frame)")
+    print(f"  {st['camera_line']}")
     for name, w in st["per_worker"].items():
         seen = "never" if w["last_seen"] is None else f"{(time.time() - w['last_seen']) / 60:.0f} min ago"
         print(f"  {name}: {w['done']}/{w['assigned']}, last active {seen}" + (" (revoked)" if w["revoked"] else ""))

@@ -76,6 +76,13 @@ MIGRATIONS: list[tuple[int, str, list[str]]] = [
         """ALTER TABLE workers ADD COLUMN platform TEXT""",
         """ALTER TABLE submissions ADD COLUMN rejected TEXT""",
     ]),
+    (3, "the camera's lens, attitude, height and motion (popup job create --camera)", [
+        """ALTER TABLE jobs ADD COLUMN distortion TEXT""",
+        """ALTER TABLE jobs ADD COLUMN camera_pitch DOUBLE PRECISION""",
+        """ALTER TABLE jobs ADD COLUMN camera_roll DOUBLE PRECISION""",
+        """ALTER TABLE jobs ADD COLUMN camera_height DOUBLE PRECISION""",
+        """ALTER TABLE jobs ADD COLUMN camera_moving INTEGER""",
+    ]),
 ]
 BOX_STATES = ("marked", "followed", "hidden", "out")
 """A target's state on a sampled frame: drawn by the requester, followed from a drawn box, hidden there by
@@ -83,7 +90,8 @@ the requester's word, or out of the picture (the follower lost it or it left).""
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
 
-_JOB_COLUMNS = "id, video_id, fps, width, height, f, cx, cy, source, created, closed, follow_source, public_url"
+_JOB_COLUMNS = ("id, video_id, fps, width, height, f, cx, cy, source, created, closed, follow_source, public_url, "
+                "distortion, camera_pitch, camera_roll, camera_height, camera_moving")
 
 
 class Conflict(Exception):
@@ -675,13 +683,19 @@ class Database:
         """Insert a whole job in one transaction; returns worker name -> token.
 
         ``assignments`` holds ``(worker number, frame number, target id)`` with numbers indexing the lists.
+        ``job`` may hold the lens ``distortion`` (its JSON object), ``camera_pitch``, ``camera_roll`` [rad],
+        ``camera_height`` [m] and ``camera_moving`` (missing: unknown).
         """
         tokens = {name: secrets.token_urlsafe(18) for name in workers}
         with self.transaction() as ex:
-            ex("INSERT INTO jobs (id, video_id, fps, width, height, f, cx, cy, source, created) "
-               "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            lens, moving = job.get("distortion"), job.get("camera_moving")
+            ex("INSERT INTO jobs (id, video_id, fps, width, height, f, cx, cy, source, created, distortion, "
+               "camera_pitch, camera_roll, camera_height, camera_moving) "
+               "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                (job["id"], job["video_id"], job["fps"], job["width"], job["height"], job["f"], job["cx"], job["cy"],
-                job["source"], time.time()))
+                job["source"], time.time(), None if lens is None else json.dumps(lens, allow_nan=False),
+                job.get("camera_pitch"), job.get("camera_roll"), job.get("camera_height"),
+                None if moving is None else int(moving)))
             for fr in frames:
                 ex("INSERT INTO frames (id, job_id, idx, time, path) VALUES (?, ?, ?, ?, ?)",
                    (fr["id"], job["id"], fr["index"], fr["time"], fr["path"]))
@@ -708,7 +722,9 @@ def _is_unique_violation(exc: Exception) -> bool:
 def _job(r: tuple) -> dict[str, Any]:
     return {"id": r[0], "video_id": r[1], "fps": r[2], "width": r[3], "height": r[4], "f": r[5], "cx": r[6],
             "cy": r[7], "source": r[8], "created": r[9], "closed": r[10],
-            "follow_source": json.loads(r[11]) if r[11] else None, "public_url": r[12]}
+            "follow_source": json.loads(r[11]) if r[11] else None, "public_url": r[12],
+            "distortion": json.loads(r[13]) if r[13] else None, "camera_pitch": r[14], "camera_roll": r[15],
+            "camera_height": r[16], "camera_moving": None if r[17] is None else bool(r[17])}
 
 
 def _worker(r: tuple) -> dict[str, Any]:

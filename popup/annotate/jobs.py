@@ -20,6 +20,7 @@ from ..annotations import FORMAT as ANNOTATIONS_FORMAT
 from ..annotations import annotations_to_json, parse_annotations
 from ..errors import InputError
 from ..geometry import ENTRIES
+from . import camera as job_camera
 from .db import Database
 from .following import Box, follow, read_gray
 from .vehicles import Vehicle
@@ -147,11 +148,12 @@ def assign(n_workers: int, n_frames: int, target_ids: list[str], mode: str) -> l
 
 def create_job(db: Database, *, frames: list[dict[str, Any]], size: tuple[int, int], fps: float, video_id: str,
                source: str, targets: list[tuple[str, Vehicle]], workers: int, mode: str = "alternate",
-               camera: tuple[float | None, float | None, float | None] = (None, None, None),
+               camera: dict[str, Any] | None = None,
                job_id: str | None = None, follow_source: dict[str, Any] | None = None,
                anchors: dict[str, tuple[int, Box]] | None = None) -> tuple[str, dict[str, str]]:
     """Register a job; returns its id and worker name -> token.
 
+    ``camera`` holds the job's camera columns (:func:`popup.annotate.camera.columns`; default: all unknown);
     ``follow_source`` says where the full-rate frames are (``{"kind": "folder"|"video", "path": ...}``);
     ``anchors`` gives targets a requester's box ``{target id: (source frame number, box)}``, followed at once.
     """
@@ -164,13 +166,12 @@ def create_job(db: Database, *, frames: list[dict[str, Any]], size: tuple[int, i
     job_id = job_id or "job-" + secrets.token_hex(4)
     if db.job(job_id) is not None:
         raise InputError(None, "--id", f"a job '{job_id}' already exists")
-    f, cx, cy = camera
     for fr in frames:
         fr["id"] = secrets.token_hex(8)
     names = [f"w{i + 1:02d}" for i in range(workers)]
     tokens = db.create_job(
-        {"id": job_id, "video_id": video_id, "fps": fps, "width": size[0], "height": size[1], "f": f,
-         "cx": cx, "cy": cy, "source": source},
+        {"id": job_id, "video_id": video_id, "fps": fps, "width": size[0], "height": size[1], "source": source,
+         **(camera or job_camera.columns())},
         frames,
         [{"id": tid, "label": v.label, "dimensions": v.dimensions._asdict(), "source": v.source} for tid, v in targets],
         names,
@@ -359,7 +360,7 @@ def export_job(db: Database, job_id: str, relative_to: Path | None = None) -> tu
         "format": ANNOTATIONS_FORMAT,
         "video": {"id": job["video_id"], "fps": job["fps"], "image_size": [job["width"], job["height"]],
                   "frames": [{"index": fr["index"], "time": fr["time"], "image": fr["path"]} for fr in frames]},
-        "camera": {"f": job["f"], "cx": job["cx"], "cy": job["cy"]},
+        "camera": job_camera.block(job),
         "targets": [{"id": t["id"], "dimensions": t["dimensions"]} for t in db.targets(job_id)],
         "submissions": [],
     }
@@ -436,6 +437,7 @@ def job_status(db: Database, job_id: str) -> dict[str, Any]:
                              "mean_s": round(statistics.fmean(vals), 2) if vals else None, "n": len(vals)}
     return {
         "job": job_id, "video": job["video_id"], "frames": len(frames), "workers": len(per_worker),
+        "camera": job_camera.block(job), "camera_line": job_camera.summary(job),
         "closed": job["closed"] is not None,
         "targets": [t["id"] for t in db.targets(job_id)],
         "assigned": len(assignments), "done": len(done_keys), "not_asked_absent": len(absent),

@@ -216,6 +216,7 @@
     h.append(el("span", st.closed ? "closed" : "open", `status-pill ${st.closed ? "closed" : ""}`));
     sec.append(h);
     sec.append(el("p", `${st.done} of ${st.assigned} assignments done (${st.frames} frames x ${st.workers} workers; targets ${st.targets.join(", ")}; ${st.not_asked_absent} not asked because the vehicle is not in the frame). Source: ${j.source}.`, "summary"));
+    sec.append(el("p", st.camera_line, "camera muted"));
     const actions = el("div", undefined, "buttons");
     const exp = button("Export popup.annotations/1", "primary export", () => exportJob(j.id)); actions.append(exp);
     if (!st.closed) actions.append(button("Close job", "close-job", async () => {
