@@ -288,11 +288,12 @@ def docs_shot(page, tmp: Path, name: str, full_page: bool = False) -> None:
         shutil.copy(tmp / name, DOCS / name)
 
 
-def scene_job(tmp: Path, targets: list[str], workers: int = 1, extra: tuple[str, ...] = ()):
-    """kitti-0001 sampled at 2 fps (frames 0, 5, ..., 30), every worker on every frame."""
+def scene_job(tmp: Path, targets: list[str], workers: int = 1, extra: tuple[str, ...] = (),
+              create: tuple[str, ...] = ()):
+    """kitti-0001 sampled at 2 fps (frames 0, 5, ..., 30), every worker on every frame; ``create``: more options."""
     db = tmp / "popup.db"
     args = ["job", "create", "--db", str(db), "--frames", str(SCENE), "--every", "5", "--workers", str(workers),
-            "--assignment", "all", "--id", "k", "--store", str(tmp / "frames")]
+            "--assignment", "all", "--id", "k", "--store", str(tmp / "frames"), *create]
     for t in targets:
         args += ["--target", t]
     assert main(args) == 0
@@ -613,6 +614,8 @@ def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
         page.goto(f"{server.url}/requester#token={server.token}&refresh=1")
         page.wait_for_selector(".workers")
         assert page.locator(".gallery figure").count() == 0
+        assert page.locator(".job .camera").inner_text() == ("camera: unknown, f estimated from the lines, principal "
+                                                              "point at the image centre (621, 187.5)")
         # a worker submits; the page shows it by itself, drawn on its frame
         a = httpx.get(f"{server.url}/task/{tokens['w02']}/api/assignments").json()["assignments"]
         hint = a[0]["hint"]
@@ -665,5 +668,28 @@ def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
         worker.goto(f"{server.url}/task/{tokens['w01']}")
         worker.wait_for_selector("#finish:not(.hidden)")
         assert worker.locator("#finish-title").inner_text() == "This job is closed"
+    finally:
+        server.stop()
+
+
+def test_requester_page_shows_the_camera_file(chrome, tmp_path):
+    """A job made with --camera: the requester page says f, the principal point and the lens in one line."""
+    import json
+
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"format": "popup.camera/1", "f": 721.5377, "cx": 609.5593, "cy": 172.854,
+                               "image_size": [1242, 375], "pitch": 0.05,
+                               "distortion": {"model": "opencv", "coefficients": [-0.2812, 0.0731, 0.00094,
+                                                                                  -0.00061, -0.0103]}}))
+    server, _, _ = scene_job(tmp_path, ["kitti-6=car"], create=("--camera", str(cam)))
+    try:
+        page = chrome.new_page(viewport={"width": 1360, "height": 700}, bypass_csp=True)
+        page.goto(f"{server.url}/requester#token={server.token}")
+        line = page.locator(".job .camera")
+        line.wait_for()
+        assert line.inner_text() == ("camera: f 721.5 px, cx 609.6 cy 172.9, lens opencv k1=-0.2812 k2=0.0731 "
+                                     "p1=0.00094 p2=-0.00061 k3=-0.0103, pitch 2.9 deg")
+        assert line.bounding_box()["height"] < 30  # one line at the page's width
+        page.screenshot(path=str(tmp_path / "requester-camera.png"))
     finally:
         server.stop()
