@@ -149,3 +149,21 @@ def test_bad_camera_file_leaves_an_existing_database_without_the_job(db_target, 
     assert "pitch.json: pitch: expected an angle in (-90, 90) degrees" in capsys.readouterr().err
     db = Database(db_target)
     assert [j["id"] for j in db.jobs()] == ["j"] and not (tmp_path / "store" / "second").exists()
+
+
+def test_video_job_with_a_camera_file(tmp_path):
+    """``popup job create --video crash.mp4 --camera camera.json``: the lens reaches the export of a video job."""
+    import cv2
+
+    video = tmp_path / "crash.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240))
+    for i in range(10):
+        writer.write(np.full((240, 320, 3), 20 * i, np.uint8))
+    writer.release()
+    cam = camera_file(tmp_path / "camera.json", FISHEYE, size=(320, 240), moving=True)
+    db = tmp_path / "v.db"
+    assert main(["job", "create", "--db", str(db), "--video", str(video), "--camera", str(cam), "--target",
+                 "car-1=car", "--workers", "1", "--id", "v"]) == 0
+    assert main(["job", "export", "--db", str(db), "v", "--out", str(tmp_path / "ann.json")]) == 0
+    c = load_annotations(tmp_path / "ann.json").camera
+    assert c.distortion == FISHEYE and c.moving is True and abs(c.f - 721.5377) < 1e-9
