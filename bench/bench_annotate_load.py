@@ -21,7 +21,6 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import secrets
 import sys
 import tempfile
 import time
@@ -31,7 +30,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from popup.annotate.loadgen import make_load_job, run_light_load  # noqa: E402
+from popup.annotate.loadgen import (  # noqa: E402
+    make_load_job,
+    new_postgres_database,
+    run_light_load,
+    stored_submission_ids,
+)
 from popup.annotate.server import ServerProcess  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -61,33 +65,10 @@ def _client(url: str, tokens: list[str], time_limit_s: float, seed: int, out: mp
              "failed": r.failed, "cpu_s": time.process_time() - t0})
 
 
-def stored(db: str) -> list[str]:
-    if db.startswith("postgresql://"):
-        import psycopg
-
-        with psycopg.connect(db) as con:
-            return [r[0] for r in con.execute("SELECT id FROM submissions")]
-    import sqlite3
-
-    con = sqlite3.connect(db)
-    try:
-        return [r[0] for r in con.execute("SELECT id FROM submissions")]
-    finally:
-        con.close()
-
-
-def fresh_postgres(server: str) -> str:
-    import psycopg
-
-    name = "popup_bench_" + secrets.token_hex(4)
-    with psycopg.connect(server, autocommit=True) as con:
-        con.execute(f"CREATE DATABASE {name}")
-    return server.rsplit("/", 1)[0] + "/" + name
-
-
 def one_run(backend: str, pg_server: str | None, processes: int, clients: int, frames: int, client_procs: int,
             time_limit_s: float, tmp: Path) -> dict:
-    db = str(tmp / f"bench-{processes}-{clients}.db") if backend == "sqlite" else fresh_postgres(pg_server or "")
+    db = (str(tmp / f"bench-{processes}-{clients}.db") if backend == "sqlite"
+          else new_postgres_database(pg_server or "", "popup_bench_"))
     _, tokens = make_load_job(db, clients, frames, tmp / f"frames-{backend}-{processes}-{clients}")  # type: ignore[arg-type]
     toks = list(tokens.values())
     ctx = mp.get_context("fork")
@@ -109,7 +90,7 @@ def one_run(backend: str, pg_server: str | None, processes: int, clients: int, f
     fetch = np.array([x for r in results for x in r["fetch_s"]]) * 1000
     submit = np.array([x for r in results for x in r["submit_s"]]) * 1000
     acked = [i for r in results for i in r["acknowledged"]]
-    ids = stored(db)
+    ids = stored_submission_ids(db)
     return {
         "backend": backend, "processes": processes, "clients": clients, "submissions": len(acked),
         "expected": clients * frames, "seconds": round(wall, 2),

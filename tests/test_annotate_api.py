@@ -305,6 +305,10 @@ def test_targets_followed_hidden_and_ranged(fresh, capsys):
     assert req(server, "POST", "/api/jobs/k/targets/kitti-4/box", json={"frame": 7, "box": [1, 1, 50, 50]}
                ).status_code == 422  # not a sampled frame
     assert req(server, "POST", "/api/jobs/k/targets/nope/box", json={"frame": 5, "box": None}).status_code == 404
+    assert req(server, "POST", "/api/jobs/nope/targets/kitti-4/hidden", json={"frame": 5, "hidden": True}
+               ).status_code == 404
+    r = req(server, "POST", "/api/jobs/k/targets/kitti-4/range", json={"first": 25, "last": 5})
+    assert r.status_code == 422 and "first frame 25 is after last frame 5" in r.json()["error"]
 
 
 def test_not_visible_and_front_end(fresh):

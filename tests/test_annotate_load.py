@@ -4,25 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import sqlite3
-import threading
 import time
 
 import pytest
 
-from popup.annotate.loadgen import LoadResult, make_load_job, run_light_load, run_load
+from popup.annotate.loadgen import load_in_background, make_load_job, run_light_load, run_load, stored_submission_ids
 from popup.annotate.server import ServerProcess
 
 pytestmark = pytest.mark.slow
 
 WORKERS, FRAMES = 200, 3
-
-
-def stored_ids(db) -> list[str]:
-    con = sqlite3.connect(db)
-    try:
-        return [r[0] for r in con.execute("SELECT id FROM submissions")]
-    finally:
-        con.close()
 
 
 def test_200_concurrent_workers(tmp_path):
@@ -36,7 +27,7 @@ def test_200_concurrent_workers(tmp_path):
     # Connection errors (if the loopback backlog overflows) are retried with the same id and must not matter.
     assert result.rejected == 0, s
     assert len(result.acknowledged) == WORKERS * FRAMES
-    ids = stored_ids(db)
+    ids = stored_submission_ids(db)
     assert len(ids) == len(set(ids)) == WORKERS * FRAMES and set(ids) == result.acknowledged
     assert s["seconds"] < 60
 
@@ -45,10 +36,7 @@ def test_sigkill_mid_load_then_restart(tmp_path):
     db = tmp_path / "kill.db"
     _, tokens = make_load_job(db, WORKERS, FRAMES, tmp_path / "frames")
     server = ServerProcess(db, log=tmp_path / "server.log").start()
-    result = LoadResult()
-    load = threading.Thread(target=lambda: asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0,
-                                                                result=result)))
-    load.start()
+    result, load = load_in_background(server.url, list(tokens.values()), time_limit=60.0)
     try:
         deadline = time.monotonic() + 30
         while len(result.acknowledged) < 150 and time.monotonic() < deadline:
@@ -56,7 +44,7 @@ def test_sigkill_mid_load_then_restart(tmp_path):
         server.kill()
         acked_before_kill = set(result.acknowledged)
         assert 150 <= len(acked_before_kill) < WORKERS * FRAMES
-        ids = stored_ids(db)  # the server is dead: this is exactly what survived
+        ids = stored_submission_ids(db)  # the server is dead: this is exactly what survived
         assert len(ids) == len(set(ids))
         missing = acked_before_kill - set(ids)
         assert not missing, f"{len(missing)} acknowledged submissions lost"
@@ -68,7 +56,7 @@ def test_sigkill_mid_load_then_restart(tmp_path):
         assert not load.is_alive()
     finally:
         server.stop()
-    ids = stored_ids(db)
+    ids = stored_submission_ids(db)
     assert len(ids) == len(set(ids)) == WORKERS * FRAMES  # every assignment once, none twice
     assert set(ids) == result.acknowledged  # everything acknowledged is stored, nothing else
     con = sqlite3.connect(db)
@@ -86,5 +74,5 @@ def test_light_bench_client_counts_what_is_stored(tmp_path):
         result = run_light_load(server.url, list(tokens.values()), time_limit_s=60.0)
     assert result.failed == 0
     assert len(result.fetch_s) == 30 * 3 and len(result.submit_s) == 30 * 2
-    ids = stored_ids(db)
+    ids = stored_submission_ids(db)
     assert sorted(ids) == sorted(result.acknowledged) and len(set(ids)) == 60

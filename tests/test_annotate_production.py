@@ -16,7 +16,7 @@ import httpx
 import pytest
 from conftest import fresh_postgres_database
 
-from popup.annotate.loadgen import LoadResult, make_load_job, run_load
+from popup.annotate.loadgen import load_in_background, make_load_job, run_load, stored_submission_ids
 from popup.annotate.server import ServerProcess
 
 
@@ -27,21 +27,6 @@ def terminate_backends(url: str) -> int:
     with psycopg.connect(url, autocommit=True) as con:
         return con.execute("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
                            "WHERE datname = current_database() AND pid <> pg_backend_pid()").fetchone()[0]
-
-
-def stored_ids(db: str | Path) -> list[str]:
-    if str(db).startswith("postgresql://"):
-        import psycopg
-
-        with psycopg.connect(str(db)) as con:
-            return [r[0] for r in con.execute("SELECT id FROM submissions")]
-    import sqlite3
-
-    con = sqlite3.connect(db)
-    try:
-        return [r[0] for r in con.execute("SELECT id FROM submissions")]
-    finally:
-        con.close()
 
 
 def wait_for(pred, timeout_s: float) -> bool:
@@ -60,10 +45,7 @@ def test_postgres_backends_terminated_mid_load(tmp_path):
     workers, frames = 60, 3
     _, tokens = make_load_job(url, workers, frames, tmp_path / "frames")
     server = ServerProcess(url, log=tmp_path / "server.log").start()
-    result = LoadResult()
-    load = threading.Thread(target=lambda: asyncio.run(run_load(server.url, list(tokens.values()), time_limit=90.0,
-                                                                result=result)))
-    load.start()
+    result, load = load_in_background(server.url, list(tokens.values()), time_limit=90.0)
     killed = []
     try:
         for threshold in (30, 70, 110):
@@ -79,7 +61,7 @@ def test_postgres_backends_terminated_mid_load(tmp_path):
         server.stop()
     print(f"\nbackends terminated {killed}; {len(result.acknowledged)} acknowledged, {result.errors} retried")
     assert all(k >= 1 for k in killed)
-    ids = stored_ids(url)
+    ids = stored_submission_ids(url)
     assert len(ids) == len(set(ids)) == workers * frames
     assert set(ids) == result.acknowledged  # every acknowledged submission is stored, once
 
@@ -143,7 +125,7 @@ def test_two_processes_racing_submissions(tmp_path, backend):
         used = [p for p in procs if _cpu_ticks(p) > before[p]]
     assert sorted(set(codes)) <= [200, 201, 409], sorted(set(codes))
     assert len(used) == 2  # both processes served the race
-    ids = stored_ids(db)
+    ids = stored_submission_ids(db)
     assert len(ids) == len(set(ids)) == workers * frames  # one row per assignment
     by_assignment: dict[tuple[str, str], list[tuple[str, int]]] = {}
     for (token, frame, sid, _), code in zip(keys, codes, strict=True):
@@ -220,7 +202,7 @@ def test_a_writer_holding_the_lock_starves_no_read(tmp_path):
         # the refused ones are sent again with the same ids once the lock is gone: all stored, once
         again = [p for p, r in zip(posts, answers, strict=True) if r.status_code == 503]
         assert {r.status_code for r in asyncio.run(_post_all(server.url, again))} == {201}
-    ids = stored_ids(db)
+    ids = stored_submission_ids(db)
     assert len(ids) == len(set(ids)) == 30
 
 
@@ -256,7 +238,7 @@ def test_export_streams_and_bodies_have_depth_and_number_limits(tmp_path, backen
         assert httpx.post(f"{server.url}/task/nosuchtoken123/api/submissions", content=deep,
                           headers=json_headers).status_code == 404
         assert httpx.get(server.url + "/healthz").status_code == 200
-    assert len(stored_ids(db)) == 20
+    assert len(stored_submission_ids(db)) == 20
 
 
 def _open_fds(pid: int) -> int:
@@ -405,7 +387,7 @@ def test_worker_flow_over_https_through_the_documented_nginx(tmp_path):
         finally:
             proxy.terminate()
             proxy.wait(10)
-    assert stored_ids(db) == [body["id"]]
+    assert stored_submission_ids(db) == [body["id"]]
 
 
 def _up(client: httpx.Client, url: str) -> bool:
@@ -426,10 +408,7 @@ def test_sqlite_backup_while_serving_and_restore(tmp_path, capsys):
     _, tokens = make_load_job(db, 40, 2, tmp_path / "frames")
     backup = tmp_path / "backup.db"
     with ServerProcess(db, log=tmp_path / "server.log") as server:
-        result = LoadResult()
-        load = threading.Thread(target=lambda: asyncio.run(run_load(server.url, list(tokens.values()),
-                                                                    time_limit=60.0, result=result)))
-        load.start()
+        result, load = load_in_background(server.url, list(tokens.values()), time_limit=60.0)
         assert wait_for(lambda: len(result.acknowledged) >= 20, 30.0)
         acked_before = set(result.acknowledged)
         assert main(["job", "backup", "--db", str(db), "--out", str(backup)]) == 0
@@ -442,7 +421,7 @@ def test_sqlite_backup_while_serving_and_restore(tmp_path, capsys):
     con = sqlite3.connect(backup)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con.close()
-    at_backup = set(stored_ids(backup))
+    at_backup = set(stored_submission_ids(backup))
     assert acked_before <= at_backup <= result.acknowledged  # a consistent moment of the live database
     assert len(result.acknowledged) == 80 and len(at_backup) < 80
     # restore: the copy put in place of a database, served: the export holds what the copy holds
@@ -455,7 +434,7 @@ def test_sqlite_backup_while_serving_and_restore(tmp_path, capsys):
         # and it takes the rest of the work: the workers' retries land in the restored database
         rest = asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0))
         assert rest.rejected == 0
-    assert set(stored_ids(restored)) >= at_backup and len(stored_ids(restored)) == 80
+    assert set(stored_submission_ids(restored)) >= at_backup and len(stored_submission_ids(restored)) == 80
 
 
 @pytest.mark.slow
@@ -470,7 +449,7 @@ def test_postgres_pg_dump_and_restore(tmp_path):
     _, tokens = make_load_job(url, 10, 2, tmp_path / "frames")
     with ServerProcess(url, log=tmp_path / "server.log") as server:
         asyncio.run(run_load(server.url, list(tokens.values()), time_limit=60.0))
-    before = sorted(stored_ids(url))
+    before = sorted(stored_submission_ids(url))
     assert len(before) == 20
     dump = tmp_path / "popup.dump"
     subprocess.run(["pg_dump", "-Fc", "--no-owner", "-f", str(dump), url], check=True, capture_output=True)
@@ -570,7 +549,7 @@ def test_sqlite_writes_waiting_together_share_one_commit(tmp_path, monkeypatch):
     writes = 16 * 12 * 2
     print(f"\n{writes} writes in {len(commits)} commits")
     assert len(stored) == len(conflicts) == 16 * 12 and all(s[3] == "0" for s in stored)
-    assert sorted(stored_ids(tmp_path / "g.db")) == sorted(stored)
+    assert sorted(stored_submission_ids(tmp_path / "g.db")) == sorted(stored)
     assert len(commits) < writes * 0.8  # grouped (one commit per write before)
 
 

@@ -7,8 +7,9 @@ import json
 import os
 import re
 import secrets
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ..errors import InputError
 
@@ -48,10 +49,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     job = sub.add_parser("job", help="create annotation jobs, follow them, export popup.annotations/1")
     jsub = job.add_subparsers(dest="job_command", required=True)
 
-    c = jsub.add_parser("create", help="sample frames, register targets, make one task link per worker",
-                        description="Sample frames (from a video with OpenCV, or a folder of images), register the "
-                                    "target vehicles with their real dimensions and make one link per worker.")
-    c.add_argument("--db", default="popup.db")
+    c = _job_command(jsub, "create", _run_create, "sample frames, register targets, make one task link per worker",
+                     job=False, description="Sample frames (from a video with OpenCV, or a folder of images), "
+                                            "register the target vehicles with their real dimensions and make one "
+                                            "link per worker.")
     c.add_argument("--video", type=Path, default=None, help="video file to sample frames from")
     c.add_argument("--frames", default=None, metavar="N|DIR", help=FRAMES_HELP)
     c.add_argument("--count", type=int, default=None, help="with --video: same as --frames N")
@@ -83,63 +84,50 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="folder for the sampled frames (default: <db>.frames beside a SQLite file, "
                         "./popup-frames for PostgreSQL)")
     c.add_argument("--url", default="http://127.0.0.1:8000", help="server address used in the printed links")
-    c.set_defaults(run=_run_create)
 
-    s = jsub.add_parser("status", help="progress of a job: frames x workers done, skips, time per entry")
-    s.add_argument("--db", default="popup.db")
-    s.add_argument("job")
+    s = _job_command(jsub, "status", _run_status, "progress of a job: frames x workers done, skips, time per entry")
     s.add_argument("--json", action="store_true", help="print the status as JSON")
-    s.set_defaults(run=_run_status)
 
-    e = jsub.add_parser("export", help="write the job's popup.annotations/1 file")
-    e.add_argument("--db", default="popup.db")
-    e.add_argument("job")
+    e = _job_command(jsub, "export", _run_export, "write the job's popup.annotations/1 file")
     e.add_argument("--out", type=Path, required=True)
-    e.set_defaults(run=_run_export)
 
-    ln = jsub.add_parser("links", help="print each worker's task link")
-    ln.add_argument("--db", default="popup.db")
-    ln.add_argument("job")
+    ln = _job_command(jsub, "links", _run_links, "print each worker's task link")
     ln.add_argument("--url", default=None, help="server address in the links (default: the job's --url)")
-    ln.set_defaults(run=_run_links)
 
-    tg = jsub.add_parser("targets", help="per target and sampled frame: the followed hint box, or null where absent")
-    tg.add_argument("--db", default="popup.db")
-    tg.add_argument("job")
+    tg = _job_command(jsub, "targets", _run_targets,
+                      "per target and sampled frame: the followed hint box, or null where absent")
     tg.add_argument("--json", action="store_true", help="print as JSON")
-    tg.set_defaults(run=_run_targets)
 
-    rj = jsub.add_parser("reject", help="reject submissions: they are left out of the export (which says so)")
-    rj.add_argument("--db", default="popup.db")
-    rj.add_argument("job")
+    rj = _job_command(jsub, "reject", _run_reject,
+                      "reject submissions: they are left out of the export (which says so)")
     rj.add_argument("submission", nargs="*", help="submission ids (see GET /api/jobs/JOB/submissions)")
     rj.add_argument("--worker", default=None, help="reject every submission of this worker (e.g. w03)")
     rj.add_argument("--reason", required=True, help="why (shown to the requester, kept in the database)")
-    rj.set_defaults(run=_run_reject)
 
-    rv = jsub.add_parser("revoke", help="withdraw a worker's link: it takes no more work")
-    rv.add_argument("--db", default="popup.db")
-    rv.add_argument("job")
+    rv = _job_command(jsub, "revoke", _run_revoke, "withdraw a worker's link: it takes no more work")
     rv.add_argument("worker", help="worker name, e.g. w03")
-    rv.set_defaults(run=_run_revoke)
 
-    cl = jsub.add_parser("close", help="close a job: no more work is accepted (workers are told so)")
-    cl.add_argument("--db", default="popup.db")
-    cl.add_argument("job")
-    cl.set_defaults(run=_run_close)
+    _job_command(jsub, "close", _run_close, "close a job: no more work is accepted (workers are told so)")
 
-    bk = jsub.add_parser("backup", help="copy a SQLite database while the server runs (SQLite's online backup)")
-    bk.add_argument("--db", default="popup.db")
+    bk = _job_command(jsub, "backup", _run_backup,
+                      "copy a SQLite database while the server runs (SQLite's online backup)", job=False)
     bk.add_argument("--out", type=Path, required=True, help="the copy (a new file, mode 0600)")
     bk.add_argument("--force", action="store_true", help="replace an existing --out")
-    bk.set_defaults(run=_run_backup)
 
-    ls = jsub.add_parser("list", help="list the jobs in a database")
-    ls.add_argument("--db", default="popup.db")
-    ls.set_defaults(run=_run_list)
+    _job_command(jsub, "list", _run_list, "list the jobs in a database", job=False)
+    jsub.add_parser("vehicles", help="list the built-in vehicle sizes and their sources").set_defaults(
+        run=_run_vehicles)
 
-    v = jsub.add_parser("vehicles", help="list the built-in vehicle sizes and their sources")
-    v.set_defaults(run=_run_vehicles)
+
+def _job_command(jsub: argparse._SubParsersAction, name: str, run: Callable[[argparse.Namespace], int],
+                 help: str, job: bool = True, **kw: Any) -> argparse.ArgumentParser:
+    """A ``popup job`` subcommand taking ``--db`` (and, with ``job``, the job id) that runs ``run``."""
+    p = jsub.add_parser(name, help=help, **kw)
+    p.add_argument("--db", default="popup.db")
+    if job:
+        p.add_argument("job")
+    p.set_defaults(run=run)
+    return p
 
 
 def _open(target: str, must_exist: bool = True) -> Database:
@@ -321,12 +309,20 @@ def _create(args: argparse.Namespace, specs: list, job_id: str, store: Path) -> 
     return 0
 
 
+def _report(args: argparse.Namespace, make: Callable[[Database, str], dict[str, Any]]) -> dict[str, Any] | None:
+    """``make(db, job)``; printed as JSON (and None returned) with ``--json``."""
+    rep = make(_open(args.db), args.job)
+    if args.json:
+        print(json.dumps(rep, indent=1))
+        return None
+    return rep
+
+
 def _run_status(args: argparse.Namespace) -> int:
     from .jobs import job_status
 
-    st = job_status(_open(args.db), args.job)
-    if args.json:
-        print(json.dumps(st, indent=1))
+    st = _report(args, job_status)
+    if st is None:
         return 0
     import time
 
@@ -380,9 +376,8 @@ def _run_links(args: argparse.Namespace) -> int:
 def _run_targets(args: argparse.Namespace) -> int:
     from .jobs import targets_report
 
-    rep = targets_report(_open(args.db), args.job)
-    if args.json:
-        print(json.dumps(rep, indent=1))
+    rep = _report(args, targets_report)
+    if rep is None:
         return 0
     for t in rep["targets"]:
         rng = f"frames {t['first_frame'] if t['first_frame'] is not None else 'start'}.." \

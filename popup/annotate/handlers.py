@@ -366,56 +366,53 @@ def _one_target(db: Database, job_id: str, target_id: str) -> dict[str, Any]:
     return next(t for t in targets_report(db, job_id)["targets"] if t["id"] == target_id)
 
 
-async def api_target_box(request: Request) -> Response:
-    """The requester draws (or with ``box: null`` removes) a target's box on a frame; the target is followed again."""
-    require_requester(request)
+async def _change_target(request: Request, change: Callable[[Database, dict[str, Any], str], None]) -> Response:
+    """``change(db, job, target id)`` on a write thread once the job and target are known; the target as it is then."""
     db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
-    data = await body_as(request, BoxIn)
 
     def apply() -> dict[str, Any]:
         job = _job_or_404(db, job_id)
         _target_or_404(db, job_id, tid)
-        _frame_id(db, job_id, data.frame)
+        change(db, job, tid)
+        return _one_target(db, job_id, tid)
+    return ok(await write(request, apply))
+
+
+async def api_target_box(request: Request) -> Response:
+    """The requester draws (or with ``box: null`` removes) a target's box on a frame; the target is followed again."""
+    require_requester(request)
+    data = await body_as(request, BoxIn)
+
+    def change(db: Database, job: dict[str, Any], tid: str) -> None:
+        _frame_id(db, job["id"], data.frame)
         box = None
         if data.box is not None:
             try:
                 box = check_box(data.box, (job["width"], job["height"]), "box")
             except InputError as exc:
                 raise ClientError(422, exc.message) from None
-        db.set_anchor(job_id, tid, data.frame, box)
-        refollow(db, job_id, tid)
-        return _one_target(db, job_id, tid)
-    return ok(await write(request, apply))
+        db.set_anchor(job["id"], tid, data.frame, box)
+        refollow(db, job["id"], tid)
+    return await _change_target(request, change)
 
 
 async def api_target_hidden(request: Request) -> Response:
     require_requester(request)
-    db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
     data = await body_as(request, HiddenIn)
 
-    def apply() -> dict[str, Any]:
-        _job_or_404(db, job_id)
-        _target_or_404(db, job_id, tid)
-        db.set_hidden(job_id, tid, _frame_id(db, job_id, data.frame), data.hidden)
+    def change(db: Database, job: dict[str, Any], tid: str) -> None:
+        db.set_hidden(job["id"], tid, _frame_id(db, job["id"], data.frame), data.hidden)
         if not data.hidden:
-            refollow(db, job_id, tid)
-        return _one_target(db, job_id, tid)
-    return ok(await write(request, apply))
+            refollow(db, job["id"], tid)
+    return await _change_target(request, change)
 
 
 async def api_target_range(request: Request) -> Response:
     require_requester(request)
-    db, job_id, tid = db_of(request), request.path_params["job"], request.path_params["target"]
     data = await body_as(request, RangeIn)
     if data.first is not None and data.last is not None and data.first > data.last:
         raise ClientError(422, f"first frame {data.first} is after last frame {data.last}")
-
-    def apply() -> dict[str, Any]:
-        _job_or_404(db, job_id)
-        _target_or_404(db, job_id, tid)
-        db.set_range(job_id, tid, data.first, data.last)
-        return _one_target(db, job_id, tid)
-    return ok(await write(request, apply))
+    return await _change_target(request, lambda db, job, tid: db.set_range(job["id"], tid, data.first, data.last))
 
 
 async def api_reject(request: Request) -> Response:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import random
 import secrets
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,6 +133,40 @@ async def run_load(url: str, tokens: list[str], time_limit: float = 60.0, seed: 
                                for i, t in enumerate(tokens)))
     result.elapsed = time.monotonic() - t0
     return result
+
+
+def load_in_background(url: str, tokens: list[str], time_limit: float = 60.0) -> tuple[LoadResult, threading.Thread]:
+    """:func:`run_load` on a thread of its own, started; its result fills in as submissions are acknowledged."""
+    result = LoadResult()
+    load = threading.Thread(target=lambda: asyncio.run(run_load(url, tokens, time_limit=time_limit, result=result)))
+    load.start()
+    return result, load
+
+
+def stored_submission_ids(db: str | Path) -> list[str]:
+    """Every submission id in a SQLite file or PostgreSQL database, read directly (no server, no migration)."""
+    if str(db).startswith(("postgres://", "postgresql://")):
+        import psycopg
+
+        with psycopg.connect(str(db)) as pg:
+            return [r[0] for r in pg.execute("SELECT id FROM submissions")]
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    try:
+        return [r[0] for r in con.execute("SELECT id FROM submissions")]
+    finally:
+        con.close()
+
+
+def new_postgres_database(server: str, prefix: str) -> str:
+    """Create an empty database named ``prefix`` + a random suffix on ``server``; its URL."""
+    import psycopg
+
+    name = prefix + secrets.token_hex(4)
+    with psycopg.connect(server, autocommit=True) as con:
+        con.execute(f"CREATE DATABASE {name}")
+    return server.rsplit("/", 1)[0] + "/" + name
 
 
 # --- a light client for benchmarks: raw HTTP/1.1 over asyncio streams, one keep-alive connection per worker ----
