@@ -158,14 +158,15 @@ class _VehicleBoxes:
     """
 
     def __init__(self, tracks: Tracks | None, camera: Camera):
-        from .geometry import cuboid_corners, project_points
+        from .geometry import ground_cuboid_corners, project_points
 
         self._items: list[tuple[NDArray, NDArray, NDArray, float]] = []
         size = np.array([camera.width, camera.height], dtype=float)
+        ground = tracks.camera_from_ground if tracks is not None else None
         for track in tracks.tracks if tracks is not None else ():
             ok = track.ok & np.all(np.isfinite(track.states[:, :4]), axis=1)
             s = track.states[ok]
-            corners = cuboid_corners(s[:, 0], s[:, 1], s[:, 2], s[:, 3], track.dimensions)
+            corners = ground_cuboid_corners(s[:, 0], s[:, 1], s[:, 2], s[:, 3], track.dimensions, ground)
             # Corners behind the camera do not project; a box wholly behind it masks nothing.
             corners[corners[..., 2] < MIN_MASK_DEPTH_M] = np.nan
             px = project_points(corners, camera.f, camera.cx, camera.cy)

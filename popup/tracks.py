@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import ENTRIES, Camera, Dimensions
+from .geometry import ENTRIES, Camera, Dimensions, camera_from_ground_rotation
 from .jsondoc import JsonDoc, check_format, image_size
 
 STATE_FIELDS = ("x", "y", "z", "yaw", "f")
@@ -51,7 +51,8 @@ WITH_POSE = (OK, PREDICTED)
 
 class FilterSummary(NamedTuple):
     """The ``pf`` forward pass of one target, frame by frame (all of its frames): the filtered mean
-    ``(K, 6)`` and covariance ``(K, 6, 6)`` of ``[x, y, z, vx, vy, vz]`` [m, m/s] in the camera frame,
+    ``(K, 6)`` and covariance ``(K, 6, 6)`` of ``[x, y, z, vx, vy, vz]`` [m, m/s] in the ground frame
+    of :attr:`Tracks.ground` (the camera frame when that is None),
     the axial (mod pi) filtered yaw ``(K,)`` [rad] and its variance ``(K,)`` [rad^2], at ``times (K,)`` [s]."""
 
     times: NDArray[np.float64]
@@ -59,6 +60,32 @@ class FilterSummary(NamedTuple):
     cov: NDArray[np.float64]
     yaw: NDArray[np.float64]
     yaw_var: NDArray[np.float64]
+
+
+GIVEN, ESTIMATED, LEVEL = "given", "estimated", "level"
+ATTITUDES = (GIVEN, ESTIMATED, LEVEL)
+
+
+class CameraGround(NamedTuple):
+    """The camera over the ground every target of the video stands on (:mod:`popup.geometry`): its
+    ``pitch`` and ``roll`` [rad] and ``height`` [m] above the ground, each with its std (0: given; NaN:
+    unknown), how the attitude was found (``attitude``: ``given`` by the user, ``estimated`` from the
+    lines, or ``level``: the level camera kept because no tilt explained the lines better by more than
+    its prior odds), and ``moving`` as the annotations said (None: not said)."""
+
+    pitch: float
+    pitch_std: float
+    roll: float
+    roll_std: float
+    height: float
+    height_std: float
+    attitude: str
+    moving: bool | None = None
+
+    @property
+    def camera_from_ground(self) -> NDArray[np.float64]:
+        """:func:`popup.geometry.camera_from_ground_rotation` of this attitude, ``(3, 3)``."""
+        return camera_from_ground_rotation(self.pitch, self.roll)
 
 
 class TracksPosterior(NamedTuple):
@@ -104,7 +131,8 @@ class Track(NamedTuple):
 
 
 class Tracks(NamedTuple):
-    """All tracks of one video with the shared camera (``camera.f`` is the estimate)."""
+    """All tracks of one video with the shared camera (``camera.f`` is the estimate) and, when the
+    estimator modelled it, the ground they stand on (``ground``; None: not modelled, a level camera)."""
 
     method: str
     params: dict[str, Any]
@@ -112,9 +140,15 @@ class Tracks(NamedTuple):
     tracks: tuple[Track, ...]
     format: str = "popup.tracks/1"
     posterior: TracksPosterior | None = None
+    ground: CameraGround | None = None
 
     def by_target(self) -> dict[str, Track]:
         return {t.target: t for t in self.tracks}
+
+    @property
+    def camera_from_ground(self) -> NDArray[np.float64] | None:
+        """The rotation the boxes stand upright in (:attr:`ground`), None for a level camera."""
+        return None if self.ground is None else self.ground.camera_from_ground
 
 
 def _num(v: float) -> float | None:
@@ -148,13 +182,49 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
         "format": tracks.format,
         "method": tracks.method,
         "params": tracks.params,
-        "camera": {"f": _num(cam.f), "cx": cam.cx, "cy": cam.cy, "image_size": [cam.width, cam.height]},
+        "camera": {"f": _num(cam.f), "cx": cam.cx, "cy": cam.cy, "image_size": [cam.width, cam.height],
+                   **_ground_to_json(tracks.ground)},
         "tracks": out_tracks,
     }
     if tracks.posterior is not None:
         tp = tracks.posterior
         out["posterior"] = {"f": tp.f, "f_std": _num(tp.f_std), "transition": tp.transition}
     return out
+
+
+def _ground_to_json(g: CameraGround | None) -> dict[str, Any]:
+    if g is None:
+        return {}
+    return {"pitch": _num(g.pitch), "pitch_std": _num(g.pitch_std), "roll": _num(g.roll), "roll_std": _num(g.roll_std),
+            "height": _num(g.height), "height_std": _num(g.height_std), "attitude": g.attitude, "moving": g.moving}
+
+
+def _parse_ground(c: JsonDoc) -> CameraGround | None:
+    """The camera block's ground fields (all or none; ``attitude`` says they are there)."""
+    a = c.get("attitude")
+    if a is None:
+        return None
+    attitude = a.str()
+    if attitude not in ATTITUDES:
+        raise a.fail(f"expected one of {', '.join(ATTITUDES)}, found '{attitude}'")
+
+    def number(name: str, nonnegative: bool = False) -> float:
+        v = c.get(name)
+        return math.nan if v is None else v.number(nonnegative=nonnegative)
+
+    pitch, roll = number("pitch"), number("roll")
+    for name, value in (("pitch", pitch), ("roll", roll)):
+        if not abs(value) < math.pi / 2:
+            raise c[name].fail(f"expected an angle in (-pi/2, pi/2) rad, found {value}")
+    height = number("height")
+    if height <= 0:
+        raise c["height"].fail(f"expected a height above the ground > 0 m, found {height}")
+    mv = c.get("moving")
+    moving = None if mv is None else mv.value
+    if moving not in (None, True, False):
+        raise mv.fail("expected true, false or null")  # type: ignore[union-attr]
+    return CameraGround(pitch, number("pitch_std", True), roll, number("roll_std", True), height,
+                        number("height_std", True), attitude, moving)
 
 
 def save_tracks(tracks: Tracks, path: str | Path) -> None:
@@ -225,7 +295,7 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
         posterior = TracksPosterior(None if fv is None else fv.number(positive=True),
                                     math.nan if sv is None else sv.number(nonnegative=True), dict(trans.value))
     return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"],
-                  posterior=posterior)
+                  posterior=posterior, ground=_parse_ground(c))
 
 
 def _parse_summary(pd: JsonDoc, n: int) -> FilterSummary:

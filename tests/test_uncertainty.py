@@ -239,7 +239,8 @@ def test_overlay_draws_the_sampled_boxes_spread(crash_tracks, tmp_path):
     changed = np.argwhere(np.abs(a - b).sum(axis=2) > 0)
     assert len(changed) > 200
     # Every changed pixel is inside the sampled boxes' projections (a few px of line width around them).
-    corners = np.concatenate([box_pixels(t.states[list(t.frames).index(frame)], t.dimensions, tracks.camera)
+    corners = np.concatenate([box_pixels(t.states[list(t.frames).index(frame)], t.dimensions, tracks.camera,
+                                         tracks.camera_from_ground)
                               for s in sample_tracks(tracks, 20) for t in s.tracks])
     lo, hi = corners.min(axis=0) - 4, corners.max(axis=0) + 4
     assert np.all((changed[:, 1] >= lo[0]) & (changed[:, 1] <= hi[0]) & (changed[:, 0] >= lo[1])
@@ -302,12 +303,15 @@ def test_the_kept_posterior_is_the_pass_the_estimate_came_from(crash_tracks):
 
     tracks = load_tracks(crash_tracks)
     assert tracks.posterior is not None and tracks.posterior.f_std == 0.0  # the crash's f is given
+    G = tracks.camera_from_ground  # the summaries are in the ground frame, the states in the camera frame
+    assert G is not None and tracks.ground.attitude == "estimated"
     for t in tracks.tracks:
         m, P, _, _ = smoothed(t.posterior, motion_config(tracks.posterior.transition))
         pose = t.has_pose
         # The file rounds states to 1e-6: the smoothed summaries are the track's states and std.
-        np.testing.assert_allclose(m[pose, :3], t.states[pose, :3], atol=2e-6)
-        np.testing.assert_allclose(np.sqrt(np.diagonal(P, axis1=1, axis2=2))[pose, :3], t.std[pose, :3], atol=2e-6)
+        np.testing.assert_allclose(m[pose, :3] @ G.T, t.states[pose, :3], atol=2e-6)
+        cov = np.einsum("ij,kjl,ml->kim", G, P[:, :3, :3], G)
+        np.testing.assert_allclose(np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[pose], t.std[pose, :3], atol=2e-6)
 
 
 @pytest.mark.slow

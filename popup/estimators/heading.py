@@ -14,23 +14,25 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..annotations import Submission
-from ..geometry import FRONT_FACE, Camera, Dimensions, cuboid_corners, project_points
+from ..geometry import FRONT_FACE, Camera, Dimensions, ground_cuboid_corners, project_points
 
 BACK_FACE = np.array([3, 2, 6, 7], dtype=np.intp)
 """Corners of the back face (KITTI devkit order), opposite :data:`popup.geometry.FRONT_FACE`."""
 
 
-def front_votes(states: NDArray, dims: Dimensions, camera: Camera, answers: list[list[NDArray]]) -> NDArray[np.int64]:
+def front_votes(states: NDArray, dims: Dimensions, camera: Camera, answers: list[list[NDArray]],
+                ground: NDArray | None = None) -> NDArray[np.int64]:
     """Per state ``(n, 5)``: answers for the yaw as it is minus answers for it turned by pi.
 
-    ``answers[i]`` holds, for state i, each answered length line as ``(2, 2)`` [px] with its front end first.
+    ``answers[i]`` holds, for state i, each answered length line as ``(2, 2)`` [px] with its front end first;
+    ``ground`` is the camera-from-ground rotation the boxes stand upright in (None: a level camera).
     """
     votes = np.zeros(len(states), dtype=np.int64)
     for i, lines in enumerate(answers):
         if not lines or not np.all(np.isfinite(states[i])):
             continue
         x, y, z, yaw, f = states[i]
-        corners = cuboid_corners(x, y, z, yaw, dims)
+        corners = ground_cuboid_corners(x, y, z, yaw, dims, ground)
         if corners[:, 2].min() <= 0.1:
             continue
         px = project_points(corners, f, camera.cx, camera.cy)

@@ -17,18 +17,22 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from ..annotations import Annotations, Target, undistorted
+from ..annotations import Annotations, CameraSpec, Target, undistorted
 from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
 from ..tracks import (
+    ESTIMATED,
     FRONT_ANSWERS,
+    GIVEN,
+    LEVEL,
     OK,
     PREDICTED,
     UNDERDETERMINED,
     UNOBSERVED,
     WITH_POSE,
+    CameraGround,
     FilterSummary,
     Track,
     Tracks,
@@ -40,7 +44,7 @@ from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
 from .observations import FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
-from .pf import ForwardPass, PFConfig, estimate_target, focal_search, forward
+from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video
 from .posterior import TRANSITION_FIELDS, summary_of
 
 
@@ -56,7 +60,17 @@ class Reconstruction(NamedTuple):
             counts = {s: t.status.count(s) for s in (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED) if s in t.status}
             out.append(f"{t.target}: {counts.get(OK, 0)} of {len(t.status)} frames from their lines"
                        + "".join(f", {n} {s}" for s, n in counts.items() if s != OK))
-        out.append(f"focal length: {self.tracks.camera.f:.1f} px")
+        post = self.tracks.posterior
+        f_std = f" +- {post.f_std:.1f}" if post is not None and np.isfinite(post.f_std) and post.f_std > 0 else ""
+        out.append(f"focal length: {self.tracks.camera.f:.1f}{f_std} px")
+        g = self.tracks.ground
+        if g is not None:
+            def pm(value: float, std: float, scale: float, unit: str) -> str:
+                spread = f" +- {std * scale:.1f}" if np.isfinite(std) and std > 0 else ""
+                return f"{value * scale:.1f}{spread}{unit}"
+            out.append(f"ground ({g.attitude}): pitch {pm(g.pitch, g.pitch_std, 180 / np.pi, ' deg')}, "
+                       f"roll {pm(g.roll, g.roll_std, 180 / np.pi, ' deg')}, "
+                       f"camera {pm(g.height, g.height_std, 1.0, ' m')} above it")
         return out
 
 
@@ -83,6 +97,7 @@ class Problem(NamedTuple):
     seed: int
     kernels: Kernels
     progress: bool
+    known: CameraSpec | None = None  # what the annotations know of the camera's pose over the ground
 
 
 class Estimates(NamedTuple):
@@ -93,6 +108,7 @@ class Estimates(NamedTuple):
     f: float | None
     f_std: float
     summaries: list[FilterSummary | None] | None = None
+    ground: CameraGround | None = None  # the shared ground, where the estimator models one
 
 
 def _baseline(problem: Problem, cfg: BaselineConfig) -> Estimates:
@@ -127,41 +143,41 @@ def _paper_pf(problem: Problem, cfg: PaperPFConfig) -> Estimates:
 
 
 def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
-    f_use, f_std = problem.f, (0.0 if problem.f is not None else np.nan)
-    if problem.f is None and cfg.shared_focal:
-        usable = [(obs, t.dimensions) for t, obs in problem.observations if any(len(o.entries) for o in obs)]
-        if usable:
-            with _progress(len(usable), problem.progress, "pf focal length") as bar:
-                f_use, f_std, _, _ = focal_search(usable, problem.cx, problem.cy, cfg, problem.seed, problem.kernels)
-                bar.update(len(usable))
+    known = problem.known or CameraSpec(problem.f, problem.cx, problem.cy)
+    obs = [(o, t.dimensions) for t, o in problem.observations]
     n_frames = len(problem.observations[0][1]) if problem.observations else 0
-    out = []
-    summaries: list[FilterSummary | None] = []
-    with _progress(len(problem.observations) * n_frames, problem.progress, "pf") as bar:
-        for i, (target, obs) in enumerate(problem.observations):
-            rng = np.random.default_rng([problem.seed, i])
-            est = estimate_target(obs, target.dimensions, f_use, problem.cx, problem.cy, cfg, rng, problem.kernels,
-                                  f_std)
-            out.append((est.states, est.std, est.ok))
-            summaries.append(_summary(obs, target, f_use, problem, cfg, i, est.forward_pass)
-                             if est.ok.any() else None)
-            bar.update(n_frames)
-    return Estimates(out, f_use, f_std, summaries)
+    with _progress(len(obs) * n_frames, problem.progress, "pf (ground, focal length, targets)") as bar:
+        video = estimate_video(obs, problem.f, problem.cx, problem.cy, cfg, problem.seed, problem.kernels,
+                               pitch=known.pitch, roll=known.roll, height=known.height)
+        bar.update(len(obs) * n_frames)
+    out = [(e.states, e.std, e.ok) for e in video.targets]
+    f_use, f_std = video.camera.f, video.camera.f_std
+    summaries = [_summary(o, e, f_use, cfg) for o, e in zip(problem.observations, video.targets)]
+    return Estimates(out, f_use, f_std, summaries, _ground(video, known))
 
 
-def _summary(obs: list[FrameLines], target: Target, f: float | None, problem: Problem, cfg: PFConfig,
-             i: int, fp: ForwardPass | None = None) -> FilterSummary | None:
-    """The summaries of the forward pass :func:`estimate_target` ran (``fp``, its estimate's
-    ``forward_pass``; reconstruct's camera is level, so its ground frame is the camera frame), else of
-    that pass run again from the same seed (it draws the same random numbers first, so it is the same
-    pass): what joint samples need.  Only for the smoothed model with one shared f, which the samples
-    are exact for."""
-    if not cfg.smoother or f is None:
+def _ground(video: VideoEstimate, known: CameraSpec) -> CameraGround | None:
+    """The shared ground of ``video`` as the tracks report it; None when the filter assumed a level camera
+    without modelling the ground (``shared_ground`` off and no attitude given)."""
+    c = video.camera
+    if known.pitch is not None and known.roll is not None:
+        attitude = GIVEN
+    elif video.ground is not None:
+        attitude = LEVEL if video.ground.level else ESTIMATED
+    elif known.pitch is None and known.roll is None:
         return None
-    if fp is None:
-        fp = forward(obs, target.dimensions, f, problem.cx, problem.cy, cfg.particles, cfg,
-                     np.random.default_rng([problem.seed, i]), problem.kernels)
-    return summary_of(fp, np.array([o.time for o in obs]))
+    else:
+        attitude = GIVEN  # one angle given, the other taken as 0 without a search (shared_ground off)
+    return CameraGround(c.pitch, c.pitch_std, c.roll, c.roll_std, c.height, c.height_std, attitude, known.moving)
+
+
+def _summary(obs: tuple[Target, list[FrameLines]], est: TargetEstimate, f: float | None,
+             cfg: PFConfig) -> FilterSummary | None:
+    """What joint samples need of a target's filter: its forward pass's per-frame summaries (in the
+    ground frame).  Only for the smoothed model with one shared f, which the samples are exact for."""
+    if not cfg.smoother or f is None or est.forward_pass is None or not est.ok.any():
+        return None
+    return summary_of(est.forward_pass, np.array([o.time for o in obs[1]]))
 
 
 class Estimator(NamedTuple):
@@ -213,7 +229,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     clean, report = filter_outliers(ann)
     W, H = ann.video.image_size
     problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
-                      ann.camera.cy, seed, kernels(engine), progress)
+                      ann.camera.cy, seed, kernels(engine), progress, ann.camera)
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
 
@@ -230,7 +246,8 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
         # The front/back ambiguity, where the workers answered which end is the front.
         cam = Camera(float(f_est), ann.camera.cx, ann.camera.cy, W, H)
         votes = front_votes(states, target.dimensions, cam,
-                            answered_lines([s for s in clean.submissions if s.target == target.id], frames))
+                            answered_lines([s for s in clean.submissions if s.target == target.id], frames),
+                            None if est.ground is None else est.ground.camera_from_ground)
         states = apply_front_answers(states, votes)
         tracks.append(Track(target.id, target.dimensions, frames, times, states, np.where(pose[:, None], std, np.nan),
                             tuple(str(s) for s in status), lines, FRONT_ANSWERS if np.any(votes) else None,
@@ -245,7 +262,8 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     if any(s is not None for s in summaries) and est.f is not None:
         posterior = TracksPosterior(float(est.f), float(est.f_std),
                                     {k: getattr(cfg, k) for k in TRANSITION_FIELDS})
-    return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior), report)
+    return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior, ground=est.ground),
+                          report)
 
 
 def honest_status(estimated: NDArray[np.bool_], lines_used: NDArray[np.int64]) -> NDArray[np.str_]:
@@ -265,8 +283,4 @@ def _params(method: str, cfg: Any) -> dict[str, Any]:
     """The configuration written into ``tracks.json``'s ``params``."""
     if method == "paper-pf":
         return {"particles": cfg.particles, "window": cfg.window, "sigma_px": cfg.sigma_px}
-    if method == "pf":
-        # popup reconstruct runs each target on a level camera (the shared ground of estimate_video is
-        # measured in the study, not yet used here): say so rather than echo the config's default.
-        return {**cfg._asdict(), "shared_ground": False}
     return dict(cfg._asdict())

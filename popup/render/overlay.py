@@ -53,7 +53,7 @@ from ..errors import InputError
 from ..estimators.likelihood import line_residuals
 from ..files import output_folder, write_text
 from ..filtering import FilterReport, filter_outliers
-from ..geometry import ENTRIES, Camera, Dimensions, cuboid_corners, project_points
+from ..geometry import ENTRIES, Camera, Dimensions, ground_cuboid_corners, project_points
 from ..lens import distort_points
 from ..scene import Scene, load_scene
 from ..tracks import Track, Tracks, load_tracks
@@ -161,18 +161,20 @@ def projected_boxes(tracks: Tracks, frame: int) -> dict[str, NDArray[np.float64]
     out = {}
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
-        corners = box_pixels(s, t.dimensions, tracks.camera)
+        corners = box_pixels(s, t.dimensions, tracks.camera, tracks.camera_from_ground)
         if corners is not None:
             out[t.target] = corners
     return out
 
 
-def box_pixels(state: NDArray, dims: Dimensions, camera: Camera) -> NDArray[np.float64] | None:
-    """Projected corners ``(8, 2)`` [px] of a camera-frame state (x, y, z, yaw, f), or None if not drawable."""
+def box_pixels(state: NDArray, dims: Dimensions, camera: Camera,
+               ground: NDArray | None = None) -> NDArray[np.float64] | None:
+    """Projected corners ``(8, 2)`` [px] of a state (x, y, z, yaw, f) of a box upright on the ground
+    ``ground`` (camera-from-ground rotation; None: a level camera), or None if not drawable."""
     if not np.all(np.isfinite(state)):
         return None
     x, y, z, yaw, f = state
-    corners = cuboid_corners(x, y, z, yaw, dims)
+    corners = ground_cuboid_corners(x, y, z, yaw, dims, ground)
     if corners[:, 2].min() < MIN_DEPTH:
         return None
     return project_points(corners, f, camera.cx, camera.cy)
@@ -255,14 +257,15 @@ def draw_frame(img: NDArray, frame: int, time_s: float, tracks: Tracks, ann: Ann
         layer = img.copy()
         for sampled in samples:
             for t in sampled.tracks:
-                corners = box_pixels(states_at(t, np.array([frame]))[0], t.dimensions, tracks.camera)
+                corners = box_pixels(states_at(t, np.array([frame]))[0], t.dimensions, tracks.camera,
+                                     tracks.camera_from_ground)
                 if corners is not None:
                     draw_box(layer, corners, colours[t.target], 1, front=False, lens=lens)
         img = np.asarray(cv2.addWeighted(layer, UNCERTAINTY_ALPHA, img, 1 - UNCERTAINTY_ALPHA, 0), dtype=np.uint8)
     labels = []
     for t in tracks.tracks:
         s = states_at(t, np.array([frame]))[0]
-        corners = box_pixels(s, t.dimensions, tracks.camera)
+        corners = box_pixels(s, t.dimensions, tracks.camera, tracks.camera_from_ground)
         if corners is None:
             continue
         draw_box(img, corners, colours[t.target], lens=lens)

@@ -29,14 +29,14 @@ sampled at 2 fps; the crowd simulator (:func:`popup.study.crowd.simulate_crowd`,
 targets, fully visible (no occlusion labels), with no other vehicle to
 mistake them for.
 
-Camera-frame truth (``truth.json``) is Popup's KITTI-style state (bottom
-centre in the camera frame, ``rotation_y``).
+The truth (``truth.json``) is Popup's track state (bottom centre in the camera
+frame, yaw about the ground normal, :mod:`popup.geometry`) with the camera's
+true ground.
 
 The camera is a mast-arm traffic camera, :data:`CAMERA_HEIGHT` up and pitched
-down by :data:`CAMERA_PITCH`.  Camera-frame boxes stay upright about the
-camera's y axis (KITTI's convention), so under the pitch the crowd's lines
-are drawn on that upright box, not on the rendered, ground-upright one: a tilt
-of 15 degrees that the reconstruction inherits.  The annotations give the
+down by :data:`CAMERA_PITCH`.  The crowd draws its lines on the rendered,
+ground-upright boxes; the annotations say nothing of the camera's pitch,
+roll or height, which ``popup reconstruct`` estimates.  The annotations give the
 focal length (as known for a calibrated traffic camera): left free, the
 search is bounded by the paper's 500-1000 px.  Both cars keep their speed
 up to the impact and the clip ends soon after it because the pf's
@@ -60,11 +60,18 @@ from ..annotations import CameraSpec, save_annotations
 from ..errors import InputError
 from ..export import exporters_with
 from ..files import output_folder, write_text
-from ..geometry import Camera, Dimensions, project_cuboid, world_from_camera_rotation, yaw_camera_from_world
+from ..geometry import (
+    Camera,
+    Dimensions,
+    camera_from_ground_rotation,
+    project_ground_cuboid,
+    world_from_camera_rotation,
+    yaw_camera_from_world,
+)
 from ..scene import CAR, Actor, CameraTrack, Road, Scene, save_scene
 from ..scene_builder.collisions import scene_collisions
 from ..study.crowd import CrowdModel, simulate_crowd
-from ..tracks import OK, Track, Tracks, save_tracks
+from ..tracks import GIVEN, OK, CameraGround, Track, Tracks, save_tracks
 
 NAME = "synthetic-crash"
 CAMERA = Camera(f=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
@@ -209,19 +216,22 @@ def truth_scene() -> Scene:
 
 
 def truth_tracks(scene: Scene, frames: NDArray | None = None) -> Tracks:
-    """The scene's actors as camera-frame ``popup.truth/1`` tracks at ``frames`` (default: every frame)."""
+    """The scene's actors as ``popup.truth/1`` tracks at ``frames`` (default: every frame): bottom centres
+    in the camera frame, yaw about the ground normal (:mod:`popup.geometry`), the camera's true ground."""
     centre, rotation = scene.camera.position[0], scene.camera.rotation[0]
+    ground = camera_from_ground_rotation(CAMERA_PITCH, 0.0)
     k = np.arange(len(scene.times)) if frames is None else np.searchsorted(scene.frames, frames)
     tracks = []
     for a in scene.actors:
         states = np.empty((len(k), 5))
         states[:, :3] = (a.pose[k, :3] - centre) @ rotation  # R^T (p - c), row-wise
-        states[:, 3] = yaw_camera_from_world(a.pose[k, 3], rotation)
+        states[:, 3] = yaw_camera_from_world(a.pose[k, 3], rotation @ ground)  # world from ground
         states[:, 4] = CAMERA.f
         tracks.append(Track(a.id, a.dimensions, scene.frames[k].astype(np.int64), scene.times[k], states,
                             np.full_like(states, np.nan), (OK,) * len(k), np.zeros(len(k), dtype=np.int64)))
     return Tracks("synthetic-ground-truth", {"generator": "popup.samples.synthetic_crash"}, CAMERA, tuple(tracks),
-                  format="popup.truth/1")
+                  format="popup.truth/1",
+                  ground=CameraGround(CAMERA_PITCH, 0.0, 0.0, 0.0, CAMERA_HEIGHT, 0.0, GIVEN, False))
 
 
 def render_video(scene: Scene, frames: NDArray, work: Path) -> dict[int, NDArray[np.uint8]]:
@@ -243,7 +253,8 @@ def _check_in_view(truth: Tracks) -> None:
     """Every box corner inside the image at every frame (the scene is designed so; a guard for edits)."""
     for tr in truth.tracks:
         x, y, z, yaw = tr.states[:, :4].T
-        px = project_cuboid(x, y, z, yaw, tr.dimensions, CAMERA.f, CAMERA.cx, CAMERA.cy)
+        px = project_ground_cuboid(x, y, z, yaw, tr.dimensions, CAMERA.f, CAMERA.cx, CAMERA.cy,
+                                   camera_from_ground_rotation(CAMERA_PITCH, 0.0))
         inside = (px[..., 0] >= 0) & (px[..., 0] <= CAMERA.width) & (px[..., 1] >= 0) & (px[..., 1] <= CAMERA.height)
         if not inside.all():
             raise AssertionError(f"{tr.target} leaves the image at frames {tr.frames[~inside.all(axis=1)]}")
@@ -274,8 +285,8 @@ step t = {c.time:.2f} s.
 | file | what it is |
 |---|---|
 | `frames/000000.png` … `{LAST_FRAME:06d}.png` | the {LAST_FRAME // SAMPLE_STEP + 1} annotated frames ({sampled}: every {SAMPLE_STEP}th frame of a {FPS:g} fps video, i.e. 2 fps as in the paper): the truth scene rendered offscreen through the traffic camera by the MuJoCo exporter (`exporters/mujoco.py`, car meshes; the crossing road's surface added to its model, the empty background above the horizon painted sky blue) |
-| `truth.json` | ground truth (`popup.truth/1`, camera frame: bottom centre, `rotation_y`) of `car-1` and `car-2` at every video frame 0-{LAST_FRAME} |
-| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.study.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is given (`camera.f`), as it is known for a calibrated traffic camera |
+| `truth.json` | ground truth (`popup.truth/1`: bottom centre in the camera frame, yaw about the ground normal, the camera's true pitch and height in its `camera` block) of `car-1` and `car-2` at every video frame 0-{LAST_FRAME} |
+| `annotations.json` | simulated crowd annotations (`popup.annotations/1`) of the sampled frames: `popup.study.crowd.simulate_crowd`, `CrowdModel.paper()`, seed 0; 10 workers, each on every other frame, 5 sets per frame and car; both cars count as fully visible and there is no other vehicle to mistake them for. The focal length is given (`camera.f`), as it is known for a calibrated traffic camera, and the camera is said to be static (`camera.moving: false`); its pitch, roll and height are not given |
 | `scene.json` | the ground truth as a world-frame scene (`popup.scene/1`, 10 Hz, road: `car-1`'s), with its collision analysis |
 
 ## The camera
@@ -283,15 +294,14 @@ step t = {c.time:.2f} s.
 A fixed traffic camera on a mast arm {CAMERA_HEIGHT:g} m above the road, pitched down {np.degrees(CAMERA_PITCH):.0f}° (no roll), {CAMERA.width}x{CAMERA.height} px,
 focal length {CAMERA.f:g} px, principal point at the image centre.  It looks along world +x; the two perpendicular
 two-lane roads ({LANE_WIDTH:g} m lanes, right-hand traffic) cross {JUNCTION[0]:g} m ahead, both at 45° to the view.
-Reconstruct it and build the scene from the camera's height (pitch and roll estimated by the scene builder):
+Reconstruct it (pitch, roll and height over the ground estimated from the lines) and build the scene (at the known height):
 
 ```
 popup reconstruct scenes/{NAME}/annotations.json --out out/{NAME}
 popup scene out/{NAME}/tracks.json --camera-height {CAMERA_HEIGHT:g} --out out/{NAME}/scene.json
 ```
 
-Camera-frame boxes stay upright about the camera's y axis (KITTI's `rotation_y` convention), so the crowd's lines
-are drawn on that upright box; under the pitch it is tilted from the rendered car by the pitch angle.
+The crowd's lines are drawn on the rendered boxes, upright on the road; the annotations do not give the pitch.
 The focal length is given, as it is known for a calibrated traffic camera (the search is bounded by the paper's
 500-1000 px).  Both cars keep their speed up to the impact, and the
 clip ends {(LAST_FRAME / FPS - COLLISION_TIME):.2f} s after it, because the pf's constant-velocity smoother
@@ -334,8 +344,8 @@ def make_synthetic_crash(out: str | Path, force: bool = False, seed: int = 0) ->
             paths[frame] = tmp / "frames" / f"{frame:06d}.png"
             cv2.imwrite(str(paths[frame]), rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
         ann = simulate_crowd(crowd_truth, (CAMERA.width, CAMERA.height), model=CrowdModel.paper(), seed=seed,
-                             frame_images=paths, fps=FPS, video_id=NAME)
-        ann = ann._replace(camera=CameraSpec(CAMERA.f, CAMERA.cx, CAMERA.cy))
+                             frame_images=paths, fps=FPS, video_id=NAME, attitude=(CAMERA_PITCH, 0.0))
+        ann = ann._replace(camera=CameraSpec(CAMERA.f, CAMERA.cx, CAMERA.cy, moving=False))
         save_annotations(ann, tmp / "annotations.json")
         save_tracks(truth, tmp / "truth.json")
         save_scene(scene, tmp / "scene.json")

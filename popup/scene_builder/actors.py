@@ -52,15 +52,16 @@ def _resolve_front(yaw: NDArray, velocity: NDArray, moving: NDArray) -> NDArray[
 
 
 def track_actor(track: Track, world_from_cam: NDArray, key_index: NDArray, scene_times: NDArray,
-                 ) -> Actor | None:
-    """One track as an actor; ``world_from_cam[i]`` is the camera pose at the track's i-th usable state."""
+                ground: NDArray | None = None) -> Actor | None:
+    """One track as an actor; ``world_from_cam[i]`` is the camera pose at the track's i-th usable state and
+    ``ground`` the camera-from-ground rotation its yaw is measured in (None: a level camera)."""
     t_key, s, sd = ok_states(track)
     if not len(t_key):
         return None
     rot = world_from_cam[key_index, :3, :3]
     pos = np.einsum("nij,nj->ni", rot, s[:, :3]) + world_from_cam[key_index, :3, 3]
     # The box's bottom centre is on its bottom face; the heading is taken onto the ground.
-    yaw = yaw_world_from_camera(s[:, 3], rot)
+    yaw = yaw_world_from_camera(s[:, 3], rot if ground is None else rot @ ground)
     ahead, _ = _pchip(t_key, pos[:, :2], np.clip(t_key + TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     behind, _ = _pchip(t_key, pos[:, :2], np.clip(t_key - TRAVEL_WINDOW / 2, t_key[0], t_key[-1]))
     span = np.minimum(t_key + TRAVEL_WINDOW / 2, t_key[-1]) - np.maximum(t_key - TRAVEL_WINDOW / 2, t_key[0])

@@ -8,10 +8,12 @@
    on the ground, z up), :mod:`popup.scene_builder.placement`:
 
    - *static camera* (a traffic camera): at ``camera_height`` [m] above the
-     ground with the given ``pitch`` / ``roll`` [rad], or with the attitude
-     that puts the bottom faces of all tracked boxes on one ground plane
-     (least squares, with a weak pull towards a level camera so that a
-     degenerate layout stays level);
+     ground (or the height the tracks estimated, when the annotations said the
+     camera is static) with the given ``pitch`` / ``roll`` [rad], else the
+     tracks' estimated ground (:class:`~popup.tracks.CameraGround`), else
+     (tracks without one) the attitude that puts the bottom faces of all
+     tracked boxes on one ground plane (least squares, with a weak pull
+     towards a level camera so that a degenerate layout stays level);
    - *moving camera*: from per-frame ego poses, a KITTI ``oxts`` file (chained
      through the sequence's ``calib`` file to camera 2) or a pose CSV
      (:mod:`popup.poses`); the ego vehicle then becomes an actor;
@@ -33,8 +35,9 @@
 5. where the tracks carry the filter's posterior (``pf``), draws joint
    posterior samples of every track (:func:`popup.estimators.posterior.joint_samples`)
    and moves each to the world exactly as the mean (a static camera's attitude
-   estimated afresh from each sample's boxes, so sample ``k`` of every actor
-   shares one camera); the collisions are then the pairs' contacts over at least
+   drawn from the tracks' estimated ground, or for tracks without one fitted
+   afresh to each sample's boxes, so sample ``k`` of every actor shares one
+   camera); the collisions are then the pairs' contacts over at least
    :data:`COLLISION_SAMPLES` samples, with probabilities
    (:func:`popup.scene_builder.collisions.sampled_collisions`), and the first
    ``samples`` are kept in the scene.  :func:`variant` is the scene of one sample.
@@ -55,7 +58,7 @@ from ..errors import InputError
 from ..geometry import Camera, homogeneous, world_from_camera_rotation
 from ..poses import EgoPoses, write_pose_csv
 from ..scene import Actor, CameraTrack, Road, SampleCameras, Scene, save_scene
-from ..tracks import Track, Tracks, load_tracks
+from ..tracks import ESTIMATED, Track, Tracks, load_tracks
 from .actors import ego_actor, track_actor
 from .collisions import apart_at_start, sampled_collisions, scene_collisions
 from .placement import (
@@ -124,9 +127,14 @@ def scene_clock(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, NDAr
 
 def static_placement(tracks: Tracks, clock: Clock, camera_height: float, pitch: float | None,
                      roll: float | None) -> Placement:
-    """A fixed camera ``camera_height`` [m] above the ground; pitch/roll [rad] given or fitted to the boxes."""
+    """A fixed camera ``camera_height`` [m] above the ground; pitch/roll [rad] given, else the tracks'
+    estimated ground, else fitted to the boxes."""
     ground = "given"
-    if pitch is None or roll is None:
+    if (pitch is None or roll is None) and tracks.ground is not None:
+        ground = f"tracks ({tracks.ground.attitude})"
+        pitch = tracks.ground.pitch if pitch is None else pitch
+        roll = tracks.ground.roll if roll is None else roll
+    elif pitch is None or roll is None:
         est_pitch, est_roll = estimate_attitude(tracks, camera_height)
         ground = "estimated"
         pitch = est_pitch if pitch is None else pitch
@@ -175,14 +183,24 @@ def on_the_road(actor: Actor, road: Road) -> Actor:
     return actor._replace(pose=np.column_stack([actor.pose[:, :2], z, actor.pose[:, 3]]))
 
 
-def _check_arguments(rate: float, camera_height: float | None, ego_poses: object) -> None:
+def _static_height(tracks: Tracks, rate: float, camera_height: float | None, ego_poses: object) -> float | None:
+    """The static camera's height [m]: ``camera_height``, else the tracks' estimate when the annotations
+    said the camera is static; refuses a moving camera without poses (never silently static)."""
     if not math.isfinite(rate) or rate <= 0:
         raise InputError(None, "--rate", f"expected a positive rate [Hz], found {rate}")
     if camera_height is not None and (not math.isfinite(camera_height) or camera_height <= 0):
         raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {camera_height}")
-    if ego_poses is None and camera_height is None:
-        raise InputError(None, "--camera-height", "a static camera needs its height above the ground "
-                                                  "(a moving one needs --ego-poses)")
+    if ego_poses is not None or camera_height is not None:
+        return camera_height
+    g = tracks.ground
+    if g is not None and g.moving is False and math.isfinite(g.height) and g.height > 0:
+        return g.height
+    hint = ""
+    if g is not None and math.isfinite(g.height):
+        hint = (f"; the tracks estimate {g.height:.2f} +- {g.height_std:.2f} m (--camera-height {g.height:.2f}, "
+                "or camera.moving false in the annotations, takes it)")
+    raise InputError(None, "--camera-height", "a static camera needs its height above the ground "
+                                              f"(a moving one needs --ego-poses){hint}")
 
 
 def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: float | None = None,
@@ -212,7 +230,8 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     seed : int
         Seed of the samples.
     """
-    _check_arguments(rate, camera_height, ego_poses)
+    height_from_tracks = ego_poses is None and camera_height is None
+    camera_height = _static_height(tracks, rate, camera_height, ego_poses)
     if isinstance(samples, bool) or not isinstance(samples, int) or not 0 <= samples <= MAX_SAMPLES:
         raise InputError(None, "--samples", f"expected a whole number of samples from 0 to {MAX_SAMPLES}, "
                                             f"found {samples!r}")
@@ -226,13 +245,16 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     intrinsics = Camera(float(f_est), tracks.camera.cx, tracks.camera.cy, tracks.camera.width, tracks.camera.height)
 
     if ego_poses is None:
-        assert camera_height is not None  # _check_arguments
+        assert camera_height is not None  # _static_height
         place = static_placement(tracks, clock, camera_height, pitch, roll)
+        if height_from_tracks and tracks.ground is not None:
+            place.info.update(camera_height_from="tracks", camera_height_std=tracks.ground.height_std)
     else:
         poses = ego_poses if isinstance(ego_poses, EgoPoses) else read_ego_poses(Path(ego_poses))
         place = moving_placement(poses, clock, camera_height)
 
-    cars = [a for a in (track_actor(tr, place.at_times(t_key), np.arange(len(t_key)), clock.times)
+    ground = None if tracks.ground is None else tracks.ground.camera_from_ground
+    cars = [a for a in (track_actor(tr, place.at_times(t_key), np.arange(len(t_key)), clock.times, ground)
                         for tr, t_key, _, _ in usable) if a is not None]
     actors: list[Actor] = cars + ([place.ego] if place.ego is not None else [])
 
@@ -279,8 +301,8 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
                    static: tuple[float | None, float | None, float | None] | None,
                    ) -> tuple[dict[str, NDArray[np.float64]], SampleCameras, dict[str, Any]]:
     """World poses ``(m, times, 4)`` of ``m <= n`` joint samples of every sampled track, each moved to the
-    world as the mean is (a static camera's unknown attitude fitted to the sample's own boxes), and what
-    the drawing did.
+    world as the mean is (a static camera's unknown attitude drawn from the tracks' estimated ground, or
+    fitted to the sample's own boxes for tracks without one), and what the drawing did.
 
     Vehicles are solid: a sample in which two boxes overlap at the first time both are present (a contact
     that began before the clip) is impossible under the prior and is rejected, so the samples are the
@@ -290,13 +312,18 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
 
     sampled = [tr.target for tr, *_ in usable if tr.posterior is not None]
     out: dict[str, list[NDArray]] = {t: [] for t in sampled}
-    refit = static is not None and (static[1] is None or static[2] is None)
+    unknown = static is not None and (static[1] is None or static[2] is None)
+    refit = unknown and tracks.ground is None
+    # The tracks' estimated attitude: each sample's static camera drawn from it (std NaN or 0: kept).
+    drawn_attitude = unknown and tracks.ground is not None and tracks.ground.attitude == ESTIMATED
+    ground = None if tracks.ground is None else tracks.ground.camera_from_ground
     pitch: list[float] = []
     roll: list[float] = []
     f: list[float] = []
     drawn, batch, first_batch = 0, 0, None
     while len(f) < n and drawn < MAX_DRAWS * n:
         js = joint_samples(tracks, n, seed, batch)
+        attitude_draws = np.random.default_rng([seed, batch, 2]).standard_normal((n, 2))
         batch += 1
         for k in range(n):
             tk = tracks._replace(tracks=tuple(tr._replace(states=js.states[tr.target][k]) if tr.target in js.states
@@ -305,10 +332,16 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
             if refit and static is not None:
                 assert static[0] is not None
                 pk = static_placement(tk, clock, static[0], static[1], static[2])
+            elif drawn_attitude and static is not None and tracks.ground is not None:
+                assert static[0] is not None
+                g, z = tracks.ground, attitude_draws[k]
+                pk = static_placement(tk, clock, static[0],
+                                      g.pitch + np.nan_to_num(g.pitch_std) * z[0] if static[1] is None else static[1],
+                                      g.roll + np.nan_to_num(g.roll_std) * z[1] if static[2] is None else static[2])
             by_id = tk.by_target()
             actors = {}
             for tr, t_key, _, _ in usable:
-                a = track_actor(by_id[tr.target], pk.at_times(t_key), np.arange(len(t_key)), clock.times)
+                a = track_actor(by_id[tr.target], pk.at_times(t_key), np.arange(len(t_key)), clock.times, ground)
                 if a is not None:
                     actors[tr.target] = on_the_road(a, road)
             drawn += 1
@@ -318,8 +351,8 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
                 continue
             for t in sampled:
                 out[t].append(actors[t].pose)
-            pitch.append(pk.info["pitch"] if refit else np.nan)
-            roll.append(pk.info["roll"] if refit else np.nan)
+            pitch.append(pk.info["pitch"] if refit or drawn_attitude else np.nan)
+            roll.append(pk.info["roll"] if refit or drawn_attitude else np.nan)
             f.append(float(js.f[k]))
             if len(f) == n:
                 break
@@ -328,8 +361,9 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
         raise InputError(None, "--samples", f"none of {drawn} joint samples has every pair of vehicles apart at "
                                             "the first time both are seen: the tracks start in contact")
     poses = {t: np.stack(v) for t, v in out.items()}
-    return poses, SampleCameras(seed, np.array(f), np.array(pitch) if refit else None,
-                                np.array(roll) if refit else None), info
+    per_sample = refit or drawn_attitude
+    return poses, SampleCameras(seed, np.array(f), np.array(pitch) if per_sample else None,
+                                np.array(roll) if per_sample else None), info
 
 
 def variant(scene: Scene, k: int) -> Scene:
