@@ -195,7 +195,9 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
 def _ground_to_json(g: CameraGround | None) -> dict[str, Any]:
     if g is None:
         return {}
-    return {"pitch": _num(g.pitch), "pitch_std": _num(g.pitch_std), "roll": _num(g.roll), "roll_std": _num(g.roll_std),
+    # Attitudes at full precision: 1e-6 rad turns a car 45 m away by 45 um, more than its rounded position.
+    return {"pitch": float(g.pitch), "pitch_std": _num(g.pitch_std),
+            "roll": float(g.roll), "roll_std": _num(g.roll_std),
             "height": _num(g.height), "height_std": _num(g.height_std), "attitude": g.attitude, "moving": g.moving}
 
 
