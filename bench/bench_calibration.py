@@ -1,92 +1,158 @@
 """How well the pf posterior's spread covers the truth (issue 13): 1/2/3-sigma coverage on KITTI clips.
 
-For each sequence: the study's clip and simulated crowd (``popup.study.clips``, read-only use, seed 0),
-``popup reconstruct``'s pf (which keeps the posterior), then at every annotated frame with a pose the
-error against the truth in units of the reported std, for x, z [m], yaw (mod pi) and the shared f; and the
-same coverage from 200 joint samples' central intervals (:func:`popup.estimators.posterior.joint_samples`),
-which must agree with the std's since the samples have the smoother's marginals.  Prints a table.
-Then the contact probabilities of the two sample scenes' vehicle pairs against their truth (the
-synthetic crash: contact; kitti-0001's parked cars: none), with their Brier score.
+For each sequence: the study's clip and simulated crowd (``popup.study.clips``, the study's seed per clip),
+``pf`` as the study runs it (:func:`popup.study.evaluate._pf_video`: the outlier filter, then
+:func:`popup.estimators.pf.estimate_video`, the shared focal length), then at every sampled frame the error
+against the truth in units of the reported std, for x, z [m], yaw (mod pi) and the shared f; and the same
+coverage from 200 joint samples' central intervals (forward-filtering backward-sampling over the filter's
+summaries, f drawn from its posterior, as :func:`popup.estimators.posterior.joint_samples`), which must
+agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
+study's tuning clips 0000-0010 and held-out clips 0011-0020) and pf's median position error [m].
+``--ground known`` gives the filter KITTI's level attitude (no ground search: quicker, and what is measured
+is the same posterior spread); ``--ground estimate`` runs the study's ground search too.
+``--contacts`` adds the contact probabilities of the two sample scenes' vehicle pairs against their truth
+(the synthetic crash: contact; kitti-0001's parked cars: none), with their Brier score.
 
     .venv/bin/python bench/bench_calibration.py [--kitti ../shared/data/kitti_tracking] [--sequences 0000,0002]
+        [--particles 20000] [--ground known|estimate] [--option line_correlation=0] [--contacts]
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
 
 from popup.errors import InputError
-from popup.estimators.posterior import joint_samples
-from popup.estimators.reconstruct import reconstruct
+from popup.estimators.pf import PFConfig
+from popup.estimators.posterior import sample_trajectories, summary_of
 from popup.study.clips import load_clip, simulate_clip
 from popup.study.crowd import CrowdModel
+from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed, _pf_video
 
 SIGMAS = (1, 2, 3)
 GAUSSIAN = (68.3, 95.4, 99.7)
+QUANTITIES = ("x", "z", "yaw", "f")
 
 
-def clip_errors(kitti: Path, sequence: str) -> dict[str, np.ndarray]:
-    """Per quantity, ``(states, 2)``: |error| / std and the |error|'s rank among 200 samples' |deviations|."""
+def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, known_ground: bool,
+                seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Per quantity, ``(states, 2)``: |error| / std and the |error|'s rank among 200 samples' |deviations|;
+    and the clip's point errors (median position error [m], f error [px]) and f's std [px]."""
     clip = load_clip(kitti, sequence)
-    sim = simulate_clip(clip, CrowdModel.paper(), seed=0)
-    tracks = reconstruct(sim.annotations, "pf", progress=False).tracks
-    truth = clip.truth.by_target()
-    js = joint_samples(tracks, 200, seed=0)
-    out: dict[str, list] = {"x": [], "z": [], "yaw": [], "f": []}
-    for t in tracks.tracks:
-        g = truth[t.target]
-        for i, frame in enumerate(t.frames):
-            if not t.has_pose[i] or frame not in g.frames:
-                continue
-            want = g.states[list(g.frames).index(frame)]
-            samples = js.states[t.target][:, i]
-            for name, j in (("x", 0), ("z", 2), ("yaw", 3)):
-                err = t.states[i, j] - want[j]
-                dev = samples[:, j] - t.states[i, j]
-                if name == "yaw":
-                    err = np.angle(np.exp(2j * err)) / 2
-                    dev = np.angle(np.exp(2j * dev)) / 2
-                # The quantile of |error| among the samples' |deviations| gives the sample interval's coverage.
-                out[name].append((abs(err) / t.std[i, j], float(np.mean(np.abs(dev) < abs(err)))))
+    sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(seed, clip.sequence))
+    assert clip.truth is not None  # simulate_clip refuses a clip without a target
+    video = _pf_video(sim.annotations, config, particles, seed, (0.0, 0.0) if known_ground else None)
+    est, cam = video.targets[0], video.camera
+    truth = clip.truth.tracks[0]
     f_true = clip.truth.camera.f
-    out["f"].append((abs(tracks.camera.f - f_true) / tracks.posterior.f_std if tracks.posterior.f_std > 0 else np.inf,
-                     float(np.mean(np.abs(js.f - tracks.camera.f) < abs(tracks.camera.f - f_true)))))
-    return {k: np.array(v) for k, v in out.items()}
+    out: dict[str, list] = {k: [] for k in QUANTITIES}
+    fp = est.forward_pass
+    assert fp is not None and cam.f is not None
+    times = np.array([fr.time for fr in sim.annotations.video.frames])
+    rng = np.random.default_rng([seed, 7])
+    n = 200
+    f_std = cam.f_std if np.isfinite(cam.f_std) else 0.0
+    f_k = np.maximum(cam.f + f_std * rng.standard_normal(n), 1.0)
+    x, _ = sample_trajectories(summary_of(fp, times), config._replace(particles=particles), n, rng)
+    rot = _rotation(cam.pitch, cam.roll)
+    pos = (x[:, :, :3] @ rot.T) * (f_k / cam.f)[:, None, None]  # (n, K, 3) camera frame
+    for i in range(len(truth.frames)):
+        if not est.ok[i]:
+            continue
+        for name, j in (("x", 0), ("z", 2), ("yaw", 3)):
+            err = est.states[i, j] - truth.states[i, j]
+            if name == "yaw":
+                err = np.angle(np.exp(2j * err)) / 2
+                rank = np.nan  # the samples' yaw is axial about the smoothed one: not compared here
+            else:
+                rank = float(np.mean(np.abs(pos[:, i, j] - est.states[i, j]) < abs(err)))
+            out[name].append((abs(err) / est.std[i, j], rank))
+    f_err = abs(cam.f - f_true)
+    out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - cam.f) < f_err))))
+    position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
+    point = {"position_median_m": float(np.median(position)), "f_error_px": float(f_err), "f_std_px": float(f_std),
+             "f_px": float(cam.f)}
+    return {k: np.array(v).reshape(-1, 2) for k, v in out.items()}, point
+
+
+def _rotation(pitch: float, roll: float) -> np.ndarray:
+    from popup.geometry import camera_from_ground_rotation
+
+    return camera_from_ground_rotation(pitch, roll)
+
+
+def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, float]]:
+    """Per quantity: states and the percentage within 1, 2, 3 std (and the samples' central intervals)."""
+    rows = {}
+    for k, chunks in parts.items():
+        v = np.concatenate(chunks) if chunks else np.zeros((0, 2))
+        rows[k] = {"n": len(v), **{f"std{s}": float(100 * np.mean(v[:, 0] <= s)) for s in SIGMAS},
+                   **{f"samples{s}": float(100 * np.nanmean(v[:, 1] <= g / 100)) if np.isfinite(v[:, 1]).any()
+                      else float("nan") for s, g in zip(SIGMAS, GAUSSIAN)}}
+    return rows
+
+
+def _option(text: str) -> tuple[str, object]:
+    name, _, value = text.partition("=")
+    default = getattr(PFConfig(), name)
+    return name, type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kitti", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
                         / "kitti_tracking")
-    parser.add_argument("--sequences", default="0000,0002,0003,0004,0005,0006,0007,0008,0009,0010,0011,0012")
+    parser.add_argument("--sequences", default=",".join(TUNING + HELD_OUT))
+    parser.add_argument("--particles", type=int, default=PFConfig().particles)
+    parser.add_argument("--ground", choices=("known", "estimate"), default="known")
+    parser.add_argument("--option", action="append", default=[], help="a PFConfig field=value (repeatable)")
+    parser.add_argument("--contacts", action="store_true")
     args = parser.parse_args()
-    everything: dict[str, list] = {"x": [], "z": [], "yaw": [], "f": []}
+    config = PFConfig()._replace(**dict(_option(o) for o in args.option))
+    per_split: dict[str, dict[str, list]] = {s: {k: [] for k in QUANTITIES} for s in ("tuning", "held-out")}
+    points: dict[str, list] = {"tuning": [], "held-out": []}
     for seq in args.sequences.split(","):
+        seq = f"{int(seq):04d}"
+        start = time.perf_counter()
         try:
-            errs = clip_errors(args.kitti, seq)
+            errs, point = clip_errors(args.kitti, seq, config, args.particles, args.ground == "known")
         except InputError as exc:  # a clip the study has no target in
             print(f"{seq}: skipped ({exc.message})")
             continue
+        split = "tuning" if seq in TUNING else "held-out"
         for k, v in errs.items():
-            everything[k].append(v)
-        print(f"{seq}: " + ", ".join(f"{k} {len(v)} states, within 2 std {100 * np.mean(v[:, 0] <= 2):.0f}%"
-                                     for k, v in errs.items()))
-    print(f"\ncoverage [%] of the reported 1/2/3-sigma (a calibrated Gaussian: {GAUSSIAN}); in brackets the "
+            per_split[split][k].append(v)
+        points[split].append(point)
+        print(f"{seq} ({split}, {time.perf_counter() - start:.0f} s): position median "
+              f"{point['position_median_m']:.2f} m, "
+              f"f {point['f_px']:.0f} +- {point['f_std_px']:.1f} px (error {point['f_error_px']:.0f}); "
+              + ", ".join(f"{k} within 1/2 std {100 * np.mean(v[:, 0] <= 1):.0f}/{100 * np.mean(v[:, 0] <= 2):.0f}%"
+                          for k, v in errs.items() if k != "f"), flush=True)
+    print(f"\n{args.particles} particles, ground {args.ground}, options {args.option or 'default'}")
+    print(f"coverage [%] of the reported 1/2/3-sigma (a calibrated Gaussian: {GAUSSIAN}); in brackets the "
           "same central intervals of 200 joint samples")
-    for k, parts in everything.items():
-        v = np.concatenate(parts)
-        by_std = [100 * np.mean(v[:, 0] <= s) for s in SIGMAS]
-        by_samples = [100 * np.mean(v[:, 1] <= g / 100) for g in GAUSSIAN]
-        print(f"  {k:4s} n={len(v):4d}: " + " / ".join(f"{a:.1f} ({b:.1f})" for a, b in zip(by_std, by_samples)))
-    contact_calibration()
+    for split, parts in per_split.items():
+        if not points[split]:
+            continue
+        pos = [p["position_median_m"] for p in points[split]]
+        print(f" {split}: {len(points[split])} clips, median of the clips' median position errors "
+              f"{np.median(pos):.2f} m (mean {np.mean(pos):.2f}), median f error "
+              f"{np.median([p['f_error_px'] for p in points[split]]):.0f} px, median f std "
+              f"{np.median([p['f_std_px'] for p in points[split]]):.1f} px")
+        for k, row in coverage_rows(parts).items():
+            print(f"  {k:4s} n={row['n']:4d}: " + " / ".join(f"{row[f'std{s}']:.1f} ({row[f'samples{s}']:.1f})"
+                                                            for s in SIGMAS))
+    if args.contacts:
+        contact_calibration()
 
 
 def contact_calibration() -> None:
     """Each vehicle pair's contact probability in the sample scenes against whether the truth touches."""
     from popup.annotations import load_annotations
+    from popup.estimators.reconstruct import reconstruct
     from popup.samples import synthetic_crash
     from popup.scene_builder import build_scene
     from popup.scene_builder.placement import read_ego_poses

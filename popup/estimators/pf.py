@@ -43,6 +43,16 @@ measure its worth:
     particles live in the ground frame, so the motion model's "vertical" is the
     ground normal.  Off: boxes upright in the camera frame (a level camera).
 
+``line_correlation``, ``frame_correlation``
+    An honest spread (issue 13).  A crowd's lines of one frame share most of their error (every worker
+    misjudges the same rounded car body), so each frame's line likelihood is raised to the power
+    ``1 / (1 + (n - 1) rho)`` (:func:`line_weight`: n lines are worth that many independent ones); the
+    focal length's evidence of a target's frames is discounted the same way across frames, and its std
+    is at least the sandwich std of the frames' disagreement (:func:`focal_search`).  Both correlations
+    were fitted on the study's tuning clips 0000-0010 and checked on the held-out clips 0011-0020
+    (``bench/bench_calibration.py``).  With independent lines (0) the 1-sigma intervals of x and z held
+    the truth for about half of the states and f's 2-sigma interval for a quarter of the clips.
+
 Other fixed choices: each frame's likelihood is taken by adaptive tempering
 (at most ``temper`` stages, each as large as keeps half the particles
 effective, with resampling and kernel roughening of the pose between them);
@@ -105,7 +115,7 @@ class PFConfig(NamedTuple):
     search_particles: int = 10_000
     """Particles of the focal-length pass."""
     focal_draws: int = 1_000
-    """Posterior draws per frame that score each focal length."""
+    """Posterior draws per frame that score each focal length in the ground search."""
     temper: int = 8
     """Most tempering stages per frame."""
     uniform_fraction: float = 0.05
@@ -134,6 +144,16 @@ class PFConfig(NamedTuple):
     shared_height: bool = True
     """With a shared ground and two or more targets, run them again tied to the camera height they imply
     together (:func:`camera_height`), so all stand on one plane."""
+    line_correlation: float = 0.15
+    """Correlation of the errors of two lines of one frame (:func:`line_weight`): each frame's lines count as
+    ``n / (1 + (n - 1) rho)`` independent ones.  Fitted on the study's tuning clips 0000-0010 (with
+    ``frame_correlation``: 1-sigma coverage of x and z over the tuning clips' states 0.15, against 0.1
+    and 0.3) and checked on the held-out clips 0011-0020 (``bench/bench_calibration.py``); 0 is the
+    independent-lines likelihood of before."""
+    frame_correlation: float = 0.3
+    """Correlation of the focal-length evidence of two frames of one target (:func:`focal_search`): a
+    target's ``K`` frames count as ``K / (1 + (K - 1) rho)`` independent ones.  Fitted on the tuning clips
+    0000-0010 (f within 2 std in 9 of 11 at 0.3, 6 of 11 at 0), checked on the held-out ones."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -146,6 +166,9 @@ class PFConfig(NamedTuple):
                      positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma"))
         if self.motion not in ("cv", "random-walk"):
             raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
+        for name in ("line_correlation", "frame_correlation"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
 
@@ -168,6 +191,9 @@ class ForwardPass(NamedTuple):
     clouds: tuple[NDArray[np.float64], ...]  # per frame with lines: (6, keep) equally weighted posterior draws
     log_evidence: float = 0.0  # log p(all lines of the target | camera), the filter's estimate
     frame_log_evidence: NDArray[np.float64] | None = None  # (K,) each frame's share of it
+    predictive: tuple[tuple[NDArray[np.float64], NDArray[np.float64]], ...] = ()
+    """Per frame with lines, when asked: the cloud before that frame's lines were weighed in, ``(7, n)``,
+    with its log-weights ``(n,)``: a sample of the frame's predictive distribution."""
 
 
 class TargetEstimate(NamedTuple):
@@ -201,12 +227,25 @@ def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArra
     return F, Q
 
 
+def line_weight(lines: int, rho: float) -> float:
+    """The power on a frame's line likelihood: ``1 / (1 + (n - 1) rho)`` for ``n`` lines whose errors are
+    correlated ``rho`` (the design effect of equicorrelated errors, Kish), so ``n`` lines carry the
+    information of ``n / (1 + (n - 1) rho)`` independent ones.
+
+    The likelihood treats every line as independent, but a crowd's lines of one frame are not: every
+    worker sees the same ambiguous car body (where a rounded corner "ends"), so lines on one edge share
+    most of their error.  Counted as independent, 15 lines would pin a corner to ``sigma_px / sqrt(15)``
+    however far the shared error put it, and the posterior would be over-confident by that factor."""
+    return 1.0 / (1.0 + max(lines - 1, 0) * rho)
+
+
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
                   config: PFConfig, kernels: Kernels, ground: NDArray | None = None,
                   height: float | None = None) -> NDArray:
     """Log-likelihood of a frame's lines for particles ``p`` (ground frame; ``ground`` the camera-from-ground
     rotation, None for a level camera); ``height`` [m], when known, ties every bottom centre to the ground."""
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
+    power = line_weight(len(obs.entries), config.line_correlation)
     x, y, z = p[X], p[Y], p[Z]
     extra = {}
     if ground is not None:
@@ -219,6 +258,8 @@ def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx:
         r2, dlen = kernels.residuals(x, y, z, p[YAW], f, dims, cx, cy, obs.points, obs.entries, hidden, **extra)
         assert dlen is not None  # residuals computes lengths by default
         ll = np.log(paper_err(r2, dlen) + 1e-300)
+    if power != 1.0:
+        ll = power * ll
     if height is not None:
         ll = ll - 0.5 * ((p[Y] - height) / config.height_sigma) ** 2
     elif ground is not None:
@@ -371,13 +412,14 @@ def summarise(cloud: Cloud) -> Summary:
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
             kernels: Kernels, keep: int = 0, ground: NDArray | None = None,
-            height: float | None = None) -> ForwardPass:
+            height: float | None = None, keep_predictive: bool = False) -> ForwardPass:
     """Filter one target through its frames (states in the ground frame of ``ground``, the
     camera-from-ground rotation; None: a level camera, the camera frame).
 
     ``f`` is a known focal length [px] or ``"walk"`` (a per-particle random
     walk, as in the paper).  ``keep`` > 0 also returns that many posterior
-    draws per frame with lines (for :func:`focal_search`).  ``height`` [m],
+    draws per frame with lines, and ``keep_predictive`` each such frame's predictive cloud (for
+    :func:`focal_search`).  ``height`` [m],
     when known, ties the bottom centres to the ground below the camera.
     """
     K = len(obs)
@@ -398,12 +440,15 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     cov[:first] = 1e6 * np.eye(LINEAR)
     yaw_var[:first] = 1e3
     frame_z = np.zeros(K)
+    predictive: list[tuple[NDArray, NDArray]] = []
 
     for k in range(first, K):
         if k > first:
             cloud = predict(cloud, max(obs[k].time - obs[k - 1].time, 1e-3), config,
                             (lo[4], hi[4]) if in_state else None, rng)
         if len(obs[k].entries):
+            if keep_predictive:
+                predictive.append((cloud.p.copy(), cloud.log_w.copy()))
             before = cloud.log_z
             cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng, ground, height)
             frame_z[k] = cloud.log_z - before
@@ -420,7 +465,8 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             cloud = roughened_resample(cloud, rng)
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
-    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z, frame_z)
+    return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z, frame_z,
+                       tuple(predictive))
 
 
 def rts_smooth(fp: ForwardPass, times: NDArray, config: PFConfig) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -515,16 +561,36 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
     return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std, fp)
 
 
-def _focal_log_bf(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
-                  cx: float, cy: float, config: PFConfig, kernels: Kernels, ground: NDArray | None) -> NDArray:
-    """``log p(lines | f) / p(lines | f0)`` of one target on ``grid`` [px], from ``fp``'s posterior draws at ``f0``."""
-    return _focal_log_bf_frames(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground).sum(axis=0)
+def _focal_log_bf_predictive(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
+                             cx: float, cy: float, config: PFConfig, kernels: Kernels,
+                             ground: NDArray | None) -> NDArray:
+    """``log p(lines | f) / p(lines | f0)`` of one target frame by frame (frames with lines), shape
+    ``(frames, len(grid))``: each frame's predictive draws at ``f0`` (:attr:`ForwardPass.predictive`),
+    scaled by ``f / f0``, weigh that frame's lines at f and at f0, and the ratio of the two weighted means
+    is the ratio of the frame's evidences (both integrals over the same predictive sample, so the
+    estimate is consistent whatever the sample's spread)."""
+    informative = [o for o in obs if len(o.entries)]
+    out = np.zeros((len(informative), len(grid)))
+    for row, (o, (cloud, log_w)) in enumerate(zip(informative, fp.predictive)):
+        m = cloud.shape[1]
+        log_w = log_w - np.logaddexp.reduce(log_w)
+        z0 = float(np.logaddexp.reduce(log_w + _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config,
+                                                             kernels, ground)))
+        for g, fg in enumerate(grid):
+            scaled = cloud.copy()
+            scaled[:LINEAR] *= fg / f0
+            ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels, ground)
+            out[row, g] = float(np.logaddexp.reduce(log_w + ll)) - z0
+    return out
 
 
 def _focal_log_bf_frames(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
                          cx: float, cy: float, config: PFConfig, kernels: Kernels,
                          ground: NDArray | None) -> NDArray:
-    """:func:`_focal_log_bf` frame by frame (frames with lines), shape ``(frames, len(grid))``."""
+    """``log p(lines | f) / p(lines | f0)`` of one target frame by frame (frames with lines), shape
+    ``(frames, len(grid))`` [px], from ``fp``'s posterior draws at ``f0`` scaled by ``f / f0`` (an importance
+    sample: cheap, and biased against ``f0`` by the roughened clouds, see :func:`focal_search`; the ground
+    search compares attitudes with it, each at its best f)."""
     informative = [o for o in obs if len(o.entries)]
     out = np.zeros((len(informative), len(grid)))
     for row, (o, cloud) in enumerate(zip(informative, fp.clouds)):
@@ -545,30 +611,45 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
 
     For a box of known size, ``(x, y, z, f) -> a (x, y, z, f)`` changes the
     projection only through perspective, so one filter run at a reference
-    focal length ``f0`` serves every f: its posterior draws, scaled by
-    ``f / f0``, are an importance sample whose mean likelihood ratio estimates
-    each frame's Bayes factor ``p(lines | f) / p(lines | f0)``.  The factors of
-    all frames and all targets (they share the camera) are multiplied with a
-    log-uniform prior over the paper's bounds; the likelihood is often nearly
-    flat in f, and then the posterior mean stays near the prior's centre.
+    focal length ``f0`` serves every f: each frame's predictive draws, scaled by
+    ``f / f0``, estimate that frame's Bayes factor ``p(lines | f) / p(lines | f0)``
+    (:func:`_focal_log_bf_predictive`).  The factors of all frames and all targets
+    (they share the camera) are multiplied with a log-uniform prior over the
+    paper's bounds; the likelihood is often nearly flat in f, and then the
+    posterior mean stays near the prior's centre.
+
+    The std is the larger of that posterior's and the sandwich (Godambe) std of its mode, ``sqrt(J) / H``
+    in ``log f`` with ``H`` the posterior's precision and ``J`` the sum of the frames' squared slopes
+    there: where the frames disagree about f more than independent frames of the model would (their
+    errors share a cause the model does not have: the lines' matching to the nearest edge, the motion
+    model), the product of their factors is over-confident, and the spread of their slopes says by how
+    much.  (Measured on the study's tuning clips: f errors of 10-60 px against a posterior std of 2-20 px.)
     ``ground`` is the camera-from-ground rotation of the ground the boxes stand on (None: level).
     """
     lo, hi = BOUNDS[4]
     f0 = float(np.sqrt(lo * hi))
     grid = np.geomspace(lo, hi, 21)
-    log_bf = np.zeros(len(grid))
+    frames = []
     for i, (obs, dims) in enumerate(observations):
         rng = np.random.default_rng([seed, i, 1])
         fp = forward(obs, dims, f0, cx, cy, config.search_particles, config, rng, kernels,
-                     keep=config.focal_draws, ground=ground)
-        log_bf += _focal_log_bf(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
+                     keep=config.focal_draws, ground=ground, keep_predictive=True)
+        bf = _focal_log_bf_predictive(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
+        frames.append(line_weight(len(bf), config.frame_correlation) * bf)
+    per_frame = np.concatenate(frames)  # (frames, grid)
+    log_bf = per_frame.sum(axis=0)
     fine = np.geomspace(lo, hi, 400)
-    log_post = np.interp(np.log(fine), np.log(grid), log_bf)  # log-uniform prior: flat in log f
+    u = np.log(fine)
+    log_post = np.interp(u, np.log(grid), log_bf)  # log-uniform prior: flat in log f
     post = np.exp(log_post - log_post.max())
     post /= post.sum()
-    f_best = float(np.exp(np.log(fine) @ post))
+    u_best = float(u @ post)
+    f_best = float(np.exp(u_best))
     f_std = float(np.sqrt(((fine - f_best) ** 2) @ post))
-    return f_best, f_std, fine, log_post
+    var_u = float(((u - u_best) ** 2) @ post)
+    slopes = np.array([np.interp(u_best, np.log(grid), np.gradient(row, np.log(grid))) for row in per_frame])
+    sandwich = var_u * float(np.sqrt(np.sum(slopes**2)))  # sqrt(J) / H in log f
+    return f_best, max(f_std, f_best * sandwich), fine, log_post
 
 
 class GroundSearch(NamedTuple):
@@ -594,7 +675,8 @@ def attitude_log_evidence(observations: list[tuple[list[FrameLines], Dimensions]
                           kernels: Kernels) -> float:
     """``log p(all lines | pitch, roll)`` [rad]: the filters' marginal likelihoods of every target
     (``ground_particles`` each), an unknown ``f`` integrated out over its log-uniform prior with
-    :func:`focal_search`'s Bayes factors on a coarse grid.  Every attitude is scored with the same
+    importance-sampled Bayes factors on a coarse grid
+    (:func:`_focal_log_bf_frames`).  Every attitude is scored with the same
     random numbers."""
     return float(attitude_log_evidence_terms(observations, pitch, roll, f, cx, cy, config, seed, kernels).sum())
 
@@ -665,6 +747,9 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
     ``roll`` is kept (std 0).
     """
+    # The attitudes are compared on the independent-lines scale their thresholds (level_prior_nats,
+    # frame_cap) were measured on.
+    config = config._replace(line_correlation=0.0)
     fine = config._replace(ground_particles=config.fine_particles)
     r0 = 0.0 if roll is None else float(roll)
     coarse = np.radians(np.asarray(config.pitch_grid_deg, dtype=float))

@@ -49,7 +49,18 @@ from ..geometry import orientation_error, paper_angular_diff, wrap_angle
 from ..tracks import Tracks
 from .clips import LEVEL, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
 from .crowd import CrowdModel
-from .stats import Run, compare, crowd_statistics, pooled, statistics_table, summarise
+from .stats import (
+    CALIBRATED,
+    GAUSSIAN_COVERAGE,
+    SIGMAS,
+    Run,
+    compare,
+    coverage,
+    crowd_statistics,
+    pooled,
+    statistics_table,
+    summarise,
+)
 
 TUNING = tuple(f"{s:04d}" for s in range(0, 11))
 HELD_OUT = tuple(f"{s:04d}" for s in range(11, 21))
@@ -138,8 +149,9 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
         video = _pf_video(annotations, options or PFConfig(), particles, seed, known)
         est_t = video.targets[0]
         cam = video.camera
-        ok, states = est_t.ok, est_t.states
+        ok, states, std = est_t.ok, est_t.states, est_t.std
         f_est = cam.f if cam.f is not None else (float(np.median(states[ok, 4])) if ok.any() else None)
+        f_std = cam.f_std if cam.f is not None else float("nan")
         camera = {"f": float(cam.f if cam.f is not None else np.nan), "pitch": cam.pitch, "roll": cam.roll,
                   "height": cam.height}
     else:
@@ -148,15 +160,22 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
         rec = reconstruct(annotations, method, window=window, particles=n, seed=seed, progress=False,
                           options=options)
         est = rec.tracks.tracks[0]
-        ok, states, f_est = est.ok, est.states, rec.tracks.camera.f
+        ok, states, std, f_est = est.ok, est.states, est.std, rec.tracks.camera.f
+        f_std = float("nan")
     seconds = time.perf_counter() - start
     est_states = np.where(ok[:, None], states, np.nan)
+    err = np.abs(np.stack([est_states[:, 0] - truth.states[:, 0], est_states[:, 2] - truth.states[:, 2],
+                           orientation_error(truth.states[:, 3], est_states[:, 3])], axis=1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        std_ratio = np.where(ok[:, None], err / std[:, [0, 2, 3]], np.nan)
+    f_err = float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan")
+    f_ratio = f_err / f_std if np.isfinite(f_std) and f_std > 0 else (np.inf if f_std == 0 and f_err > 0 else np.nan)
     run = Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
               np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
               np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
               np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
               float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan"), seconds,
-              np.where(ok, np.abs(wrap_angle(truth.states[:, 3] - est_states[:, 3])), np.nan))
+              np.where(ok, np.abs(wrap_angle(truth.states[:, 3] - est_states[:, 3])), np.nan), std_ratio, f_ratio)
     return run, camera
 
 
@@ -199,7 +218,9 @@ def summary_tables(runs: list[Run], conditions: tuple[str, ...], splits: dict[st
                       "f_error_median_px": float(np.nanmedian(f_err)) if np.isfinite(f_err).any() else float("nan"),
                       # Front and back told apart: the share of estimated frames within 90 deg of the true heading.
                       "heading_correct": float(np.mean(heading[np.isfinite(heading)] < np.pi / 2))
-                      if np.isfinite(heading).any() else float("nan")}
+                      if np.isfinite(heading).any() else float("nan"),
+                      # How often the truth is within 1, 2, 3 reported std (issue 13's calibration).
+                      "calibration": coverage(runs, c, seqs, self_filter)}
             for drop in (False, True):
                 key = "iqr_dropped" if drop else "all_points"
                 per[c][key] = {m: summarise(pooled(runs, c, seqs, self_filter, m), drop)
@@ -312,6 +333,9 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
                   "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
                   "heading_error_rad": _list(r.heading) if r.heading is not None else None,
                   "f_error_px": _num(r.f_error), "coverage": r.coverage, "seconds": round(r.seconds, 2),
+                  "error_in_std": {"x": _list(r.std_ratio[:, 0]), "z": _list(r.std_ratio[:, 1]),
+                                   "yaw": _list(r.std_ratio[:, 2]), "f": _num(r.f_std_ratio)}
+                  if r.std_ratio is not None else None,
                   "camera": {k: _num(v) for k, v in cam.items()}}
                  for r, cam in zip(runs, cameras)],
     }
@@ -404,6 +428,30 @@ def _excluded_summary(excluded: list[dict]) -> str:
     return "; ".join(f"{n} {k}" for k, n in sorted(kinds.items())) or "–"
 
 
+def calibration_markdown(summary: dict[str, Any]) -> list[str]:
+    """REPORT.md's table of how often the truth lies within 1, 2, 3 reported std, per split and condition."""
+    gauss = " / ".join(f"{100 * g:.1f}" for g in GAUSSIAN_COVERAGE)
+    lines = ["## Calibration of the reported std", "",
+             "How often the true value lies within 1, 2 and 3 reported standard deviations of the estimate "
+             f"[%] (a calibrated Gaussian: {gauss}): x and z [m] and the yaw (mod pi) over every estimated state, "
+             "f over the clips (one shared value each).  The std includes f's uncertainty (positions scale "
+             "with f).  `pf`'s two correlation parameters (`PFConfig.line_correlation`, `frame_correlation`) "
+             "were fitted on the tuning clips 0000-0010 only; the held-out clips 0011-0020 check them.  "
+             "Pass line (issue 13), held-out: x and z 63-73% within 1 std and 93-97% within 2; f within 2 std "
+             "in at least 90% of clips.", "",
+             "| split | condition | " + " | ".join(f"{k} (n) within 1 / 2 / 3 std" for k in CALIBRATED) + " |",
+             "|---|---|" + "---:|" * len(CALIBRATED)]
+    for split, block in summary.items():
+        for c, st in block["conditions"].items():
+            cal = st.get("calibration") or {}
+            if not cal:
+                continue
+            cells = [f"({cal[k]['n']}) " + " / ".join(f"{100 * cal[k][f'within_{s}']:.0f}" for s in SIGMAS)
+                     if k in cal else "–" for k in CALIBRATED]
+            lines.append(f"| {split} | {c} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, figures: dict[str, str]) -> str:
     """The study's REPORT.md (also committed as docs/EVALUATION.md for the full study)."""
     prm = results["params"]
@@ -463,6 +511,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                 f"{_f(d['orientation']['median_reduction_pct'], 0)}%, p {_p(d['orientation']['p'])} |")
         lines.append("")
 
+    lines += calibration_markdown(results["summary"])
     lines += ["## Missing-annotation study (all clips)", "",
               "The same clips and crowd (same drawn lines), with a forced fraction of entries self-filtered "
               "(hardest entries most likely; 'crowd' = the simulated crowd's own rate).", "",

@@ -114,6 +114,8 @@ class Run(NamedTuple):
     f_error: float  # [px]
     seconds: float
     heading: NDArray[np.float64] | None = None  # full-circle heading error [rad], in [0, pi]: front and back apart
+    std_ratio: NDArray[np.float64] | None = None  # (K, 3) |error| / reported std of x, z, yaw (mod pi); NaN: no std
+    f_std_ratio: float = float("nan")  # |f error| / f's reported std (NaN: no std, or f given)
 
     @property
     def coverage(self) -> float:
@@ -137,6 +139,30 @@ def pooled(runs: list[Run], condition: str, sequences: tuple[str, ...], self_fil
              if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter
              and getattr(r, field) is not None]
     return np.concatenate(parts) if parts else np.array([])
+
+
+CALIBRATED = ("x", "z", "yaw", "f")
+SIGMAS = (1, 2, 3)
+GAUSSIAN_COVERAGE = (0.6827, 0.9545, 0.9973)
+"""The share of a Gaussian within 1, 2 and 3 standard deviations of its mean."""
+
+
+def coverage(runs: list[Run], condition: str, sequences: tuple[str, ...],
+             self_filter: float | None) -> dict[str, dict[str, float]]:
+    """How often the truth lies within 1, 2 and 3 reported std of the estimate: per quantity of
+    :data:`CALIBRATED` (x, z, yaw mod pi: every estimated state; f: one value per clip), the count and
+    the shares ``within_1`` .. ``within_3`` (a calibrated Gaussian: :data:`GAUSSIAN_COVERAGE`).  Empty
+    when the condition reports no std."""
+    chosen = [r for r in runs if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter]
+    ratios = {k: np.concatenate([r.std_ratio[:, j] for r in chosen if r.std_ratio is not None] or [np.array([])])
+              for j, k in enumerate(CALIBRATED[:3])}
+    ratios["f"] = np.array([r.f_std_ratio for r in chosen])
+    out = {}
+    for k, v in ratios.items():
+        v = v[~np.isnan(v)]  # no std; an infinite ratio (std 0, the truth missed) counts as outside
+        if len(v):
+            out[k] = {"n": int(len(v)), **{f"within_{s}": float(np.mean(v <= s)) for s in SIGMAS}}
+    return out
 
 
 def summarise(values: NDArray, drop: bool) -> dict[str, float]:

@@ -1,0 +1,70 @@
+"""The pf posterior's spread against the truth (issue 13): the correlated-lines likelihood and the focal
+length's std, and the study's coverage table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popup.errors import InputError
+from popup.estimators.pf import PFConfig, line_weight
+from popup.study.clips import load_clip, simulate_clip
+from popup.study.crowd import CrowdModel
+from popup.study.evaluate import KNOWN_GROUND, _clip_seed, run_condition
+from popup.study.stats import Run, coverage
+
+KITTI = Path(__file__).parent / "data" / "kitti"
+
+
+def test_line_weight_is_the_design_effect_of_equicorrelated_lines():
+    assert line_weight(1, 0.5) == 1.0 and line_weight(0, 0.5) == 1.0  # one line is one line
+    assert line_weight(15, 0.0) == 1.0  # independent lines: the likelihood of before
+    assert line_weight(15, 1.0) == pytest.approx(1 / 15)  # identical lines: worth one
+    # 15 lines at rho 0.15 count as 15 / 3.1 = 4.8 independent ones.
+    assert 15 * line_weight(15, 0.15) == pytest.approx(15 / 3.1)
+
+
+@pytest.mark.parametrize("field", ["line_correlation", "frame_correlation"])
+@pytest.mark.parametrize("value", [-0.1, 1.5])
+def test_correlations_outside_0_1_are_one_line_errors(field, value):
+    with pytest.raises(InputError, match=field):
+        PFConfig(**{field: value}).validate()
+
+
+def test_coverage_counts_the_states_within_1_2_3_std():
+    ratios = np.array([[0.5, 0.5, 0.1], [1.5, 2.5, np.nan], [2.5, 3.5, 0.2], [np.nan, np.nan, np.nan]])
+    empty = np.full(4, np.nan)
+    runs = [Run("0011", "pf", None, np.arange(4), empty, empty, empty, empty, 10.0, 1.0, None, ratios, 1.5),
+            Run("0012", "pf", None, np.arange(4), empty, empty, empty, empty, 10.0, 1.0, None, ratios, np.inf),
+            Run("0000", "pf", None, np.arange(4), empty, empty, empty, empty, 10.0, 1.0, None, ratios, 0.1)]
+    cov = coverage(runs, "pf", ("0011", "0012"), None)
+    assert cov["x"] == {"n": 6, "within_1": pytest.approx(1 / 3), "within_2": pytest.approx(2 / 3), "within_3": 1.0}
+    assert cov["z"]["n"] == 6 and cov["z"]["within_3"] == pytest.approx(2 / 3)
+    assert cov["yaw"]["n"] == 4 and cov["yaw"]["within_1"] == 1.0
+    # f: one value per clip; a std of 0 that misses the truth (ratio inf) counts as outside.
+    assert cov["f"] == {"n": 2, "within_1": 0.0, "within_2": 0.5, "within_3": 0.5}
+    assert coverage(runs, "baseline", ("0011",), None) == {}
+
+
+@pytest.mark.slow
+def test_pf_std_covers_the_truth_on_two_kitti_clips():
+    """Measured at 20 000 particles (0000 tuning, 0012 held-out; bench/bench_calibration.py on all clips):
+    with independent lines and the old focal search, z was within 2 std in 12 of 20 states and f within
+    3 std in neither clip (std 0.6 and 1.5 px against errors of 38 and 62 px)."""
+    runs = []
+    for seq in ("0000", "0012"):
+        clip = load_clip(KITTI, seq)
+        sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(0, clip.sequence))
+        assert clip.truth is not None
+        run, _ = run_condition(seq, KNOWN_GROUND, None, sim.annotations, clip.truth, 20_000, 0, (0.0, 0.0))
+        runs.append(run)
+    cov = coverage(runs, KNOWN_GROUND, ("0000", "0012"), None)
+    for k in ("x", "z"):
+        assert cov[k]["n"] == 20
+        assert 0.5 <= cov[k]["within_1"] and cov[k]["within_2"] >= 0.8, (k, cov[k])
+    assert cov["f"]["within_3"] == 1.0, cov["f"]
+    # The point estimate stays where it was (measured before: median 0.66 and 4.1 m, f errors 38 and 62 px).
+    assert np.nanmedian(runs[0].position) < 1.2 and np.nanmedian(runs[1].position) < 4.5
+    assert all(r.f_error < 70.0 for r in runs)
