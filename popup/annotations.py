@@ -272,8 +272,10 @@ def undistorted(ann: Annotations) -> Annotations:
 
 
 def with_camera(ann: Annotations, f: float | None = None, cx: float | None = None, cy: float | None = None,
-                distortion: Distortion | None = None) -> Annotations:
-    """``ann`` with the given intrinsics [px] and lens replacing the file's (None: keep the file's)."""
+                distortion: Distortion | None = None, *, pitch: float | None = None, roll: float | None = None,
+                height: float | None = None, moving: bool | None = None) -> Annotations:
+    """``ann`` with the given intrinsics [px], lens and pose over the ground (pitch, roll [rad], height [m],
+    moving) replacing the file's (None: keep the file's)."""
     for name, v in (("--f", f), ("--cx", cx), ("--cy", cy)):
         if v is not None and not (math.isfinite(v) and (v > 0 or name != "--f")):
             kind = "a positive number" if name == "--f" else "a number"
@@ -281,7 +283,11 @@ def with_camera(ann: Annotations, f: float | None = None, cx: float | None = Non
     cam = ann.camera
     return ann._replace(camera=cam._replace(f=cam.f if f is None else float(f), cx=cam.cx if cx is None else float(cx),
                                             cy=cam.cy if cy is None else float(cy),
-                                            distortion=cam.distortion if distortion is None else distortion))
+                                            distortion=cam.distortion if distortion is None else distortion,
+                                            pitch=cam.pitch if pitch is None else pitch,
+                                            roll=cam.roll if roll is None else roll,
+                                            height=cam.height if height is None else height,
+                                            moving=cam.moving if moving is None else moving))
 
 
 def load_annotations(path: str | Path) -> Annotations:

@@ -64,7 +64,8 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     ann = load_annotations(args.annotations)
     if args.camera is not None:
         cam = read_camera_file(args.camera)
-        ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion)
+        ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion, pitch=cam.pitch,
+                          roll=cam.roll, height=cam.height, moving=cam.moving)
     ann = with_camera(ann, args.f, args.cx, args.cy)
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:

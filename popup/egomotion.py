@@ -792,7 +792,8 @@ def egomotion_cli(source: str | Path, tracks_path: str | Path | None, out_csv: s
     if camera_file is not None:
         from .calibration import read_camera_file
 
-        camera, distortion = read_camera_file(camera_file)
+        cam_file = read_camera_file(camera_file)
+        camera, distortion = cam_file.camera, cam_file.distortion
     elif tracks is not None:
         camera = tracks.camera
         if not (math.isfinite(camera.f) and camera.f > 0):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -337,8 +338,29 @@ def test_document_round_trips_without_extra_fields(tmp_path):
     cal = CameraCalibration(Camera(701.5, 640.25, 359.75, 1280, 720), Distortion("fisheye", (0.1, 0.0, -0.01, 0.002)),
                             700.0, 703.0, 0.3, 50, 20, 20, (9, 6), 0.025, "x.mp4")
     write_camera_file(cal, tmp_path / "c.json")
-    assert read_camera_file(tmp_path / "c.json") == (cal.camera, cal.distortion)
+    assert read_camera_file(tmp_path / "c.json") == (cal.camera, cal.distortion, None, None, None, None)
     assert "mean of fx and fy" in camera_file_document(cal)["note"]
+
+
+def test_a_camera_file_may_say_the_pose_and_reconstruct_takes_it(tmp_path):
+    """A calibrated pole camera whose mounting is surveyed: pitch, roll [rad], height [m] and moving in the
+    camera file reach the annotations that popup reconstruct --camera estimates with."""
+    from popup.annotations import load_annotations, with_camera
+
+    doc = {"format": "popup.camera/1", "f": 1000.0, "cx": 640.0, "cy": 360.0, "image_size": [1280, 720],
+           "pitch": 0.26, "roll": -0.01, "height": 6.5, "moving": False}
+    (tmp_path / "c.json").write_text(json.dumps(doc))
+    cam = read_camera_file(tmp_path / "c.json")
+    assert (cam.pitch, cam.roll, cam.height, cam.moving) == (0.26, -0.01, 6.5, False)
+    ann = load_annotations(Path(__file__).resolve().parents[1] / "scenes" / "synthetic-crash" / "annotations.json")
+    got = with_camera(ann, cam.camera.f, pitch=cam.pitch, roll=cam.roll, height=cam.height, moving=cam.moving).camera
+    assert (got.pitch, got.roll, got.height, got.moving) == (0.26, -0.01, 6.5, False)
+    for key, value, message in (("pitch", 1.6, r"\(-90, 90\) degrees"), ("height", -2.0, "positive number of metres"),
+                                ("moving", "no", "true, false or null")):
+        (tmp_path / "bad.json").write_text(json.dumps({**doc, key: value}))
+        with pytest.raises(InputError, match=message) as info:
+            read_camera_file(tmp_path / "bad.json")
+        assert info.value.path == key
 
 
 def test_long_video_is_searched_at_even_spacing(mp4_video, monkeypatch):

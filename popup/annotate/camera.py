@@ -18,7 +18,6 @@ from typing import Any
 from ..annotations import CameraSpec
 from ..calibration import read_camera_file
 from ..errors import InputError
-from ..files import read_json
 from ..lens import MODELS
 
 ATTITUDE_FIELDS = ("pitch", "roll", "height", "moving")
@@ -27,31 +26,10 @@ ATTITUDE_FIELDS = ("pitch", "roll", "height", "moving")
 
 def read_job_camera(path: str | Path) -> tuple[CameraSpec, tuple[int, int]]:
     """The camera a file gives a job, and the image size [px] it was calibrated at; InputError naming the field."""
-    path = Path(path)
-    cam = read_camera_file(path)
-    doc = read_json(path)
-    extra: dict[str, Any] = {}
-    for key in ("pitch", "roll"):
-        a = doc.get(key)
-        if a is None:
-            continue
-        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
-            raise InputError(path, key, f"expected an angle in radians, found {a!r}")
-        if not abs(a) < math.pi / 2:
-            raise InputError(path, key, f"expected an angle in (-90, 90) degrees, in radians, found {a}")
-        extra[key] = float(a)
-    h = doc.get("height")
-    if h is not None:
-        if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0:
-            raise InputError(path, "height", f"expected the camera's height above the ground, a positive number "
-                                             f"of metres, found {h!r}")
-        extra["height"] = float(h)
-    moving = doc.get("moving")
-    if moving is not None and not isinstance(moving, bool):
-        raise InputError(path, "moving", f"expected true, false or null, found {moving!r}")
-    extra["moving"] = moving
+    cam = read_camera_file(Path(path))
     c = cam.camera
-    return CameraSpec(c.f, c.cx, c.cy, distortion=cam.distortion, **extra), (c.width, c.height)
+    spec = CameraSpec(c.f, c.cx, c.cy, cam.pitch, cam.roll, cam.height, cam.moving, cam.distortion)
+    return spec, (c.width, c.height)
 
 
 def check_size(path: str | Path, calibrated: tuple[int, int], frames: tuple[int, int]) -> None:
