@@ -389,25 +389,33 @@ def _per_frame_csv(verification: Verification) -> str:
 
 def render_blend(scene: Scene, e: Exporter, folder: Path, frames: NDArray, out: Path,
                  ann: Annotations | None) -> list[str]:
-    """An exporter's offscreen render of ``frames`` through its exported camera, blended over the source frames."""
+    """An exporter's offscreen render of ``frames`` through its exported camera, blended over the source frames
+    (through the annotations' lens, when they have one: the render is warped onto the distorted frames and
+    the wireframes drawn as the lens bends them)."""
     from .render.frames import frame_image, read_frame
+    from .render.overlay import source_lens
     from .render.style import PNG_PARAMS, TRACK_COLOURS, draw_box, draw_text
 
     assert e.render_frames is not None
     start = time.perf_counter()
     images = e.render_frames(folder, frames)
     cam = scene.camera.camera
+    lens = source_lens(ann, cam) if ann is not None else None
+    warp = _lens_warp(cam, ann) if ann is not None and lens is not None else None
     ref = reference(scene)
     row_of = {int(f): j for j, f in enumerate(ref.frames)}
     out.mkdir()
     cars = [a for a in scene.actors if a.kind != "ego"]
     for frame, rgb in tqdm(images.items(), desc=f"{e.name} blend", unit="frame", file=sys.stderr, leave=False):
         source = read_frame(frame_image(ann, frame) if ann is not None else None, (cam.width, cam.height))
-        img = cv2.addWeighted(rgb[:, :, ::-1], RENDER_ALPHA, source, 1.0 - RENDER_ALPHA, 0.0)
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+        if warp is not None:
+            bgr = cv2.remap(bgr, warp[0], warp[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        img = cv2.addWeighted(bgr, RENDER_ALPHA, source, 1.0 - RENDER_ALPHA, 0.0)
         j = row_of.get(frame)
         for i, a in enumerate(cars):
             if j is not None and ref.in_view[a.id][j]:
-                draw_box(img, ref.pixels[a.id][j], TRACK_COLOURS[i % len(TRACK_COLOURS)], 1)
+                draw_box(img, ref.pixels[a.id][j], TRACK_COLOURS[i % len(TRACK_COLOURS)], 1, lens=lens)
         draw_text(img, f"frame {frame}: {e.label} through the exported camera, blended; "
                        "wireframes: the scene",
                   (8, 18), (255, 255, 255), 0.5)
@@ -415,6 +423,20 @@ def render_blend(scene: Scene, e: Exporter, folder: Path, frames: NDArray, out: 
     where = "the source frames" if ann is not None else "a grey canvas (source frames not found)"
     return [f"{e.name}: rendered {len(images)} frames over {where} in {time.perf_counter() - start:.1f} s "
             f"-> {out.name}/"]
+
+
+def _lens_warp(cam: Camera, ann: Annotations) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """``cv2.remap`` maps taking a pinhole render to the source image seen through ``ann``'s lens: for each
+    source pixel, where its ray lands in the pinhole image (OpenCV's maps index pixel centres at integers,
+    Popup's pixels have their centres at +0.5, :mod:`popup.geometry`)."""
+    from .lens import undistort_points
+
+    f = cam.f if np.isfinite(cam.f) or ann.camera.f is None else ann.camera.f
+    ideal = Camera(float(f), cam.cx, cam.cy, cam.width, cam.height)
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    centres = np.stack([u, v], axis=-1).reshape(-1, 2) + 0.5
+    pinhole = undistort_points(centres, ideal, ann.camera.distortion).reshape(cam.height, cam.width, 2) - 0.5
+    return pinhole[..., 0].astype(np.float32), pinhole[..., 1].astype(np.float32)
 
 
 def source_annotations(scene: Scene, scene_path: Path, annotations: Path | None) -> Annotations | None:

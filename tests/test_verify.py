@@ -230,3 +230,25 @@ def test_a_vehicle_a_player_keeps_after_its_track_ends_fails_verify():
     assert {a for a, _ in extra} == {late.id} and len(extra) == int((~late.present).sum())
     fails = ExporterCheck("player", (), (), None, 0.0, None, extra).failures(2.0)
     assert len(fails) == 1 and late.id in fails[0] and "absent" in fails[0]
+
+
+def test_the_render_is_warped_onto_frames_seen_through_a_lens():
+    """verify's blend under a lens: a point the pinhole render draws at p lands where the lens images p."""
+    from popup.annotations import load_annotations
+    from popup.geometry import Camera
+    from popup.lens import Distortion, distort_points
+    from popup.verify import _lens_warp
+
+    cam = Camera(1000.0, 640.0, 360.0, 1280, 720)
+    lens = Distortion("opencv", (-0.3, 0.08, 0.001, -0.0005, 0.0))
+    ann = load_annotations(Path(__file__).resolve().parents[1] / "scenes" / "synthetic-crash" / "annotations.json")
+    ann = ann._replace(camera=ann.camera._replace(distortion=lens))
+    map_x, map_y = _lens_warp(cam, ann)
+    for u, v in ((100, 80), (1180, 650), (640, 360), (900, 200)):
+        render = np.zeros((cam.height, cam.width), np.float32)
+        cv2.circle(render, (u, v), 3, 1.0, -1)
+        warped = cv2.remap(render, map_x, map_y, cv2.INTER_LINEAR)
+        ys, xs = np.nonzero(warped > 0.5)
+        got = np.array([xs.mean(), ys.mean()]) + 0.5  # Popup's pixel centres are at +0.5
+        want = distort_points(np.array([u + 0.5, v + 0.5]), cam, lens)
+        assert np.linalg.norm(got - want) < 1.0, (u, v, got, want)
