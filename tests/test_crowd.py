@@ -117,3 +117,26 @@ def test_sample_scene_command_needs_kitti_for_kitti_0001(tmp_path, capsys):
     assert main(["sample-scene", "kitti-0001", "--out", str(tmp_path / "k")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--kitti" in err[0] and not (tmp_path / "k").exists()
+
+
+def test_through_a_lens_the_crowd_draws_on_the_distorted_image():
+    """Zero-noise lines through a lens are the pinhole lines distorted: undistorting them gives the
+    pinhole crowd's lines back (to the file's 1e-3 px), and the annotations say the lens with the true f."""
+    from popup.annotations import undistorted
+    from popup.lens import max_displacement_px
+    from popup.study.clips import BARREL_LENS
+
+    truth = _truth()
+    track = truth.tracks[0]
+    states = track.states.copy()
+    states[:, 0] = -8.0  # a car parked at the left edge of the image, 25-32 m ahead, where the lens bends most
+    truth = truth._replace(tracks=(track._replace(states=states),))
+    plain = simulate_crowd(truth, SIZE, model=CrowdModel.perfect(), seed=3)
+    seen = simulate_crowd(truth, SIZE, model=CrowdModel.perfect(), seed=3, lens=BARREL_LENS)
+    assert seen.camera.distortion == BARREL_LENS and seen.camera.f == CAMERA.f
+    assert max_displacement_px(CAMERA, BARREL_LENS) > 200
+    a = np.array([ln.points for s in plain.submissions for ln in s.lines])
+    b = np.array([ln.points for s in seen.submissions for ln in s.lines])
+    back = np.array([ln.points for s in undistorted(_roundtrip(seen)).submissions for ln in s.lines])
+    assert a.shape == b.shape and np.abs(a - b).max() > 5.0
+    np.testing.assert_allclose(back, a, atol=1e-3)

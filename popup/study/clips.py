@@ -27,6 +27,7 @@ from ..geometry import (
     project_points,
 )
 from ..kitti import KittiLabels, read_kitti_calib, read_labels, read_oxts_poses, sequence_paths, truth_tracks
+from ..lens import Distortion
 from ..tracks import Tracks, save_tracks
 from .crowd import KITTI_FPS, CrowdModel, CrowdSimulation, Distractor, Visibility, simulate_crowd_detail
 
@@ -54,12 +55,18 @@ class TargetChoice(NamedTuple):
 
 class Viewpoint(NamedTuple):
     """Where the study's virtual camera sees a clip from: ``height`` [m] over the ground, ``pitch`` and
-    ``roll`` [rad] (:mod:`popup.geometry`'s ground attitude).  ``None`` height: KITTI's own camera."""
+    ``roll`` [rad] (:mod:`popup.geometry`'s ground attitude).  ``None`` height: KITTI's own camera.
+    ``lens``: the crowd sees the frames through this distortion, and the annotations give it with the
+    true focal length (a calibrated camera); ``f_known`` gives the focal length without a lens.
+    ``reference``: the viewpoint the study compares it with."""
 
     name: str
     height: float | None = None
     pitch: float = 0.0
     roll: float = 0.0
+    lens: Distortion | None = None
+    f_known: bool = False
+    reference: str = "level"
 
 
 KITTI_CAMERA_HEIGHT = 1.65
@@ -68,9 +75,14 @@ VIRTUAL_IMAGE_SIZE = (1242, 1000)
 """The virtual camera's image [px]: KITTI's width and focal length, taller so a pitched view keeps the
 vehicles a level 375-px-high image would hold (principal point in the middle of its height)."""
 LEVEL = Viewpoint("level")
+BARREL_LENS = Distortion("opencv", (-0.28, 0.07, 0.0, 0.0, 0.0))
+"""A strong wide-angle barrel distortion on KITTI's intrinsics: the image corners move 243 px."""
 VIEWPOINTS = (LEVEL, Viewpoint("pole-15deg", 6.0, float(np.radians(15.0))),
-              Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))))
-"""KITTI's camera, and a camera raised to 6 m and pitched down 15 and 30 degrees."""
+              Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))),
+              Viewpoint("calibrated", f_known=True),
+              Viewpoint("lens", lens=BARREL_LENS, f_known=True, reference="calibrated"))
+"""KITTI's camera; a camera raised to 6 m and pitched down 15 and 30 degrees; KITTI's camera with its
+focal length given, and the same through :data:`BARREL_LENS` (compared with ``calibrated``)."""
 
 
 class KittiClip(NamedTuple):
@@ -86,6 +98,8 @@ class KittiClip(NamedTuple):
     frame_images: dict[int, Path]
     attitude: tuple[float, float] | None = None
     viewpoint: str = "level"
+    lens: Distortion | None = None
+    f_known: bool = False
 
 
 def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
@@ -195,8 +209,12 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     occlusion keeps KITTI's label (a higher camera sees over more, so this errs towards harder); no
     frame images (KITTI's pictures are not of this view).  ``LEVEL`` returns the clip as it is.
     """
-    if view.height is None or clip.truth is None:
+    if clip.truth is None or (view.height is None and view.lens is None and not view.f_known):
         return clip
+    if view.height is None:
+        # KITTI's camera itself; through a lens KITTI's (rectified) pictures are not what the crowd saw.
+        return clip._replace(lens=view.lens, f_known=view.f_known, viewpoint=view.name,
+                             frame_images=clip.frame_images if view.lens is None else {})
     rot = camera_from_ground_rotation(view.pitch, view.roll)
     centre = np.array([0.0, -(view.height - KITTI_CAMERA_HEIGHT), 0.0])  # in KITTI's camera frame (y down)
     W, H = VIRTUAL_IMAGE_SIZE
@@ -234,10 +252,14 @@ def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulat
     if clip.truth is None:
         raise InputError(None, f"sequence {clip.sequence}", f"no target: {clip.choice.reason}")
     cam = clip.truth.camera
-    return simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
-                                 frame_images=clip.frame_images, visibility=clip.visibility,
-                                 distractors=clip.distractors, video_id=f"kitti-{clip.sequence}",
-                                 attitude=clip.attitude)
+    sim = simulate_crowd_detail(clip.truth, (cam.width, cam.height), model=model, seed=seed,
+                                frame_images=clip.frame_images, visibility=clip.visibility,
+                                distractors=clip.distractors, video_id=f"kitti-{clip.sequence}",
+                                attitude=clip.attitude, lens=clip.lens)
+    if clip.f_known:
+        ann = sim.annotations
+        sim = sim._replace(annotations=ann._replace(camera=ann.camera._replace(f=cam.f)))
+    return sim
 
 
 def simulate_kitti_sequence(kitti_root: str | Path, sequence: str, out: str | Path, *, seed: int = 0,

@@ -68,6 +68,7 @@ from ..geometry import (
     project_ground_cuboid,
     project_points,
 )
+from ..lens import Distortion, distort_points
 from ..tracks import Tracks
 
 KITTI_FPS = 10.0
@@ -180,11 +181,11 @@ def simulate_crowd(truth: Tracks, image_size: tuple[int, int], *, model: CrowdMo
                    visibility: dict[tuple[str, int], Visibility] | None = None,
                    distractors: dict[int, tuple[Distractor, ...]] | None = None,
                    fps: float = KITTI_FPS, video_id: str = "simulated",
-                   attitude: tuple[float, float] | None = None) -> Annotations:
+                   attitude: tuple[float, float] | None = None, lens: Distortion | None = None) -> Annotations:
     """Simulated crowd annotations of every ``ok`` truth state (see :func:`simulate_crowd_detail`)."""
     return simulate_crowd_detail(truth, image_size, model=model, seed=seed, frame_images=frame_images,
                                  visibility=visibility, distractors=distractors, fps=fps,
-                                 video_id=video_id, attitude=attitude).annotations
+                                 video_id=video_id, attitude=attitude, lens=lens).annotations
 
 
 def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: CrowdModel, seed: int,
@@ -192,11 +193,15 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                           visibility: dict[tuple[str, int], Visibility] | None = None,
                           distractors: dict[int, tuple[Distractor, ...]] | None = None,
                           fps: float = KITTI_FPS, video_id: str = "simulated",
-                          attitude: tuple[float, float] | None = None) -> CrowdSimulation:
+                          attitude: tuple[float, float] | None = None,
+                          lens: Distortion | None = None) -> CrowdSimulation:
     """Simulate the study protocol on ``truth`` (camera frame, true ``truth.camera.f``).
 
     ``attitude`` is the camera's true ``(pitch, roll)`` [rad] over the ground the vehicles stand on
-    (:mod:`popup.geometry`'s ground frame; default level); the annotations do not say it.
+    (:mod:`popup.geometry`'s ground frame; default level); the annotations do not say it.  ``lens``
+    is the camera's distortion: workers see the box corners through it and err in that image (their
+    lines are straight between the distorted corners, as a person draws them), and the annotations
+    say it (``camera.distortion``, with the true ``f`` it needs).
 
     ``image_size`` is ``(width, height)`` [px]; ``visibility`` maps ``(target,
     frame)`` to KITTI truncation/occlusion (default: fully visible);
@@ -222,7 +227,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
             frame = int(track.frames[i])
             vis = visibility.get((track.target, frame), Visibility(0.0, 0))
             x, y, z, yaw = track.states[i, :4]
-            true_corners = project_ground_cuboid(x, y, z, yaw, track.dimensions, cam.f, cam.cx, cam.cy, ground)
+            true_corners = distort_points(
+                project_ground_cuboid(x, y, z, yaw, track.dimensions, cam.f, cam.cx, cam.cy, ground), cam, lens)
             box_height = np.ptp(true_corners[:, 1])
             shared = (model.shared_px + model.shared_rel * box_height) * draw_rng.standard_normal((8, 2))
             for k, worker in enumerate(workers):
@@ -234,7 +240,7 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
                     other = others[draw_rng.integers(len(others))]
                     state, dims, offset = other.state, other.dimensions, np.zeros((8, 2))
                 corners_cam = ground_cuboid_corners(state[0], state[1], state[2], state[3], dims, ground)
-                corners = project_points(corners_cam, cam.f, cam.cx, cam.cy)
+                corners = distort_points(project_points(corners_cam, cam.f, cam.cx, cam.cy), cam, lens)
                 # (3, 4): the edges the worker sees.
                 faces = np.asarray(ground_visible_faces(state[0], state[1], state[2], state[3], dims, ground))
                 visible = np.asarray(faces[EDGE_FACES].any(-1))
@@ -257,7 +263,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
     video = Video(video_id, fps, (int(image_size[0]), int(image_size[1])),
                   tuple(Frame(int(fr), float((fr - frames[0]) / fps), images.get(int(fr))) for fr in frames))
     targets = tuple(Target(t.target, t.dimensions) for t in truth.tracks)
-    ann = Annotations(video, CameraSpec(None, cam.cx, cam.cy), targets, tuple(submissions))
+    camera = CameraSpec(None, cam.cx, cam.cy) if lens is None else CameraSpec(cam.f, cam.cx, cam.cy, distortion=lens)
+    ann = Annotations(video, camera, targets, tuple(submissions))
     return CrowdSimulation(ann, tuple(withheld))
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from ..annotations import Annotations
+from ..annotations import Annotations, undistorted
 from ..errors import InputError
 from ..estimators.engine import kernels
 from ..estimators.observations import frame_lines
@@ -124,6 +124,7 @@ def _pf_video(annotations: Annotations, config: PFConfig, particles: int, seed: 
     """``pf`` as :func:`popup.estimators.reconstruct.reconstruct` runs it (outlier filter, then every target
     with the shared camera), with the camera's attitude given when ``attitude`` is."""
     cfg = method_config("pf", config, particles=particles)
+    annotations = undistorted(annotations)  # a lens viewpoint's lines, as reconstruct undistorts them
     clean, _ = filter_outliers(annotations)
     obs = [(frame_lines(clean, t.id), t.dimensions) for t in annotations.targets]
     pitch, roll = attitude if attitude is not None else (None, None)
@@ -348,18 +349,30 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     return Path(out) / "REPORT.md"
 
 
+def _reference_ratios(pos: NDArray, ori: NDArray, ref_pos: NDArray, ref_ori: NDArray) -> dict[str, float]:
+    """Median position and orientation errors as ratios to the reference's (NaN without reference runs)."""
+    if not len(ref_pos):
+        return {"position_ratio_to_reference": np.nan, "orientation_ratio_to_reference": np.nan}
+    return {"position_ratio_to_reference": float(np.nanmedian(pos) / np.nanmedian(ref_pos)),
+            "orientation_ratio_to_reference": float(np.nanmedian(ori) / np.nanmedian(ref_ori))}
+
+
 def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: list[str],
                      conditions: tuple[str, ...], seen: dict[tuple[str, str], KittiClip],
                      sequences: tuple[str, ...]) -> dict[str, Any]:
     """Per viewpoint and condition: pooled median position [m] and orientation [rad] errors, their ratio to
-    ``pf`` on KITTI's level camera, and the estimated attitude's median error [rad] against the truth."""
+    ``pf`` on KITTI's level camera and to the same condition on the viewpoint's reference (a lens: the same
+    camera without it), and the estimated attitude's median error [rad] against the truth."""
     def pool(name: str, field: str) -> NDArray:
         return pooled(runs, name, sequences, None, field)
+
+    reference = {v.name: v.reference for v in VIEWPOINTS}
 
     level_pos, level_ori = np.nanmedian(pool("pf", "position")), np.nanmedian(pool("pf", "orientation"))
     out: dict[str, Any] = {}
     for view in views:
         per: dict[str, Any] = {}
+        ref_view = reference.get(view, LEVEL.name)
         for cond in conditions:
             name = viewpoint_name(cond, view)
             pos, ori = pool(name, "position"), pool(name, "orientation")
@@ -375,6 +388,9 @@ def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: li
                          "orientation_median_rad": float(np.nanmedian(ori)),
                          "position_ratio_to_level_pf": float(np.nanmedian(pos) / level_pos),
                          "orientation_ratio_to_level_pf": float(np.nanmedian(ori) / level_ori),
+                         "reference": ref_view,
+                         **_reference_ratios(pos, ori, pool(viewpoint_name(cond, ref_view), "position"),
+                                             pool(viewpoint_name(cond, ref_view), "orientation")),
                          "pitch_error_median_rad": float(np.nanmedian(np.abs(pitch_err))) if pitch_err else np.nan,
                          "roll_error_median_rad": float(np.nanmedian(np.abs(roll_err))) if roll_err else np.nan}
         out[view] = per
@@ -531,15 +547,23 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                   "and pitched down (`popup.study.clips.seen_from`; 1242 x 1000 px, KITTI's focal length), the "
                   "crowd simulated on them with the clip's seed.  `pf` estimates the ground (pitch, roll) and f "
                   "jointly from all lines; `pf:no-shared-ground` keeps boxes upright in the camera frame (a level "
-                  "camera); `pf:known-ground` is given the true pitch and roll.  Ratios are to `pf` on KITTI's "
-                  "level camera; the pass line is 1.25x (position) and 1.5x (orientation) with the pitch unknown.",
-                  "", "| viewpoint | condition | position median [m] | x level | orientation median [deg] | "
-                  "x level | pitch error [deg] | roll error [deg] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+                  "camera); `pf:known-ground` is given the true pitch and roll.  `x level`: ratios to `pf` on "
+                  "KITTI's level camera; the pass line is 1.25x (position) and 1.5x (orientation) with the pitch "
+                  "unknown.  `calibrated` is KITTI's camera with its focal length given, `lens` the same seen "
+                  "through a strong barrel lens (`popup.study.clips.BARREL_LENS`, its coefficients given): the "
+                  "crowd draws on the distorted frames, reconstruct undistorts the lines; `x ref.` is its ratio "
+                  "to `calibrated` (pass line 1.1x).",
+                  "", "| viewpoint | condition | position median [m] | x level | x ref. | orientation median [deg] | "
+                  "x level | x ref. | pitch error [deg] | roll error [deg] |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for view, per in results["viewpoints"].items():
             for cond, st in per.items():
+                ref = view != st.get("reference", LEVEL.name)
                 lines.append(
                     f"| {view} | {cond} | {_f(st['position_median_m'])} | {_f(st['position_ratio_to_level_pf'])} | "
+                    f"{_f(st['position_ratio_to_reference']) if ref else ''} | "
                     f"{_f(np.degrees(st['orientation_median_rad']), 1)} | {_f(st['orientation_ratio_to_level_pf'])} | "
+                    f"{_f(st['orientation_ratio_to_reference']) if ref else ''} | "
                     f"{_f(_deg(st['pitch_error_median_rad']), 1)} | {_f(_deg(st['roll_error_median_rad']), 1)} |")
     conds = list(results["params"]["conditions"])
     lines += ["", "## Per clip (crowd's own self-filtering)", "",
