@@ -94,13 +94,19 @@ COMPARISONS = (("paper-pf:w1", "baseline"), ("paper-pf:w3", "paper-pf:w1"), ("pa
 
 def parse_conditions(names: list[str] | None, quick: bool) -> tuple[str, ...]:
     """Validate ``--conditions``; default all (``--quick``: the paper's headline ones and ``pf``)."""
+    return _chosen(names, CONDITIONS, QUICK_CONDITIONS if quick else CONDITIONS, "--conditions", "condition")
+
+
+def _chosen(names: list[str] | None, known: tuple[str, ...], default: tuple[str, ...], option: str,
+            what: str) -> tuple[str, ...]:
+    """A comma-list option's names (each one of ``known``, first mention kept), ``default`` when not given."""
     if names is None:
-        return QUICK_CONDITIONS if quick else CONDITIONS
+        return default
     names = [n.strip() for n in names if n.strip()]
-    unknown = [n for n in names if n not in CONDITIONS]
+    unknown = [n for n in names if n not in known]
     if unknown or not names:
-        raise InputError(None, "--conditions", f"unknown condition '{unknown[0] if unknown else ''}' "
-                                               f"(expected a comma list of {', '.join(CONDITIONS)})")
+        raise InputError(None, option, f"unknown {what} '{unknown[0] if unknown else ''}' "
+                                       f"(expected a comma list of {', '.join(known)})")
     return tuple(dict.fromkeys(names))
 
 
@@ -186,15 +192,8 @@ def _run_job(job: tuple) -> tuple[Run, dict[str, float]]:
 
 def parse_viewpoints(names: list[str] | None) -> tuple[str, ...]:
     """Validate ``viewpoints`` (names of :data:`popup.study.clips.VIEWPOINTS`); default all of them."""
-    known = {v.name: v for v in VIEWPOINTS}
-    if names is None:
-        return tuple(known)
-    names = [n.strip() for n in names if n.strip()]
-    unknown = [n for n in names if n not in known]
-    if unknown or not names:
-        raise InputError(None, "--viewpoints", f"unknown viewpoint '{unknown[0] if unknown else ''}' "
-                                               f"(expected a comma list of {', '.join(known)})")
-    return tuple(dict.fromkeys(names))
+    known = tuple(v.name for v in VIEWPOINTS)
+    return _chosen(names, known, known, "--viewpoints", "viewpoint")
 
 
 def viewpoint_name(condition: str, view: str) -> str:
