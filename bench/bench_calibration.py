@@ -14,7 +14,7 @@ is the same posterior spread); ``--ground estimate`` runs the study's ground sea
 (the synthetic crash: contact; kitti-0001's parked cars: none), with their Brier score.
 
     .venv/bin/python bench/bench_calibration.py [--kitti ../shared/data/kitti_tracking] [--sequences 0000,0002]
-        [--particles 20000] [--ground known|estimate] [--option line_correlation=0] [--contacts]
+        [--particles 20000] [--ground known|estimate] [--seed 0] [--option line_correlation=0] [--contacts]
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
     out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - cam.f) < f_err))))
     position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
     point = {"position_median_m": float(np.median(position)), "f_error_px": float(f_err), "f_std_px": float(f_std),
-             "f_px": float(cam.f)}
+             "f_px": float(cam.f), "position_m": position}
     return {k: np.array(v).reshape(-1, 2) for k, v in out.items()}, point
 
 
@@ -109,6 +109,7 @@ def main() -> None:
     parser.add_argument("--particles", type=int, default=PFConfig().particles)
     parser.add_argument("--ground", choices=("known", "estimate"), default="known")
     parser.add_argument("--option", action="append", default=[], help="a PFConfig field=value (repeatable)")
+    parser.add_argument("--seed", type=int, default=0, help="the study's seed: each clip's crowd and the filter")
     parser.add_argument("--contacts", action="store_true")
     args = parser.parse_args()
     config = PFConfig()._replace(**dict(_option(o) for o in args.option))
@@ -118,7 +119,7 @@ def main() -> None:
         seq = f"{int(seq):04d}"
         start = time.perf_counter()
         try:
-            errs, point = clip_errors(args.kitti, seq, config, args.particles, args.ground == "known")
+            errs, point = clip_errors(args.kitti, seq, config, args.particles, args.ground == "known", args.seed)
         except InputError as exc:  # a clip the study has no target in
             print(f"{seq}: skipped ({exc.message})")
             continue
@@ -131,7 +132,7 @@ def main() -> None:
               f"f {point['f_px']:.0f} +- {point['f_std_px']:.1f} px (error {point['f_error_px']:.0f}); "
               + ", ".join(f"{k} within 1/2 std {100 * np.mean(v[:, 0] <= 1):.0f}/{100 * np.mean(v[:, 0] <= 2):.0f}%"
                           for k, v in errs.items() if k != "f"), flush=True)
-    print(f"\n{args.particles} particles, ground {args.ground}, options {args.option or 'default'}")
+    print(f"\n{args.particles} particles, ground {args.ground}, seed {args.seed}, options {args.option or 'default'}")
     print(f"coverage [%] of the reported 1/2/3-sigma (a calibrated Gaussian: {GAUSSIAN}); in brackets the "
           "same central intervals of 200 joint samples")
     for split, parts in per_split.items():
@@ -141,7 +142,8 @@ def main() -> None:
         print(f" {split}: {len(points[split])} clips, median of the clips' median position errors "
               f"{np.median(pos):.2f} m (mean {np.mean(pos):.2f}), median f error "
               f"{np.median([p['f_error_px'] for p in points[split]]):.0f} px, median f std "
-              f"{np.median([p['f_std_px'] for p in points[split]]):.1f} px")
+              f"{np.median([p['f_std_px'] for p in points[split]]):.1f} px; pooled over the states: median "
+              f"position error {np.median(np.concatenate([p['position_m'] for p in points[split]])):.2f} m")
         for k, row in coverage_rows(parts).items():
             print(f"  {k:4s} n={row['n']:4d}: " + " / ".join(f"{row[f'std{s}']:.1f} ({row[f'samples{s}']:.1f})"
                                                             for s in SIGMAS))
