@@ -5,7 +5,7 @@ For each sequence: the study's clip and simulated crowd (``popup.study.clips``, 
 :func:`popup.estimators.pf.estimate_video`, the shared focal length), then at every sampled frame the error
 against the truth in units of the reported std, for x, z [m], yaw (mod pi) and the shared f; and the same
 coverage from 200 joint samples' central intervals (forward-filtering backward-sampling over the filter's
-summaries, f drawn from its posterior, as :func:`popup.estimators.posterior.joint_samples`), which must
+summaries, f drawn from its posterior and the camera-frame depth scaled with it), which must
 agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
 study's tuning clips 0000-0010 and held-out clips 0011-0020) and pf's median position error [m].
 ``--ground known`` gives the filter KITTI's level attitude (no ground search: quicker, and what is measured
@@ -58,7 +58,8 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
     f_k = np.maximum(cam.f + f_std * rng.standard_normal(n), 1.0)
     x, _ = sample_trajectories(summary_of(fp, times), config._replace(particles=particles), n, rng)
     rot = _rotation(cam.pitch, cam.roll)
-    pos = (x[:, :, :3] @ rot.T) * (f_k / cam.f)[:, None, None]  # (n, K, 3) camera frame
+    pos = x[:, :, :3] @ rot.T  # (n, K, 3) camera frame
+    pos[..., 2] *= (f_k / cam.f)[:, None]  # the depth scales with f, x and y do not
     for i in range(len(truth.frames)):
         if not est.ok[i]:
             continue

@@ -63,10 +63,10 @@ def test_the_crash_is_near_certain_and_its_range_holds_the_true_time(crash_scene
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="not the spread any more but the depth: with the calibrated posterior "
-                   "(PFConfig.line_correlation, frame_correlation) kitti-6's depth at t = 0 is 44.7 +- 5.6 m "
-                   "(true 52.1, 1.3 std short; was 42.9 +- 3.7) and kitti-4's 43.7 +- 4.1 (true 46.5), so the "
+                   "(PFConfig.line_correlation, frame_correlation) kitti-6's depth at t = 0 is 44.9 +- 5.1 m "
+                   "(true 52.1, 1.4 std short; was 42.9 +- 3.7) and kitti-4's 43.7 +- 4.4 (true 46.5), so the "
                    "mean puts the two 1 m apart and an honest spread about it still gives contact probability "
-                   "0.61 (was 0.79)")
+                   "0.56 (was 0.79)")
 def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
     pairs = {c.actors: c.probability for c in load_scene(kitti_scene).collisions}
     assert pairs.get(("kitti-4", "kitti-6"), 0.0) < 0.2
