@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from popup.errors import InputError
-from popup.estimators.pf import PFConfig, line_weight
+from popup.estimators.engine import kernels
+from popup.estimators.observations import frame_lines
+from popup.estimators.pf import PFConfig, estimate_target, line_weight
 from popup.study.clips import load_clip, simulate_clip
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import KNOWN_GROUND, _clip_seed, run_condition
@@ -68,3 +70,20 @@ def test_pf_std_covers_the_truth_on_two_kitti_clips():
     # The point estimate stays where it was (measured before: median 0.66 and 4.1 m, f errors 38 and 62 px).
     assert np.nanmedian(runs[0].position) < 1.2 and np.nanmedian(runs[1].position) < 4.5
     assert all(r.f_error < 70.0 for r in runs)
+
+
+def test_f_uncertainty_widens_the_depth_alone():
+    """A box of known size at a fixed place in the image is as deep as f is long and no further right or
+    down, so f's std adds ``z f_std / f`` to the depth's std and nothing to x's or y's (same seed, same pass)."""
+    clip = load_clip(KITTI, "0000")
+    sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(0, clip.sequence))
+    ann = sim.annotations
+    obs, dims = frame_lines(ann, ann.targets[0].id), ann.targets[0].dimensions
+    cfg = PFConfig(particles=1000)
+    runs = [estimate_target(obs, dims, 720.0, ann.camera.cx, ann.camera.cy, cfg, np.random.default_rng(3),
+                            kernels("auto"), f_std) for f_std in (0.0, 36.0)]
+    exact, unsure = runs
+    np.testing.assert_allclose(unsure.states, exact.states, rtol=1e-12)
+    np.testing.assert_allclose(unsure.std[:, [0, 1, 3]], exact.std[:, [0, 1, 3]], rtol=1e-12)
+    np.testing.assert_allclose(unsure.std[:, 2], np.hypot(exact.std[:, 2], 0.05 * exact.states[:, 2]), rtol=1e-9)
+    assert np.all(unsure.std[:, 4] == 36.0)
