@@ -160,8 +160,12 @@ def _clip(points: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
 
 
 def _box(points: NDArray, size: tuple[int, int]) -> NDArray[np.float64]:
-    """Bounding box ``[x0, y0, x1, y1]`` of projected points, clipped to the image [px]."""
-    lo, hi = _clip(points.min(axis=0), size), _clip(points.max(axis=0), size)
+    """Bounding box ``[x0, y0, x1, y1]`` of the projected points that image (a corner a lens cannot image is
+    NaN), clipped to the image [px]; the whole image when none does."""
+    seen = points[np.isfinite(points).all(axis=-1)]
+    if not len(seen):
+        return np.array([0.0, 0.0, float(size[0]), float(size[1])])
+    lo, hi = _clip(seen.min(axis=0), size), _clip(seen.max(axis=0), size)
     return np.concatenate([lo, hi])
 
 
@@ -229,7 +233,8 @@ def simulate_crowd_detail(truth: Tracks, image_size: tuple[int, int], *, model: 
             x, y, z, yaw = track.states[i, :4]
             true_corners = distort_points(
                 project_ground_cuboid(x, y, z, yaw, track.dimensions, cam.f, cam.cx, cam.cy, ground), cam, lens)
-            box_height = np.ptp(true_corners[:, 1])
+            imaged = true_corners[np.isfinite(true_corners).all(axis=-1), 1]  # a lens images no corner behind it
+            box_height = float(np.ptp(imaged)) if len(imaged) else 0.0
             shared = (model.shared_px + model.shared_rel * box_height) * draw_rng.standard_normal((8, 2))
             for k, worker in enumerate(workers):
                 if slot[frame] % 2 != k % 2:
