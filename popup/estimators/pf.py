@@ -131,10 +131,12 @@ class PFConfig(NamedTuple):
     """Roll grid of the ground search [deg], at the pitch found."""
     ground_particles: int = 5_000
     """Particles of each coarse pitch's filter in the ground search."""
-    level_prior_nats: float = 5.0
+    level_prior_nats: float = 25.0
     """Log prior odds plus Occam factor of a level camera (pitch = roll = 0) against a tilted one [nats]:
     a ground search keeps the level camera, and otherwise roll = 0, unless an attitude's evidence beats
-    it by more (0: never)."""
+    it by more (0: never).  Above the filters' evidence noise between nearby attitudes: measured on KITTI's
+    level clips 0000/0004/0011/0015 the best tilt beat level by 0-9 nats on the coarse grid, and more on the
+    roll rows' separate filters (so 5 nats kept level in none of them); 15-degree poles beat it by 218-433."""
     frame_cap: float = 50.0
     """[nats] a frame's evidence counts at most this far below the best attitude's (:func:`robust_log_evidence`)."""
     fine_particles: int = 5_000
