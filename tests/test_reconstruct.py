@@ -65,9 +65,14 @@ def test_pf_with_an_unknown_focal_length_stays_within_a_few_percent_of_depth(cli
     tracks = reconstruct(ann, "pf", progress=False, options=FAST_PF).tracks
     truth = clip_0000.truth.tracks[0]
     err = position_errors(tracks.tracks[0], truth)
-    # Exact lines pin f only to a few per cent here (the car is 13-19 m away); depth errors follow f's.
-    assert np.median(err) < 1.2 and np.all(err < 0.12 * truth.states[:, 2])
+    # One car 13-19 m away barely pins f even with exact lines (773 px for 721.5, std 144 px); a box of known
+    # size is then as much deeper as f is longer, and no further right or down.
+    assert np.all(err < 0.12 * truth.states[:, 2])
     assert tracks.camera.f == pytest.approx(721.54, rel=0.1)
+    assert abs(tracks.camera.f - 721.54) < 2 * tracks.posterior.f_std
+    depth_ratio = np.median(tracks.tracks[0].states[:, 2] / truth.states[:, 2])
+    assert depth_ratio == pytest.approx(tracks.camera.f / 721.54, abs=0.02)  # measured 1.079 against 1.072
+    assert np.median(np.abs(tracks.tracks[0].states[:, 0] - truth.states[:, 0])) < 0.2  # x does not follow f
 
 
 def test_missing_entries_leave_the_baseline_underdetermined_but_not_the_filters(clip_0000):

@@ -567,14 +567,28 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
     return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std, fp)
 
 
+def depth_scaled(p: NDArray, a: float, ground: NDArray | None) -> NDArray:
+    """Particles ``p`` (ground frame) with their camera-frame depth and depth rate multiplied by ``a``.
+
+    A box of known size seen at a fixed place in the image, with focal length ``a f``, is ``a`` times as
+    deep and exactly as far right and down (``x = z (u - cx) / f``): only the depth scales with f."""
+    out = p.copy()
+    rot = np.eye(3) if ground is None else ground
+    for rows in ([X, Y, Z], [VX, VY, VZ]):
+        cam = rot @ p[rows]
+        cam[2] *= a
+        out[rows] = rot.T @ cam
+    return out
+
+
 def _focal_log_bf_predictive(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
                              cx: float, cy: float, config: PFConfig, kernels: Kernels,
                              ground: NDArray | None) -> NDArray:
     """``log p(lines | f) / p(lines | f0)`` of one target frame by frame (frames with lines), shape
     ``(frames, len(grid))``: each frame's predictive draws at ``f0`` (:attr:`ForwardPass.predictive`),
-    scaled by ``f / f0``, weigh that frame's lines at f and at f0, and the ratio of the two weighted means
-    is the ratio of the frame's evidences (both integrals over the same predictive sample, so the
-    estimate is consistent whatever the sample's spread)."""
+    their depth scaled by ``f / f0`` (:func:`depth_scaled`), weigh that frame's lines at f and at f0, and
+    the ratio of the two weighted means is the ratio of the frame's evidences (both integrals over the
+    same predictive sample, so the estimate is consistent whatever the sample's spread)."""
     informative = [o for o in obs if len(o.entries)]
     out = np.zeros((len(informative), len(grid)))
     for row, (o, (cloud, log_w)) in enumerate(zip(informative, fp.predictive)):
@@ -583,9 +597,8 @@ def _focal_log_bf_predictive(fp: ForwardPass, obs: list[FrameLines], dims: Dimen
         z0 = float(np.logaddexp.reduce(log_w + _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config,
                                                              kernels, ground)))
         for g, fg in enumerate(grid):
-            scaled = cloud.copy()
-            scaled[:LINEAR] *= fg / f0
-            ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels, ground)
+            ll = _frame_loglik(depth_scaled(cloud, fg / f0, ground), np.full(m, fg), o, dims, cx, cy, config,
+                               kernels, ground)
             out[row, g] = float(np.logaddexp.reduce(log_w + ll)) - z0
     return out
 
@@ -594,18 +607,17 @@ def _focal_log_bf_frames(fp: ForwardPass, obs: list[FrameLines], dims: Dimension
                          cx: float, cy: float, config: PFConfig, kernels: Kernels,
                          ground: NDArray | None) -> NDArray:
     """``log p(lines | f) / p(lines | f0)`` of one target frame by frame (frames with lines), shape
-    ``(frames, len(grid))`` [px], from ``fp``'s posterior draws at ``f0`` scaled by ``f / f0`` (an importance
-    sample: cheap, and biased against ``f0`` by the roughened clouds, see :func:`focal_search`; the ground
-    search compares attitudes with it, each at its best f)."""
+    ``(frames, len(grid))`` [px], from ``fp``'s posterior draws at ``f0``, their depth scaled by ``f / f0``
+    (an importance sample: cheap, and biased against ``f0`` by the roughened clouds, see
+    :func:`focal_search`; the ground search compares attitudes with it, each at its best f)."""
     informative = [o for o in obs if len(o.entries)]
     out = np.zeros((len(informative), len(grid)))
     for row, (o, cloud) in enumerate(zip(informative, fp.clouds)):
         m = cloud.shape[1]
         ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels, ground)
         for g, fg in enumerate(grid):
-            scaled = cloud.copy()
-            scaled[:LINEAR] *= fg / f0
-            ll = _frame_loglik(scaled, np.full(m, fg), o, dims, cx, cy, config, kernels, ground)
+            ll = _frame_loglik(depth_scaled(cloud, fg / f0, ground), np.full(m, fg), o, dims, cx, cy, config,
+                               kernels, ground)
             out[row, g] = float(np.logaddexp.reduce(ll - ll0) - np.log(m))
     return out
 
@@ -615,10 +627,11 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
                  kernels: Kernels, ground: NDArray | None = None) -> tuple[float, float, NDArray, NDArray]:
     """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
-    For a box of known size, ``(x, y, z, f) -> a (x, y, z, f)`` changes the
-    projection only through perspective, so one filter run at a reference
-    focal length ``f0`` serves every f: each frame's predictive draws, scaled by
-    ``f / f0``, estimate that frame's Bayes factor ``p(lines | f) / p(lines | f0)``
+    For a box of known size, ``(z, f) -> a (z, f)`` (camera-frame depth; x and y
+    kept) changes the projection only through perspective, so one filter run at
+    a reference focal length ``f0`` serves every f: each frame's predictive draws,
+    their depth scaled by ``f / f0`` (:func:`depth_scaled`), estimate that frame's
+    Bayes factor ``p(lines | f) / p(lines | f0)``
     (:func:`_focal_log_bf_predictive`).  The factors of all frames and all targets
     (they share the camera) are multiplied with a log-uniform prior over the
     paper's bounds; the likelihood is often nearly flat in f, and then the
@@ -655,7 +668,9 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     var_u = float(((u - u_best) ** 2) @ post)
     slopes = np.array([np.interp(u_best, np.log(grid), np.gradient(row, np.log(grid))) for row in per_frame])
     sandwich = var_u * float(np.sqrt(np.sum(slopes**2)))  # sqrt(J) / H in log f
-    return f_best, max(f_std, f_best * sandwich), fine, log_post
+    # Never wider than the prior itself: f lies within the bounds whatever the frames' disagreement.
+    prior_std = float(np.std(fine))
+    return f_best, min(max(f_std, f_best * sandwich), prior_std), fine, log_post
 
 
 class GroundSearch(NamedTuple):

@@ -14,11 +14,12 @@ are the smoother's, and their frame-to-frame correlation is the model's, so a sa
 far at one frame stays too far at the next (a per-state std cannot say that).
 
 Every target of a video shares the camera: sample ``k`` of every vehicle is drawn under one focal
-length ``f_k ~ N(f, f_std)`` (a box of known size seen in a fixed image scales with ``f``, so its
-camera-frame position is multiplied by ``f_k / f``).  The summaries are in the ground frame of the
-tracks' :class:`~popup.tracks.CameraGround` (the samples are drawn under its attitude and turned into
-the camera frame); the scene builder draws each sample's static camera attitude from that estimate
-(:mod:`popup.scene_builder.builder`), or, for tracks without a ground, fits it to the sample's boxes.
+length ``f_k ~ N(f, f_std)`` (a box of known size seen in a fixed image is as deep as ``f`` is long and
+no further right or down, so its camera-frame depth is multiplied by ``f_k / f``).  The summaries are in
+the ground frame of the tracks' :class:`~popup.tracks.CameraGround` (the samples are drawn under its
+attitude and turned into the camera frame); the scene builder draws each sample's static camera
+attitude from that estimate (:mod:`popup.scene_builder.builder`), or, for tracks without a ground,
+fits it to the sample's boxes.
 :func:`joint_samples` is the entry point.
 """
 
@@ -121,10 +122,13 @@ def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSam
         _, _, yaw_s, _ = smoothed(tr.posterior, config)
         states = np.full((n, len(tr.frames), 5), np.nan)
         pose = tr.has_pose
-        states[:, :, :3] = x[:, :, :3] * (f_k / f)[:, None, None]
+        pos = x[:, :, :3]
         if tracks.ground is not None:
             # The filter ran in the ground frame (FilterSummary); states are in the camera frame.
-            states[:, :, :3] = states[:, :, :3] @ tracks.ground.camera_from_ground.T
+            pos = pos @ tracks.ground.camera_from_ground.T
+        # A box of known size at a fixed place in the image is as deep as f is long, no further right or down.
+        pos[:, :, 2] *= (f_k / f)[:, None]
+        states[:, :, :3] = pos
         # The axial deviation (mod pi, about 0) on top of the track's resolved yaw.
         dev = np.mod(yaw - yaw_s + np.pi / 2, np.pi) - np.pi / 2
         states[:, :, 3] = tr.states[None, :, 3] + dev
