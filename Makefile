@@ -13,7 +13,7 @@ demo: install
 	MUJOCO_GL=egl $(VENV)/bin/popup demo --out out/demo
 
 test: install postgres
-	MUJOCO_GL=egl POPUP_TEST_POSTGRES=$(POSTGRES_URL) $(PY) -m pytest -q
+	MUJOCO_GL=egl POPUP_TEST_POSTGRES=$(POSTGRES_URL) $(PY) -m pytest -q -n 2 --dist loadfile
 
 # Lint, types, the import layering and the fast tests: no apt, no PostgreSQL, well under 2 minutes
 # (the fast tests on two workers, a test file per worker so that module fixtures are built once).
