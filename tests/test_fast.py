@@ -88,7 +88,7 @@ def _one_car(frames: int) -> Tracks:
 
 def test_reconstruct_same_with_either_engine():
     ann = simulate_crowd(_one_car(4), (CAM.width, CAM.height), model=CrowdModel.perfect(), seed=0)
-    options = PFConfig(particles=2000, search_particles=2000)
+    options = PFConfig(particles=2000, search_particles=2000, ground_particles=1000, fine_particles=1000)
     numpy_run, numba_run = (reconstruct(ann, "pf", engine=e, seed=3, progress=False, options=options)
                             for e in ("numpy", "numba"))
     a, b = numpy_run.tracks.tracks[0], numba_run.tracks.tracks[0]

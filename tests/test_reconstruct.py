@@ -23,7 +23,7 @@ from popup.estimators.pf import PFConfig
 from popup.estimators.reconstruct import reconstruct
 from popup.geometry import orientation_error
 
-FAST_PF = PFConfig(particles=4000, search_particles=3000)
+FAST_PF = PFConfig(particles=4000, search_particles=3000, ground_particles=1000, fine_particles=1000)
 
 
 def _drop_entry(ann, frame_pos, entry):
@@ -62,7 +62,9 @@ def test_pf_with_a_known_focal_length(clip_0000):
 
 def test_pf_with_an_unknown_focal_length_stays_within_a_few_percent_of_depth(clip_0000):
     ann = perfect_annotations(clip_0000, workers=10)
-    tracks = reconstruct(ann, "pf", progress=False, options=FAST_PF).tracks
+    # The ground search's filters at their full size: f moves with the attitude's evidence.
+    options = FAST_PF._replace(ground_particles=5000, fine_particles=5000)
+    tracks = reconstruct(ann, "pf", progress=False, options=options).tracks
     truth = clip_0000.truth.tracks[0]
     err = position_errors(tracks.tracks[0], truth)
     # One car 13-19 m away barely pins f even with exact lines (773 px for 721.5, std 144 px); a box of known

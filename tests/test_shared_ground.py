@@ -22,6 +22,8 @@ from popup.samples import synthetic_crash as synthetic
 from popup.scene_builder.builder import build_scene
 from popup.tracks import load_tracks, parse_tracks, save_tracks, tracks_to_json
 
+pytestmark = pytest.mark.slow  # the synthetic crash reconstructed with its ground search (make test runs it)
+
 ROOT = Path(__file__).resolve().parents[1]
 CRASH = ROOT / "scenes" / "synthetic-crash"
 QUICK = PFConfig(particles=6000, search_particles=4000)

@@ -15,6 +15,7 @@ from scene_cases import HEIGHT, tracks_from_world
 
 from popup.annotations import load_annotations
 from popup.errors import InputError
+from popup.estimators.pf import PFConfig
 from popup.estimators.reconstruct import reconstruct
 from popup.samples import synthetic_crash as synthetic
 from popup.scene import load_scene, save_scene
@@ -23,6 +24,8 @@ from popup.scene_builder.builder import COLLISION_SAMPLES, variant
 from popup.scene_builder.placement import read_ego_poses
 from popup.tracks import load_tracks, save_tracks
 
+pytestmark = pytest.mark.slow  # the synthetic crash and kitti-0001 reconstructed and sampled (make test runs it)
+
 ROOT = Path(__file__).resolve().parents[1]
 CRASH, KITTI = ROOT / "scenes" / "synthetic-crash", ROOT / "scenes" / "kitti-0001"
 
@@ -30,7 +33,9 @@ CRASH, KITTI = ROOT / "scenes" / "synthetic-crash", ROOT / "scenes" / "kitti-000
 @pytest.fixture(scope="module")
 def crash_tracks(tmp_path_factory):
     out = tmp_path_factory.mktemp("crash")
-    tracks = reconstruct(load_annotations(CRASH / "annotations.json"), "pf", progress=False).tracks
+    # The pole's pitch beats its neighbours by hundreds of nats: a smaller ground search finds it as well.
+    options = PFConfig(ground_particles=2000, fine_particles=2000)
+    tracks = reconstruct(load_annotations(CRASH / "annotations.json"), "pf", progress=False, options=options).tracks
     save_tracks(tracks, out / "tracks.json")
     return out / "tracks.json"
 
