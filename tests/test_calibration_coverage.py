@@ -70,7 +70,7 @@ def test_pf_std_covers_the_truth_on_two_kitti_clips():
     # With the focal search's depth-only scaling the lines, not the prior's centre, set f: 0000's single
     # car 13-19 m away then gets f some 100 px off with a std to match (the ratio above), and its depth
     # follows (median 2.2 m; 0.66 m when the old search sat at the prior's 707 px, near KITTI's 721.5).
-    assert np.nanmedian(runs[0].position) < 0.2 * 16.0 and np.nanmedian(runs[1].position) < 4.5
+    assert np.nanmedian(runs[0].position) < 3.2 and np.nanmedian(runs[1].position) < 4.5  # 0000: 20% of 16 m
     assert all(r.f_error < 180.0 for r in runs)  # measured 130 and 50 px, each within 1.1 of its std
 
 
