@@ -10,7 +10,8 @@ import pytest
 
 from popup.cli import main
 from popup.errors import InputError
-from popup.study.clips import VIEWPOINTS, load_clip, seen_from, simulate_kitti_sequence
+from popup.study.clips import VIEWPOINTS, load_clip, seen_from, simulate_clip, simulate_kitti_sequence
+from popup.study.crowd import CrowdModel
 from popup.study.evaluate import evaluate, parse_conditions, parse_viewpoints
 from popup.study.stats import compare, iqr_keep
 from popup.tracks import load_tracks
@@ -134,6 +135,13 @@ def test_a_pole_camera_sees_the_same_vehicles_from_above():
     np.testing.assert_allclose(np.linalg.norm(high[:, :3], axis=1), np.linalg.norm(raised, axis=1), rtol=1e-12)
     np.testing.assert_array_equal(high[:, 3], level[:, 3])
     assert seen_from(clip, VIEWPOINTS[0]) is clip
+    # A calibrated pole: the same view, the crowd's annotations give the true focal length and no attitude.
+    views = {v.name: v for v in VIEWPOINTS}
+    calibrated = seen_from(clip, views["pole-30deg-calibrated"])
+    np.testing.assert_array_equal(calibrated.truth.tracks[0].states, high)
+    ann = simulate_clip(calibrated, CrowdModel.paper(), 0).annotations
+    assert ann.camera.f == clip.camera.f and ann.camera.pitch is None
+    assert simulate_clip(pole, CrowdModel.paper(), 0).annotations.camera.f is None
     with pytest.raises(InputError, match="--viewpoints"):
         parse_viewpoints(["level", "drone"])
 

@@ -80,9 +80,14 @@ BARREL_LENS = Distortion("opencv", (-0.28, 0.07, 0.0, 0.0, 0.0))
 VIEWPOINTS = (LEVEL, Viewpoint("pole-15deg", 6.0, float(np.radians(15.0))),
               Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))),
               Viewpoint("calibrated", f_known=True),
-              Viewpoint("lens", lens=BARREL_LENS, f_known=True, reference="calibrated"))
+              Viewpoint("lens", lens=BARREL_LENS, f_known=True, reference="calibrated"),
+              Viewpoint("pole-15deg-calibrated", 6.0, float(np.radians(15.0)), f_known=True, reference="calibrated"),
+              Viewpoint("pole-30deg-calibrated", 6.0, float(np.radians(30.0)), f_known=True, reference="calibrated"))
 """KITTI's camera; a camera raised to 6 m and pitched down 15 and 30 degrees; KITTI's camera with its
-focal length given, and the same through :data:`BARREL_LENS` (compared with ``calibrated``)."""
+focal length given, and the same through :data:`BARREL_LENS`; the two poles with the focal length given
+(a calibrated traffic camera whose mounting is unknown).  Those with f given are compared with
+``calibrated``: with f unknown a pitch is partly traded for a focal length (the lines of one car pin
+neither well), and the ratio would mix the two."""
 
 
 class KittiClip(NamedTuple):
@@ -244,7 +249,7 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
         distractors[fr] = tuple(d for d in moved if np.all(ground_cuboid_corners(
             d.state[0], d.state[1], d.state[2], d.state[3], d.dimensions, rot)[:, 2] > 0.5))
     return clip._replace(camera=cam, truth=truth, visibility=visibility, distractors=distractors, frame_images={},
-                         attitude=(view.pitch, view.roll), viewpoint=view.name)
+                         attitude=(view.pitch, view.roll), viewpoint=view.name, f_known=view.f_known)
 
 
 def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:
