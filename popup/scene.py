@@ -34,7 +34,10 @@ The ``popup.scene/1`` document
     {"format": "popup.scene/1",
      "rate": 10.0, "t0": 0.0,
      "times": [0.0, 0.1, ...], "frames": [0.0, 1.0, ...],
-     "source": {"tracks": "...", "method": "pf", "annotations": "...", "video": "kitti-0001", "fps": 10.0},
+     "source": {"tracks": "...", "method": "pf", "annotations": "...", "video": "kitti-0001", "fps": 10.0,
+                "camera": "static" | "moving", "camera_height": 1.65,       # [m] over the road
+                "camera_height_from": "given" | "tracks" | "assumed",       # assumed: KITTI's rig, with a warning
+                "warnings": ["..."]},                                       # what the scene could not know
      "camera": {"f": 721.54, "cx": 609.56, "cy": 172.85, "image_size": [1242, 375],
                 "position": [[0, 0, 1.65], ...],               # one per scene time [m]
                 "rotation": [[[r00, r01, r02], [...], [...]], ...]},   # world_from_camera, one per scene time

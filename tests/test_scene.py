@@ -125,6 +125,12 @@ def test_moving_camera_from_kitti_oxts():
         spread = np.ptp(a.pose[a.present, :2], axis=0)
         assert spread.max() < 1.0, (a.id, spread)
         assert abs(np.nanmean(a.pose[a.present, 2])) < 0.35  # bottom faces on the ground
+    # The camera's height was not given: the scene says it assumed KITTI's, and the CLI prints it.
+    assert s.source["camera_height"] == 1.65 and s.source["camera_height_from"] == "assumed"
+    assert any("1.65 m is assumed" in w for w in s.source["warnings"])
+    given = build_scene(tracks, ego_poses=read_ego_poses(KITTI / "oxts" / "0001.txt"), camera_height=1.3)
+    assert given.source["camera_height_from"] == "given" and "warnings" not in given.source
+    np.testing.assert_allclose(given.actor("ego").pose[:, :2], ego.pose[:, :2], atol=1e-9)
 
 
 def test_pose_csv_matches_the_static_case(tmp_path):

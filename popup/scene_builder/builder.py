@@ -155,7 +155,8 @@ def moving_placement(poses: EgoPoses, clock: Clock, camera_height: float | None)
     def at_times(t_key: NDArray) -> NDArray:
         return level @ interpolate_poses(poses, np.interp(t_key, clock.key_times, clock.key_frames))
 
-    info = {"camera": "moving", "ego_poses": str(poses.path), "camera_height": height}
+    info = {"camera": "moving", "ego_poses": str(poses.path), "camera_height": height,
+            "camera_height_from": "assumed" if camera_height is None else "given"}
     return Placement(at_scene, at_times, ego_actor(at_scene, clock.times, height), info)
 
 
@@ -252,6 +253,11 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     else:
         poses = ego_poses if isinstance(ego_poses, EgoPoses) else read_ego_poses(Path(ego_poses))
         place = moving_placement(poses, clock, camera_height)
+        if camera_height is None:
+            place.info.setdefault("warnings", []).append(
+                f"the camera's height over the road is not known: {KITTI_CAMERA_HEIGHT} m is assumed (KITTI's roof "
+                "rig) for the ego vehicle and, with --ego-poses auto, for the metric scale of its motion "
+                "(--camera-height or the annotations' camera.height sets it)")
 
     ground = None if tracks.ground is None else tracks.ground.camera_from_ground
     cars = [a for a in (track_actor(tr, place.at_times(t_key), np.arange(len(t_key)), clock.times, ground)
@@ -270,7 +276,7 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
            "params": tracks.params, "fps": _fps(clock.key_times, clock.key_frames), **place.info, **(source or {})}
     drift = common_drift(actors, rate) if place.ego is None else None
     if drift is not None:
-        src["warnings"] = [drift]
+        src["warnings"] = [*src.get("warnings", []), drift]
     cam = place.world_from_camera
     collisions = scene_collisions(actors, clock.times)
     cameras = None
@@ -421,7 +427,8 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
             raise InputError(None, name, f"expected an angle in (-90, 90) degrees, found {value}")
     out = Path(out)
     if str(ego_poses) == "auto":
-        poses: EgoPoses | None = auto_ego_poses(tracks, Path(tracks_path), camera_height, progress)
+        poses: EgoPoses | None
+        poses, camera_height = auto_ego_poses(tracks, Path(tracks_path), camera_height, progress)
         assert poses is not None
         poses = poses._replace(path=write_pose_csv(poses, out.parent / f"{out.stem}-ego.csv"))
     else:

@@ -35,10 +35,14 @@ def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
 
 
 def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | None,
-                   progress: bool = True) -> EgoPoses:
+                   progress: bool = True) -> tuple[EgoPoses, float | None]:
     """``--ego-poses auto``: the camera's motion estimated from the video frames the annotations point at
     (every frame of their folder over the tracks' span), with the tracks' focal length, the annotations'
-    lens and known attitude, the tracks' vehicles masked out (:func:`popup.egomotion.estimate_egomotion`)."""
+    lens and known attitude, the tracks' vehicles masked out (:func:`popup.egomotion.estimate_egomotion`).
+
+    Returns the poses and the camera height [m] their scale rests on when it is known (``camera_height``,
+    else the annotations' ``camera.height``); None when it was assumed (KITTI's rig,
+    :data:`KITTI_CAMERA_HEIGHT`: the road's distance below the camera sets the metric scale)."""
     named = tracks.params.get("annotations")
     if not isinstance(named, str):
         raise InputError(tracks_path, "params.annotations", "--ego-poses auto needs the annotations the tracks "
@@ -50,10 +54,10 @@ def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | Non
     span = np.concatenate([t.frames for t in tracks.tracks])
     frames = [(i, p) for i, p in folder_frames(images[0].parent) if span.min() <= i <= span.max()]
     cam = tracks.camera
-    height = camera_height or ann.camera.height or KITTI_CAMERA_HEIGHT
+    known = camera_height or ann.camera.height
     motion = estimate_egomotion(frames, Camera(cam.f, cam.cx, cam.cy, cam.width, cam.height), ann.camera.distortion,
-                                height, ann.camera.pitch, ann.camera.roll, tracks, progress)
-    return ego_poses(motion, images[0].parent)
+                                known or KITTI_CAMERA_HEIGHT, ann.camera.pitch, ann.camera.roll, tracks, progress)
+    return ego_poses(motion, images[0].parent), known
 
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
