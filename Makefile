@@ -74,8 +74,9 @@ evaluate: install
 	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out eval-report --force
 
 # The committed study: docs/evaluation/ (results, figures) and docs/EVALUATION.md (the report).
+# PARTICLES=10000 for a run of about an hour on two cores (default: the study's 50,000).
 evaluation-docs: install
-	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out docs/evaluation --force
+	$(VENV)/bin/popup evaluate --kitti $(KITTI) --out docs/evaluation --force $(if $(PARTICLES),--particles $(PARTICLES))
 	sed 's#](\([a-z_]*\.png\))#](evaluation/\1)#' docs/evaluation/REPORT.md > docs/EVALUATION.md
 
 bench: install

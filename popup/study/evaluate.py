@@ -551,7 +551,11 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                   "unknown.  `calibrated` is KITTI's camera with its focal length given, `lens` the same seen "
                   "through a strong barrel lens (`popup.study.clips.BARREL_LENS`, its coefficients given): the "
                   "crowd draws on the distorted frames, reconstruct undistorts the lines; `x ref.` is its ratio "
-                  "to `calibrated` (pass line 1.1x).",
+                  "to `calibrated` (pass line 1.1x).  `pole-15deg-calibrated` and `pole-30deg-calibrated` are "
+                  "the poles with the focal length given and the attitude unknown (a calibrated traffic camera "
+                  "whose mounting nobody measured), compared with `calibrated`: with f unknown as well, the "
+                  "lines of one car trade a pitch for a focal length (a depth scale c moves the pitch to "
+                  "about atan(tan(pitch) / c)), and its ratio mixes the two estimates.",
                   "", "| viewpoint | condition | position median [m] | x level | x ref. | orientation median [deg] | "
                   "x level | x ref. | pitch error [deg] | roll error [deg] |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
