@@ -7,7 +7,7 @@ import pytest
 
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
-from popup.estimators.pf import PFConfig, estimate_video, robust_log_evidence
+from popup.estimators.pf import PFConfig, estimate_video, filter_runs, robust_log_evidence
 from popup.filtering import filter_outliers
 from popup.geometry import Camera, Dimensions, camera_from_ground_rotation, orientation_error
 from popup.study.crowd import CrowdModel, simulate_crowd
@@ -53,8 +53,12 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     truth = _cars(pitch, 6.0 if pitch_deg else 1.65)
     obs = _observations(truth, pitch, seed=4)
     k = kernels()
-    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, k)
+    done: list[int] = []
+    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, k, progress=done.append)
     cam = video.camera
+    # The progress bar reaches its total exactly: every attitude's filters, each target, and their height tie.
+    assert sum(done) == filter_runs(FAST, len(obs), len(obs), CAM.f) == 2 * (len(FAST.pitch_grid_deg) + 2
+                                                                               + len(FAST.roll_grid_deg)) + 2 + 2
     # Measured (level / 25 deg): pitch 1.1 / 2.5 deg off, roll 0.7 / 2.6 deg, height 0.4 / 0.9 m off (two
     # cars, 8 frames of the paper's crowd: the pitch's log-likelihood is flat to a few nats over +-2 deg; a
     # perfect crowd's peaks at the truth); position 0.31 / 0.39 m, orientation 3.0 / 5.0 deg; at 25 deg
@@ -76,8 +80,11 @@ def test_a_known_attitude_and_height_are_used_not_searched():
     pitch = np.radians(25.0)
     truth = _cars(pitch, 6.0)
     obs = _observations(truth, pitch, seed=5)
-    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, kernels(), pitch=pitch, roll=0.0, height=6.0)
+    done: list[int] = []
+    video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, kernels(), pitch=pitch, roll=0.0, height=6.0,
+                           progress=done.append)
     assert video.ground is None
+    assert done == [1, 1] and filter_runs(FAST, 2, 2, CAM.f, pitch, 0.0, 6.0) == 2  # no search, no tie
     cam = video.camera
     assert (cam.pitch, cam.pitch_std, cam.roll, cam.height) == (pitch, 0.0, 0.0, 6.0)
     pos, ori = _errors(video, truth)

@@ -65,7 +65,7 @@ sample size drops below half.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -623,8 +623,8 @@ def _focal_log_bf_frames(fp: ForwardPass, obs: list[FrameLines], dims: Dimension
 
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
-                 config: PFConfig, seed: int,
-                 kernels: Kernels, ground: NDArray | None = None) -> tuple[float, float, NDArray, NDArray]:
+                 config: PFConfig, seed: int, kernels: Kernels, ground: NDArray | None = None,
+                 progress: Callable[[int], None] | None = None) -> tuple[float, float, NDArray, NDArray]:
     """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
     For a box of known size, ``(z, f) -> a (z, f)`` (camera-frame depth; x and y
@@ -655,6 +655,8 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
                      keep=config.focal_draws, ground=ground, keep_predictive=True)
         bf = _focal_log_bf_predictive(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
         frames.append(line_weight(len(bf), config.frame_correlation) * bf)
+        if progress is not None:
+            progress(1)
     per_frame = np.concatenate(frames)  # (frames, grid)
     log_bf = per_frame.sum(axis=0)
     fine = np.geomspace(lo, hi, 400)
@@ -755,7 +757,8 @@ def _parabola(grid: NDArray, ll: NDArray, points: int) -> tuple[float, float]:
 
 def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
                   config: PFConfig, seed: int, kernels: Kernels, f: float | None = None,
-                  pitch: float | None = None, roll: float | None = None) -> GroundSearch:
+                  pitch: float | None = None, roll: float | None = None,
+                  progress: Callable[[int], None] | None = None) -> GroundSearch:
     """The camera's attitude over the shared ground [rad], by its marginal likelihood given all targets' lines.
 
     Pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
@@ -766,7 +769,8 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     a least-squares parabola (the best point when it is not concave).  Finally the level camera, pitch =
     roll = 0, is kept when no attitude beats its evidence by ``level_prior_nats``.  The std is
     the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
-    ``roll`` is kept (std 0).
+    ``roll`` is kept (std 0).  ``progress`` is told of each attitude's filters as they finish (one per
+    target; :func:`filter_runs` counts them all).
     """
     # The attitudes are compared on the independent-lines scale their thresholds (level_prior_nats,
     # frame_cap) were measured on.
@@ -778,8 +782,12 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     p_std = r_std = 0.0
 
     def terms(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
-        return np.array([attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels)
-                         for a, b in att])
+        out = []
+        for a, b in att:
+            out.append(attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels))
+            if progress is not None:
+                progress(len(observations))
+        return np.array(out)
 
     def scores(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
         return robust_log_evidence(terms(att, cfg), config.frame_cap)
@@ -857,21 +865,55 @@ def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
     return float(np.median(allv)), float(np.hypot(spread / np.sqrt(len(per_target)), np.nanmedian(own)))
 
 
+def _searches_ground(config: PFConfig, usable: int, pitch: float | None, roll: float | None) -> bool:
+    return bool(usable) and (pitch is None or roll is None) and config.shared_ground
+
+
+def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pitch: float | None = None,
+                roll: float | None = None, height: float | None = None) -> int:
+    """How many single-target filter runs :func:`estimate_video` makes for ``targets`` targets, ``usable``
+    of them with lines (given what the user knows of the camera), for its ``progress``: the ground
+    search's attitudes times the usable targets, the focal search's one per usable target, each target
+    once, and once more when their shared height ties them."""
+    runs = targets
+    if _searches_ground(config, usable, pitch, roll):
+        attitudes = 0
+        if pitch is None:
+            coarse = len(config.pitch_grid_deg)
+            attitudes += coarse + (2 if coarse > 1 else 0) + len(config.local_pitch_deg)
+        if roll is None:
+            attitudes += len(config.roll_grid_deg)
+        runs += attitudes * usable
+    if f is None and config.shared_focal and usable:
+        runs += usable
+    shared_ground = config.shared_ground or pitch is not None or roll is not None
+    if height is None and shared_ground and config.shared_height and usable >= 2:
+        runs += targets  # an upper bound: the tie is skipped when the implied height is not above min_height
+    return runs
+
+
 def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
-                   roll: float | None = None, height: float | None = None) -> VideoEstimate:
+                   roll: float | None = None, height: float | None = None,
+                   progress: Callable[[int], None] | None = None) -> VideoEstimate:
     """Every target of one video with the camera they share: the ground attitude (unless given, or
     ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
     ``shared_focal`` is off: per particle), then each target (seeded ``[seed, i]``).
 
     ``observations`` lists each target's lines by frame and dimensions (targets without lines get no
     estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera.
+    ``progress(n)`` is called as each ``n`` single-target filter runs finish (:func:`filter_runs`
+    counts them).
     """
+    def tick(n: int) -> None:
+        if progress is not None:
+            progress(n)
+
     usable = [(obs, dims) for obs, dims in observations if any(len(o.entries) for o in obs)]
     search = None
     if config.shared_ground or pitch is not None or roll is not None:
-        if usable and (pitch is None or roll is None) and config.shared_ground:
-            search = ground_search(usable, cx, cy, config, seed, kernels, f, pitch, roll)
+        if _searches_ground(config, len(usable), pitch, roll):
+            search = ground_search(usable, cx, cy, config, seed, kernels, f, pitch, roll, progress)
             pitch_, p_std, roll_, r_std = search.pitch, search.pitch_std, search.roll, search.roll_std
         else:
             pitch_, p_std = (0.0, float("nan")) if pitch is None else (float(pitch), 0.0)
@@ -881,14 +923,21 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         pitch_, p_std, roll_, r_std, ground = 0.0, float("nan"), 0.0, float("nan"), None
     f_use, f_std = f, (0.0 if f is not None else float("nan"))
     if f is None and config.shared_focal and usable:
-        f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground)
-    targets = [estimate_target(obs, dims, f_use, cx, cy, config, np.random.default_rng([seed, i]), kernels,
-                               f_std, ground, height) for i, (obs, dims) in enumerate(observations)]
+        f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground, progress)
+
+    def each_target(cfg: PFConfig, h: float | None) -> list[TargetEstimate]:
+        out = []
+        for i, (obs, dims) in enumerate(observations):
+            out.append(estimate_target(obs, dims, f_use, cx, cy, cfg, np.random.default_rng([seed, i]), kernels,
+                                       f_std, ground, h))
+            tick(1)
+        return out
+
+    targets = each_target(config, height)
     h, h_std = (float(height), 0.0) if height is not None else camera_height(targets)
     if (height is None and ground is not None and config.shared_height
             and sum(e.ok.any() for e in targets) >= 2 and np.isfinite(h) and h > config.min_height):
         # One plane for all: every target again, its bottom centres tied to the height the others agree on.
         tied = config._replace(height_sigma=float(np.hypot(config.height_sigma, h_std)))
-        targets = [estimate_target(obs, dims, f_use, cx, cy, tied, np.random.default_rng([seed, i]), kernels,
-                                   f_std, ground, h) for i, (obs, dims) in enumerate(observations)]
+        targets = each_target(tied, h)
     return VideoEstimate(targets, CameraEstimate(f_use, f_std, pitch_, p_std, roll_, r_std, h, h_std), search)

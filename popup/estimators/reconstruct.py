@@ -44,7 +44,7 @@ from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
 from .observations import FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
-from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video
+from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video, filter_runs
 from .posterior import TRANSITION_FIELDS, summary_of
 
 
@@ -83,8 +83,8 @@ def save_reconstruction(result: Reconstruction, annotations: Path, out: Path) ->
     return out / "tracks.json", out / "filtering.json"
 
 
-def _progress(total: int, enabled: bool, desc: str) -> tqdm:
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, leave=False)
+def _progress(total: int, enabled: bool, desc: str, unit: str = "frame") -> tqdm:
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr, leave=False)
 
 
 class Problem(NamedTuple):
@@ -145,11 +145,12 @@ def _paper_pf(problem: Problem, cfg: PaperPFConfig) -> Estimates:
 def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
     known = problem.known or CameraSpec(problem.f, problem.cx, problem.cy)
     obs = [(o, t.dimensions) for t, o in problem.observations]
-    n_frames = len(problem.observations[0][1]) if problem.observations else 0
-    with _progress(len(obs) * n_frames, problem.progress, "pf (ground, focal length, targets)") as bar:
+    usable = sum(any(len(o.entries) for o in lines) for lines, _ in obs)
+    total = filter_runs(cfg, len(obs), usable, problem.f, known.pitch, known.roll, known.height)
+    with _progress(total, problem.progress, "pf (ground, focal length, targets)", unit="filter") as bar:
         video = estimate_video(obs, problem.f, problem.cx, problem.cy, cfg, problem.seed, problem.kernels,
-                               pitch=known.pitch, roll=known.roll, height=known.height)
-        bar.update(len(obs) * n_frames)
+                               pitch=known.pitch, roll=known.roll, height=known.height, progress=bar.update)
+        bar.update(total - bar.n)  # the height tie's runs, when its targets did not need it
     out = [(e.states, e.std, e.ok) for e in video.targets]
     f_use, f_std = video.camera.f, video.camera.f_std
     summaries = [_summary(o, e, f_use, cfg) for o, e in zip(problem.observations, video.targets)]
