@@ -20,8 +20,10 @@ from popup.annotations import load_annotations, save_annotations
 from popup.cli import main
 from popup.estimators.paper_pf import PaperPFConfig, window_frames
 from popup.estimators.pf import PFConfig
-from popup.estimators.reconstruct import reconstruct
-from popup.geometry import orientation_error
+from popup.estimators.reconstruct import Reconstruction, reconstruct
+from popup.filtering import FilterReport
+from popup.geometry import Camera, orientation_error
+from popup.tracks import Tracks, TracksPosterior
 
 FAST_PF = PFConfig(particles=4000, search_particles=3000, ground_particles=1000, fine_particles=1000)
 
@@ -215,3 +217,14 @@ def test_reconstruct_takes_the_camera_from_a_file_and_flags(tmp_path, clip_0000,
     cam.write_text(json.dumps({"format": "popup.tracks/1"}))
     assert main(["reconstruct", str(f), "--camera", str(cam), "--out", str(tmp_path / "o3"), "--quiet"]) == 2
     assert "not a camera file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("f_std", "hint"), [(130.6, True), (20.0, False)])
+def test_the_summary_says_when_the_lines_barely_pin_the_focal_length(f_std, hint):
+    # kitti-0001's crowd pins f to 700.8 +- 130.6 px, against 144 px knowing nothing: the user is told.
+    camera = Camera(700.8, 621.0, 187.5, 1242, 375)
+    tracks = Tracks("pf", {}, camera, (), posterior=TracksPosterior(700.8, f_std, {}))
+    report = FilterReport(0, 0, 0, 0, 0, (), ())
+    lines = Reconstruction(tracks, report).summary()
+    assert f"focal length: 700.8 +- {f_std:.1f} px" in lines
+    assert any("barely pin it" in line and "--f or --camera" in line for line in lines) == hint

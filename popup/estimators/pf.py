@@ -671,8 +671,14 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     slopes = np.array([np.interp(u_best, np.log(grid), np.gradient(row, np.log(grid))) for row in per_frame])
     sandwich = var_u * float(np.sqrt(np.sum(slopes**2)))  # sqrt(J) / H in log f
     # Never wider than the prior itself: f lies within the bounds whatever the frames' disagreement.
-    prior_std = float(np.std(fine))
-    return f_best, min(max(f_std, f_best * sandwich), prior_std), fine, log_post
+    return f_best, min(max(f_std, f_best * sandwich), focal_prior_std()), fine, log_post
+
+
+def focal_prior_std() -> float:
+    """Std [px] of the focal length's log-uniform prior over the paper's bounds (144 px over [500, 1000]):
+    what f's std is when the lines say nothing about it."""
+    lo, hi = BOUNDS[4]
+    return float(np.std(np.geomspace(lo, hi, 400)))
 
 
 class GroundSearch(NamedTuple):

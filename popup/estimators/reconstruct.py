@@ -42,9 +42,9 @@ from ..tracks import (
 from .baseline import BaselineConfig, fit_frame
 from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
-from .observations import FrameLines, frame_lines
+from .observations import BOUNDS, FrameLines, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
-from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video, filter_runs
+from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video, filter_runs, focal_prior_std
 from .posterior import TRANSITION_FIELDS, summary_of
 
 
@@ -63,6 +63,11 @@ class Reconstruction(NamedTuple):
         post = self.tracks.posterior
         f_std = f" +- {post.f_std:.1f}" if post is not None and np.isfinite(post.f_std) and post.f_std > 0 else ""
         out.append(f"focal length: {self.tracks.camera.f:.1f}{f_std} px")
+        if f_std and post is not None and post.f_std > 0.5 * focal_prior_std():
+            lo, hi = BOUNDS[4]
+            out.append(f"  the lines barely pin it (knowing nothing, f's std over {lo:.0f}-{hi:.0f} px is "
+                       f"{focal_prior_std():.0f} px), and every depth scales with it: give --f or --camera "
+                       "(popup calibrate) when the camera is known")
         g = self.tracks.ground
         if g is not None:
             def pm(value: float, std: float, scale: float, unit: str) -> str:
