@@ -57,7 +57,7 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
     f_std = cam.f_std if np.isfinite(cam.f_std) else 0.0
     f_k = np.maximum(cam.f + f_std * rng.standard_normal(n), 1.0)
     x, _ = sample_trajectories(summary_of(fp, times), config._replace(particles=particles), n, rng)
-    rot = _rotation(cam.pitch, cam.roll)
+    rot = _rotation(*cam.attitude)
     pos = x[:, :, :3] @ rot.T  # (n, K, 3) camera frame
     pos[..., 2] *= (f_k / cam.f)[:, None]  # the depth scales with f, x and y do not
     for i in range(len(truth.frames)):

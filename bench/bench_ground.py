@@ -57,7 +57,8 @@ def main() -> None:
                 pos = np.median(np.linalg.norm(est.states[:, :3] - truth.states[:, :3], axis=1))
                 ori = np.degrees(np.median(orientation_error(truth.states[:, 3], est.states[:, 3])))
                 print(f"{seq}  {view.name:10s}  {'shared' if shared else 'off   '}  {seconds:7.1f}  "
-                      f"{np.degrees(cam.pitch):5.1f}  {np.degrees(cam.roll):4.1f}  {cam.height:6.2f}  "
+                      f"{np.degrees(cam.attitude[0]):5.1f}  {np.degrees(cam.attitude[1]):4.1f}  "
+                      f"{cam.ground.height if cam.ground else float('nan'):6.2f}  "
                       f"{cam.f:4.0f}  {pos:8.2f}  {ori:11.1f}", flush=True)
 
 

@@ -55,7 +55,8 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     k = kernels()
     done: list[int] = []
     video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, k, progress=done.append)
-    cam = video.camera
+    cam = video.camera.ground
+    assert cam is not None and cam.attitude == ("level" if pitch_deg == 0 else "estimated"), cam
     # The progress bar reaches its total exactly: every attitude's filters, each target, and their height tie.
     assert sum(done) == filter_runs(FAST, len(obs), len(obs), CAM.f) == 2 * (len(FAST.pitch_grid_deg) + 2
                                                                                + len(FAST.roll_grid_deg)) + 2 + 2
@@ -71,7 +72,7 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     if pitch_deg:
         # Without the shared ground every box leans by the pitch and the filter bends positions for it.
         level = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST._replace(shared_ground=False), 0, k)
-        assert level.ground is None and level.camera.pitch == 0.0
+        assert level.search is None and level.camera.ground is None and level.camera.attitude == (0.0, 0.0)
         pos_level, ori_level = _errors(level, truth)
         assert pos_level > 1.5 * pos or ori_level > 2 * ori, (pos, ori, pos_level, ori_level)
 
@@ -83,9 +84,10 @@ def test_a_known_attitude_and_height_are_used_not_searched():
     done: list[int] = []
     video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, kernels(), pitch=pitch, roll=0.0, height=6.0,
                            progress=done.append)
-    assert video.ground is None
+    assert video.search is None
     assert done == [1, 1] and filter_runs(FAST, 2, 2, CAM.f, pitch, 0.0, 6.0) == 2  # no search, no tie
-    cam = video.camera
+    cam = video.camera.ground
+    assert cam is not None and cam.attitude == "given"
     assert (cam.pitch, cam.pitch_std, cam.roll, cam.height) == (pitch, 0.0, 0.0, 6.0)
     pos, ori = _errors(video, truth)
     assert pos < 0.5 and ori < 5.0, (pos, ori)

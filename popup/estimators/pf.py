@@ -72,6 +72,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Dimensions, camera_from_ground_rotation
+from ..tracks import ESTIMATED, GIVEN, LEVEL, CameraGround
 from .engine import Kernels
 from .likelihood import paper_err
 from .observations import BOUNDS, FrameLines, check_config
@@ -838,23 +839,23 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
 
 
 class CameraEstimate(NamedTuple):
-    """The camera shared by every target: ``f`` [px], attitude over the ground [rad], height over it [m],
-    each with its std (0 when given, NaN when unknown and not estimated)."""
+    """The camera shared by every target: ``f`` [px] with its std (0 when given, NaN when per particle), and
+    the ground every target stands on (None: not modelled, boxes upright in the camera frame)."""
 
     f: float | None
     f_std: float
-    pitch: float
-    pitch_std: float
-    roll: float
-    roll_std: float
-    height: float
-    height_std: float
+    ground: CameraGround | None
+
+    @property
+    def attitude(self) -> tuple[float, float]:
+        """``(pitch, roll)`` [rad] the targets were estimated under: the level camera's without a ground."""
+        return (0.0, 0.0) if self.ground is None else (self.ground.pitch, self.ground.roll)
 
 
 class VideoEstimate(NamedTuple):
     targets: list[TargetEstimate]
     camera: CameraEstimate
-    ground: GroundSearch | None
+    search: GroundSearch | None  # the ground search's scores, None when nothing was searched
 
 
 def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
@@ -917,16 +918,18 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
 
     usable = [(obs, dims) for obs, dims in observations if any(len(o.entries) for o in obs)]
     search = None
+    attitude = GIVEN  # one angle given and the other not searched (shared_ground off) is taken as 0
     if config.shared_ground or pitch is not None or roll is not None:
         if _searches_ground(config, len(usable), pitch, roll):
             search = ground_search(usable, cx, cy, config, seed, kernels, f, pitch, roll, progress)
             pitch_, p_std, roll_, r_std = search.pitch, search.pitch_std, search.roll, search.roll_std
+            attitude = LEVEL if search.level else ESTIMATED
         else:
             pitch_, p_std = (0.0, float("nan")) if pitch is None else (float(pitch), 0.0)
             roll_, r_std = (0.0, float("nan")) if roll is None else (float(roll), 0.0)
         ground: NDArray | None = camera_from_ground_rotation(pitch_, roll_)
     else:
-        pitch_, p_std, roll_, r_std, ground = 0.0, float("nan"), 0.0, float("nan"), None
+        ground = None
     f_use, f_std = f, (0.0 if f is not None else float("nan"))
     if f is None and config.shared_focal and usable:
         f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground, progress)
@@ -946,4 +949,6 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         # One plane for all: every target again, its bottom centres tied to the height the others agree on.
         tied = config._replace(height_sigma=float(np.hypot(config.height_sigma, h_std)))
         targets = each_target(tied, h)
-    return VideoEstimate(targets, CameraEstimate(f_use, f_std, pitch_, p_std, roll_, r_std, h, h_std), search)
+    modelled = ground is not None and (search is not None or pitch is not None or roll is not None)
+    plane = CameraGround(pitch_, p_std, roll_, r_std, h, h_std, attitude) if modelled else None
+    return VideoEstimate(targets, CameraEstimate(f_use, f_std, plane), search)

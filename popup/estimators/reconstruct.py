@@ -23,10 +23,7 @@ from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
 from ..tracks import (
-    ESTIMATED,
     FRONT_ANSWERS,
-    GIVEN,
-    LEVEL,
     OK,
     PREDICTED,
     UNDERDETERMINED,
@@ -163,18 +160,10 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
 
 
 def _ground(video: VideoEstimate, known: CameraSpec) -> CameraGround | None:
-    """The shared ground of ``video`` as the tracks report it; None when the filter assumed a level camera
-    without modelling the ground (``shared_ground`` off and no attitude given)."""
-    c = video.camera
-    if known.pitch is not None and known.roll is not None:
-        attitude = GIVEN
-    elif video.ground is not None:
-        attitude = LEVEL if video.ground.level else ESTIMATED
-    elif known.pitch is None and known.roll is None:
-        return None
-    else:
-        attitude = GIVEN  # one angle given, the other taken as 0 without a search (shared_ground off)
-    return CameraGround(c.pitch, c.pitch_std, c.roll, c.roll_std, c.height, c.height_std, attitude, known.moving)
+    """The shared ground of ``video`` as the tracks report it, with whether the annotations say the camera
+    moves; None when the filter assumed a level camera without modelling the ground."""
+    g = video.camera.ground
+    return None if g is None else g._replace(moving=known.moving)
 
 
 def _summary(obs: tuple[Target, list[FrameLines]], est: TargetEstimate, f: float | None,

@@ -159,8 +159,9 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
         ok, states, std = est_t.ok, est_t.states, est_t.std
         f_est = cam.f if cam.f is not None else (float(np.median(states[ok, 4])) if ok.any() else None)
         f_std = cam.f_std if cam.f is not None else float("nan")
-        camera = {"f": float(cam.f if cam.f is not None else np.nan), "pitch": cam.pitch, "roll": cam.roll,
-                  "height": cam.height}
+        pitch, roll = cam.attitude
+        camera = {"f": float(cam.f if cam.f is not None else np.nan), "pitch": pitch, "roll": roll,
+                  "height": cam.ground.height if cam.ground is not None else float("nan")}
     else:
         # The baseline has no particles (reconstruct refuses them).
         n = particles if "particles" in getattr(ESTIMATORS[method].config, "_fields", ()) else None
