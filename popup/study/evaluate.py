@@ -421,7 +421,11 @@ def _clean(doc: Any) -> Any:
 
 # --- REPORT.md -----------------------------------------------------------------
 
-REGENERATE = "make evaluation-docs   # popup evaluate --kitti ../shared/data/kitti_tracking --out docs/evaluation --force, then docs/EVALUATION.md"  # noqa: E501
+def regenerate_command(particles: int) -> str:
+    """The make line that regenerates the committed study at ``particles`` particles."""
+    make, option = ("", "") if particles == FULL_PARTICLES else (f" PARTICLES={particles}", f" --particles {particles}")
+    return (f"make evaluation-docs{make}   # popup evaluate --kitti ../shared/data/kitti_tracking "
+            f"--out docs/evaluation --force{option}, then docs/EVALUATION.md")
 
 
 def _f(v: float | None, digits: int = 2) -> str:
@@ -474,7 +478,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
     used = [c for c in results["clips"] if c["used"]]
     lines = ["# Popup's KITTI study: the paper reproduced, and `pf`", "",
              "Regenerate (full study; writes `docs/evaluation/` and `docs/EVALUATION.md`):", "", "```",
-             REGENERATE, "```", "",
+             regenerate_command(prm["particles"]), "```", "",
              f"{len(used)} clips, {prm['particles']:,} particles, seed {prm['seed']}, "
              f"{'quick mode, ' if prm['quick'] else ''}{prm['workers']} processes, "
              f"wall time {prm['wall_seconds']:.0f} s for the reconstructions.  Every per-frame error is in "
