@@ -102,7 +102,9 @@ def start_job(tmp: Path, workers: int, frames_dir: Path, target: str = "car-1=3.
 def requester_get(server: ServerProcess, path: str) -> dict:
     import httpx
 
-    r = httpx.get(server.url + path, headers={"Authorization": f"Bearer {server.token}"})
+    # httpx's 5 s default is not enough when make test's other worker holds the second core with a
+    # particle filter and Chromium shares the first (measured: a ReadTimeout once in 540 tests).
+    r = httpx.get(server.url + path, headers={"Authorization": f"Bearer {server.token}"}, timeout=30.0)
     assert r.status_code == 200, r.text
     return r.json()
 
@@ -645,7 +647,8 @@ def test_requester_sees_the_work_rejects_and_revokes(chrome, tmp_path):
         page.wait_for_selector(".gallery figure.rejected[data-id='sub-w02-frame0']")
         page.wait_for_selector(".left-out li")
         assert "wrong vehicle" in page.locator(".left-out").inner_text()
-        r = httpx.get(server.url + "/api/jobs/k/annotations", headers={"Authorization": f"Bearer {server.token}"})
+        r = httpx.get(server.url + "/api/jobs/k/annotations", headers={"Authorization": f"Bearer {server.token}"},
+                      timeout=30.0)
         assert r.json()["submissions"] == [] and r.headers["x-popup-left-out"] == "1"
         page.once("dialog", lambda d: d.accept())
         page.locator(".workers tr", has_text="w02").locator("button.revoke").click()
