@@ -126,24 +126,31 @@ def _parse_video(v: JsonDoc, base: Path) -> Video:
     return Video(v["id"].str(), v["fps"].number(positive=True), (width, height), tuple(frames))
 
 
-def _parse_camera(c: JsonDoc, size: tuple[int, int]) -> CameraSpec:
-    f, cx, cy = c.get("f"), c.get("cx"), c.get("cy")
-    pitch, roll, height, moving, lens = (c.get(k) for k in ("pitch", "roll", "height", "moving", "distortion"))
+def camera_pose(c: JsonDoc) -> tuple[float | None, float | None, float | None, bool | None]:
+    """A camera block's optional ``pitch``, ``roll`` [rad], ``height`` [m] and ``moving``, validated (the
+    annotations' ``camera`` and a ``popup.camera/1`` file say them alike); InputError naming the field."""
     angles = []
-    for d in (pitch, roll):
+    for d in (c.get("pitch"), c.get("roll")):
         a = d.number() if d else None
         if a is not None and not abs(a) < math.pi / 2:
             raise d.fail(f"expected an angle in (-90, 90) degrees, in radians, found {a}")  # type: ignore[union-attr]
         angles.append(a)
+    height, moving = c.get("height"), c.get("moving")
+    h = height.number() if height else None
+    if height and h is not None and h <= 0:
+        raise height.fail(f"expected the camera's height above the ground, a positive number of metres, found {h}")
     if moving is not None and not isinstance(moving.value, bool):
-        raise moving.fail("expected true, false or null")
+        raise moving.fail(f"expected true, false or null, found {moving.value!r}")
+    return angles[0], angles[1], h, bool(moving.value) if moving is not None else None
+
+
+def _parse_camera(c: JsonDoc, size: tuple[int, int]) -> CameraSpec:
+    f, cx, cy, lens = c.get("f"), c.get("cx"), c.get("cy"), c.get("distortion")
     return CameraSpec(
         f.number(positive=True) if f else None,
         cx.number() if cx else size[0] / 2.0,
         cy.number() if cy else size[1] / 2.0,
-        angles[0], angles[1],
-        height.number(positive=True) if height else None,
-        bool(moving.value) if moving is not None else None,
+        *camera_pose(c),
         parse_distortion(lens.value, c.file, lens.path) if lens is not None else None,
     )
 

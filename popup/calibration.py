@@ -42,9 +42,11 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .annotations import camera_pose
 from .errors import InputError
 from .files import read_json, write_json
 from .geometry import Camera
+from .jsondoc import JsonDoc
 from .lens import MODELS, Distortion, parse_distortion
 
 FORMAT = "popup.camera/1"
@@ -282,31 +284,7 @@ def read_camera_file(path: str | Path) -> CameraFile:
     raw = doc.get("distortion")
     distortion = None if raw is None else parse_distortion(raw, path, "distortion")
     assert f is not None and cx is not None and cy is not None
-    return CameraFile(Camera(f, cx, cy, size[0], size[1]), distortion, *_pose(doc, path))
-
-
-def _pose(doc: dict[str, Any], path: Path) -> tuple[float | None, float | None, float | None, bool | None]:
-    """The optional ``pitch``, ``roll`` [rad], ``height`` [m] and ``moving`` of a camera file, validated."""
-    angles: dict[str, float | None] = {}
-    for key in ("pitch", "roll"):
-        a = doc.get(key)
-        if a is not None:
-            if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
-                raise InputError(path, key, f"expected an angle in radians, found {a!r}")
-            if not abs(a) < math.pi / 2:
-                raise InputError(path, key, f"expected an angle in (-90, 90) degrees, in radians, found {a}")
-            a = float(a)
-        angles[key] = a
-    h = doc.get("height")
-    if h is not None:
-        if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0:
-            raise InputError(path, "height", f"expected the camera's height above the ground, a positive number "
-                                             f"of metres, found {h!r}")
-        h = float(h)
-    moving = doc.get("moving")
-    if moving is not None and not isinstance(moving, bool):
-        raise InputError(path, "moving", f"expected true, false or null, found {moving!r}")
-    return angles["pitch"], angles["roll"], h, moving
+    return CameraFile(Camera(f, cx, cy, size[0], size[1]), distortion, *camera_pose(JsonDoc(path, doc)))
 
 
 def calibrate_cli(source: str | Path, board: str, square: float, out: str | Path, model: str = "opencv",
