@@ -1,11 +1,11 @@
 """How well the pf posterior's spread covers the truth (issue 13): 1/2/3-sigma coverage on KITTI clips.
 
 For each sequence: the study's clip and simulated crowd (``popup.study.clips``, the study's seed per clip),
-``pf`` as the study runs it (:func:`popup.study.evaluate._pf_video`: the outlier filter, then
+``pf`` as ``popup reconstruct`` runs it (the outlier filter, then
 :func:`popup.estimators.pf.estimate_video`, the shared focal length), then at every sampled frame the error
 against the truth in units of the reported std, for x, z [m], yaw (mod pi) and the shared f; and the same
-coverage from 200 joint samples' central intervals (forward-filtering backward-sampling over the filter's
-summaries, f drawn from its posterior and the camera-frame depth scaled with it), which must
+coverage from the central intervals of 200 joint samples (:func:`popup.estimators.posterior.joint_samples`,
+as ``popup scene --samples`` draws them), which must
 agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
 study's tuning clips 0000-0010 and held-out clips 0011-0020) and pf's median position error [m].
 ``--ground known`` gives the filter KITTI's level attitude (no ground search: quicker, and what is measured
@@ -25,12 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
+from popup.annotations import with_camera
 from popup.errors import InputError
 from popup.estimators.pf import PFConfig
-from popup.estimators.posterior import sample_trajectories, summary_of
+from popup.estimators.posterior import joint_samples
+from popup.estimators.reconstruct import reconstruct
 from popup.study.clips import load_clip, simulate_clip
 from popup.study.crowd import CrowdModel
-from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed, _pf_video
+from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed
 
 SIGMAS = (1, 2, 3)
 GAUSSIAN = (68.3, 95.4, 99.7)
@@ -40,29 +42,23 @@ QUANTITIES = ("x", "z", "yaw", "f")
 def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, known_ground: bool,
                 seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Per quantity, ``(states, 2)``: |error| / std and the |error|'s rank among 200 samples' |deviations|;
-    and the clip's point errors (median position error [m], f error [px]) and f's std [px]."""
+    and the clip's point errors (median position error [m], f error [px]) and f's std [px].
+
+    ``pf`` runs as ``popup reconstruct`` does (the study's seed) and the samples are the ones ``popup
+    scene --samples`` draws (:func:`popup.estimators.posterior.joint_samples`)."""
     clip = load_clip(kitti, sequence)
     sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(seed, clip.sequence))
     assert clip.truth is not None  # simulate_clip refuses a clip without a target
-    video = _pf_video(sim.annotations, config, particles, seed, (0.0, 0.0) if known_ground else None)
-    est, cam = video.targets[0], video.camera
-    truth = clip.truth.tracks[0]
-    f_true = clip.truth.camera.f
+    ann = with_camera(sim.annotations, pitch=0.0, roll=0.0) if known_ground else sim.annotations
+    tracks = reconstruct(ann, "pf", particles=particles, seed=seed, progress=False, options=config).tracks
+    est, truth = tracks.tracks[0], clip.truth.tracks[0]
+    assert tracks.posterior is not None
+    f, f_true = tracks.camera.f, clip.truth.camera.f
+    f_std = tracks.posterior.f_std if np.isfinite(tracks.posterior.f_std) else 0.0
+    samples = joint_samples(tracks, 200, seed)
+    pos, f_k = samples.states[est.target], samples.f
     out: dict[str, list] = {k: [] for k in QUANTITIES}
-    fp = est.forward_pass
-    assert fp is not None and cam.f is not None
-    times = np.array([fr.time for fr in sim.annotations.video.frames])
-    rng = np.random.default_rng([seed, 7])
-    n = 200
-    f_std = cam.f_std if np.isfinite(cam.f_std) else 0.0
-    f_k = np.maximum(cam.f + f_std * rng.standard_normal(n), 1.0)
-    x, _ = sample_trajectories(summary_of(fp, times), config._replace(particles=particles), n, rng)
-    rot = _rotation(*cam.attitude)
-    pos = x[:, :, :3] @ rot.T  # (n, K, 3) camera frame
-    pos[..., 2] *= (f_k / cam.f)[:, None]  # the depth scales with f, x and y do not
-    for i in range(len(truth.frames)):
-        if not est.ok[i]:
-            continue
+    for i in np.flatnonzero(est.ok):
         for name, j in (("x", 0), ("z", 2), ("yaw", 3)):
             err = est.states[i, j] - truth.states[i, j]
             if name == "yaw":
@@ -71,18 +67,12 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
             else:
                 rank = float(np.mean(np.abs(pos[:, i, j] - est.states[i, j]) < abs(err)))
             out[name].append((abs(err) / est.std[i, j], rank))
-    f_err = abs(cam.f - f_true)
-    out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - cam.f) < f_err))))
+    f_err = abs(f - f_true)
+    out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - f) < f_err))))
     position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
     point = {"position_median_m": float(np.median(position)), "f_error_px": float(f_err), "f_std_px": float(f_std),
-             "f_px": float(cam.f), "position_m": position}
+             "f_px": float(f), "position_m": position}
     return {k: np.array(v).reshape(-1, 2) for k, v in out.items()}, point
-
-
-def _rotation(pitch: float, roll: float) -> np.ndarray:
-    from popup.geometry import camera_from_ground_rotation
-
-    return camera_from_ground_rotation(pitch, roll)
 
 
 def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, float]]:
