@@ -582,6 +582,16 @@ def depth_scaled(p: NDArray, a: float, ground: NDArray | None) -> NDArray:
     return out
 
 
+def _scaled_logliks(cloud: NDArray, o: FrameLines, dims: Dimensions, f0: float, grid: NDArray, cx: float,
+                    cy: float, config: PFConfig, kernels: Kernels, ground: NDArray | None) -> NDArray:
+    """A frame's line log-likelihoods of ``cloud`` (drawn at ``f0``) at each focal length of ``grid`` [px],
+    the depth scaled with it (:func:`depth_scaled`), shape ``(len(grid), m)``; row ``-1`` is at ``f0``."""
+    m = cloud.shape[1]
+    rows = [_frame_loglik(depth_scaled(cloud, fg / f0, ground), np.full(m, fg), o, dims, cx, cy, config, kernels,
+                          ground) for fg in grid]
+    return np.array([*rows, _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels, ground)])
+
+
 def _focal_log_bf_predictive(fp: ForwardPass, obs: list[FrameLines], dims: Dimensions, f0: float, grid: NDArray,
                              cx: float, cy: float, config: PFConfig, kernels: Kernels,
                              ground: NDArray | None) -> NDArray:
@@ -593,14 +603,9 @@ def _focal_log_bf_predictive(fp: ForwardPass, obs: list[FrameLines], dims: Dimen
     informative = [o for o in obs if len(o.entries)]
     out = np.zeros((len(informative), len(grid)))
     for row, (o, (cloud, log_w)) in enumerate(zip(informative, fp.predictive)):
-        m = cloud.shape[1]
-        log_w = log_w - np.logaddexp.reduce(log_w)
-        z0 = float(np.logaddexp.reduce(log_w + _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config,
-                                                             kernels, ground)))
-        for g, fg in enumerate(grid):
-            ll = _frame_loglik(depth_scaled(cloud, fg / f0, ground), np.full(m, fg), o, dims, cx, cy, config,
-                               kernels, ground)
-            out[row, g] = float(np.logaddexp.reduce(log_w + ll)) - z0
+        ll = _scaled_logliks(cloud, o, dims, f0, grid, cx, cy, config, kernels, ground)
+        z = np.logaddexp.reduce(log_w + ll, axis=1)  # the normalisation of log_w cancels in the ratio
+        out[row] = z[:-1] - z[-1]
     return out
 
 
@@ -614,18 +619,18 @@ def _focal_log_bf_frames(fp: ForwardPass, obs: list[FrameLines], dims: Dimension
     informative = [o for o in obs if len(o.entries)]
     out = np.zeros((len(informative), len(grid)))
     for row, (o, cloud) in enumerate(zip(informative, fp.clouds)):
-        m = cloud.shape[1]
-        ll0 = _frame_loglik(cloud, np.full(m, f0), o, dims, cx, cy, config, kernels, ground)
-        for g, fg in enumerate(grid):
-            ll = _frame_loglik(depth_scaled(cloud, fg / f0, ground), np.full(m, fg), o, dims, cx, cy, config,
-                               kernels, ground)
-            out[row, g] = float(np.logaddexp.reduce(ll - ll0) - np.log(m))
+        ll = _scaled_logliks(cloud, o, dims, f0, grid, cx, cy, config, kernels, ground)
+        out[row] = np.logaddexp.reduce(ll[:-1] - ll[-1], axis=1) - np.log(cloud.shape[1])
     return out
+
+
+def _no_progress(runs: int) -> None:
+    """The default ``progress`` of the searches: nobody is told."""
 
 
 def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
                  config: PFConfig, seed: int, kernels: Kernels, ground: NDArray | None = None,
-                 progress: Callable[[int], None] | None = None) -> tuple[float, float, NDArray, NDArray]:
+                 progress: Callable[[int], None] = _no_progress) -> tuple[float, float, NDArray, NDArray]:
     """Shared focal length [px] by its posterior mean: ``(f, std, grid, log_posterior)``.
 
     For a box of known size, ``(z, f) -> a (z, f)`` (camera-frame depth; x and y
@@ -656,8 +661,7 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
                      keep=config.focal_draws, ground=ground, keep_predictive=True)
         bf = _focal_log_bf_predictive(fp, obs, dims, f0, grid, cx, cy, config, kernels, ground)
         frames.append(line_weight(len(bf), config.frame_correlation) * bf)
-        if progress is not None:
-            progress(1)
+        progress(1)
     per_frame = np.concatenate(frames)  # (frames, grid)
     log_bf = per_frame.sum(axis=0)
     fine = np.geomspace(lo, hi, 400)
@@ -765,7 +769,7 @@ def _parabola(grid: NDArray, ll: NDArray, points: int) -> tuple[float, float]:
 def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: float, cy: float,
                   config: PFConfig, seed: int, kernels: Kernels, f: float | None = None,
                   pitch: float | None = None, roll: float | None = None,
-                  progress: Callable[[int], None] | None = None) -> GroundSearch:
+                  progress: Callable[[int], None] = _no_progress) -> GroundSearch:
     """The camera's attitude over the shared ground [rad], by its marginal likelihood given all targets' lines.
 
     Pitch on :attr:`PFConfig.pitch_grid_deg` (roll at its known value or 0, f integrated out,
@@ -792,8 +796,7 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         out = []
         for a, b in att:
             out.append(attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels))
-            if progress is not None:
-                progress(len(observations))
+            progress(len(observations))
         return np.array(out)
 
     def scores(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
@@ -902,7 +905,7 @@ def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pi
 def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
                    roll: float | None = None, height: float | None = None,
-                   progress: Callable[[int], None] | None = None) -> VideoEstimate:
+                   progress: Callable[[int], None] = _no_progress) -> VideoEstimate:
     """Every target of one video with the camera they share: the ground attitude (unless given, or
     ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
     ``shared_focal`` is off: per particle), then each target (seeded ``[seed, i]``).
@@ -912,10 +915,6 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     ``progress(n)`` is called as each ``n`` single-target filter runs finish (:func:`filter_runs`
     counts them).
     """
-    def tick(n: int) -> None:
-        if progress is not None:
-            progress(n)
-
     usable = [(obs, dims) for obs, dims in observations if any(len(o.entries) for o in obs)]
     search = None
     attitude = GIVEN  # one angle given and the other not searched (shared_ground off) is taken as 0
@@ -939,7 +938,7 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         for i, (obs, dims) in enumerate(observations):
             out.append(estimate_target(obs, dims, f_use, cx, cy, cfg, np.random.default_rng([seed, i]), kernels,
                                        f_std, ground, h))
-            tick(1)
+            progress(1)
         return out
 
     targets = each_target(config, height)

@@ -155,8 +155,13 @@ def moving_placement(poses: EgoPoses, clock: Clock, camera_height: float | None)
     def at_times(t_key: NDArray) -> NDArray:
         return level @ interpolate_poses(poses, np.interp(t_key, clock.key_times, clock.key_frames))
 
-    info = {"camera": "moving", "ego_poses": str(poses.path), "camera_height": height,
-            "camera_height_from": "assumed" if camera_height is None else "given"}
+    info: dict[str, Any] = {"camera": "moving", "ego_poses": str(poses.path), "camera_height": height,
+                            "camera_height_from": "given"}
+    if camera_height is None:
+        info.update(camera_height_from="assumed", warnings=[
+            f"the camera's height over the road is not known: {KITTI_CAMERA_HEIGHT} m is assumed (KITTI's roof "
+            "rig) for the ego vehicle and, with --ego-poses auto, for the metric scale of its motion "
+            "(--camera-height or the annotations' camera.height sets it)"])
     return Placement(at_scene, at_times, ego_actor(at_scene, clock.times, height), info)
 
 
@@ -253,11 +258,6 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     else:
         poses = ego_poses if isinstance(ego_poses, EgoPoses) else read_ego_poses(Path(ego_poses))
         place = moving_placement(poses, clock, camera_height)
-        if camera_height is None:
-            place.info.setdefault("warnings", []).append(
-                f"the camera's height over the road is not known: {KITTI_CAMERA_HEIGHT} m is assumed (KITTI's roof "
-                "rig) for the ego vehicle and, with --ego-poses auto, for the metric scale of its motion "
-                "(--camera-height or the annotations' camera.height sets it)")
 
     ground = None if tracks.ground is None else tracks.ground.camera_from_ground
     cars = [a for a in (track_actor(tr, place.at_times(t_key), np.arange(len(t_key)), clock.times, ground)

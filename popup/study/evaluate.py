@@ -180,9 +180,9 @@ def run_condition(sequence: str, condition: str, self_filter: float | None, anno
     f_ratio = f_err / f_std if np.isfinite(f_std) and f_std > 0 else (np.inf if f_std == 0 and f_err > 0 else np.nan)
     run = Run(sequence, condition, self_filter, truth.frames, np.linalg.norm(truth.states[:, :3], axis=1),
               np.linalg.norm(est_states[:, :3] - truth.states[:, :3], axis=1),
-              np.where(ok, orientation_error(truth.states[:, 3], est_states[:, 3]), np.nan),
+              err[:, 2],  # NaN where not ok
               np.where(ok, paper_angular_diff(truth.states[:, 3], est_states[:, 3]), np.nan),
-              float(abs(f_est - truth_tracks.camera.f)) if f_est is not None else float("nan"), seconds,
+              f_err, seconds,
               np.where(ok, np.abs(wrap_angle(truth.states[:, 3] - est_states[:, 3])), np.nan), std_ratio, f_ratio)
     return run, camera
 
@@ -454,8 +454,8 @@ def calibration_markdown(summary: dict[str, Any]) -> list[str]:
     lines = ["## Calibration of the reported std", "",
              "How often the true value lies within 1, 2 and 3 reported standard deviations of the estimate "
              f"[%] (a calibrated Gaussian: {gauss}): x and z [m] and the yaw (mod pi) over every estimated state, "
-             "f over the clips (one shared value each).  The std includes f's uncertainty (positions scale "
-             "with f).  `pf`'s two correlation parameters (`PFConfig.line_correlation`, `frame_correlation`) "
+             "f over the clips (one shared value each).  The std includes f's uncertainty (a box's depth "
+             "scales with f).  `pf`'s two correlation parameters (`PFConfig.line_correlation`, `frame_correlation`) "
              "were fitted on the tuning clips 0000-0010 only; the held-out clips 0011-0020 check them.  "
              "Pass line (issue 13), held-out: x and z 63-73% within 1 std and 93-97% within 2; f within 2 std "
              "in at least 90% of clips.", "",
