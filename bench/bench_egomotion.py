@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_egomotion.py [--scene scenes/kitti-0001] [--pitch-known]
     .venv/bin/python bench/bench_egomotion.py --kitti ../shared/data/kitti_tracking --sequence 0000
+    .venv/bin/python bench/bench_egomotion.py --scenes   # reconstruct + popup scene --ego-poses auto vs oxts
 
 Prints the distance travelled, the end-point and mean per-frame translation
 errors relative to it, the rotation errors [deg] and the run time.  The
@@ -33,6 +34,60 @@ def parked_car_errors(world_from_camera: np.ndarray, truth_path: Path) -> list[t
     return out
 
 
+def _world_errors(scene_path: Path, truth) -> np.ndarray:
+    """Every car's bottom-centre distance [m] from the truth scene's, over the times both have it."""
+    from popup.scene import load_scene
+
+    scene, out = load_scene(scene_path), []
+    for a in scene.actors:
+        if a.kind == "car":
+            b = truth.actor(a.id)
+            k = a.present & b.present
+            out.append(np.linalg.norm(a.pose[k, :2] - b.pose[k, :2], axis=1))
+    return np.concatenate(out)
+
+
+def dashcam_scenes(sample: Path) -> None:
+    """``popup reconstruct`` then ``popup scene --ego-poses auto`` and ``--ego-poses oxts`` on ``sample``: the
+    cars' median world error [m] with each, their ratio (issue 10's line: 1.5x) and the estimated ego path's
+    end-point error over the distance travelled (the line: 3%), with KITTI's intrinsics and with the f and
+    principal point the annotations give (the crowd's f, estimated from the lines)."""
+    import tempfile
+
+    from popup.cli import main as popup
+    from popup.scene import load_scene
+    from popup.scene_builder import build_scene
+    from popup.scene_builder.placement import read_ego_poses
+    from popup.tracks import load_tracks
+
+    calib = read_kitti_calib(sample / "calib.txt")
+    poses = read_ego_poses(sample / "oxts.txt", sample / "calib.txt")
+    truth = build_scene(load_tracks(sample / "truth.json", family="popup.truth"), ego_poses=poses)
+    ego_true = truth.actor("ego").pose
+    travelled = float(np.linalg.norm(np.diff(ego_true[:, :2], axis=0), axis=1).sum())
+    c = calib.camera
+    for name, given in (("KITTI's intrinsics", ["--f", str(c.f), "--cx", str(c.cx), "--cy", str(c.cy)]),
+                        ("the crowd's f", [])):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp)
+            start = time.perf_counter()
+            assert popup(["reconstruct", str(sample / "annotations.json"), *given, "--out", str(out / "rec"),
+                          "--quiet"]) == 0
+            tracks = out / "rec" / "tracks.json"
+            assert popup(["scene", str(tracks), "--ego-poses", "auto", "--out", str(out / "auto.json")]) == 0
+            assert popup(["scene", str(tracks), "--ego-poses", str(sample / "oxts.txt"), "--calib",
+                          str(sample / "calib.txt"), "--out", str(out / "oxts.json")]) == 0
+            f = load_tracks(tracks).camera.f
+            e_auto = float(np.median(_world_errors(out / "auto.json", truth)))
+            e_oxts = float(np.median(_world_errors(out / "oxts.json", truth)))
+            ego = load_scene(out / "auto.json").actor("ego").pose
+            end = float(np.linalg.norm(ego[-1, :2] - ego_true[-1, :2]))
+            print(f"{name} (f {f:.1f} px): cars' median world error {e_auto:.2f} m with --ego-poses auto, "
+                  f"{e_oxts:.2f} m with the oxts poses ({e_auto / e_oxts:.2f}x); ego end-point error {end:.2f} m "
+                  f"= {100 * end / travelled:.1f}% of {travelled:.1f} m ({time.perf_counter() - start:.0f} s)",
+                  flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", type=Path, default=Path(__file__).resolve().parent.parent / "scenes" / "kitti-0001")
@@ -42,7 +97,13 @@ def main() -> None:
                         help="mask KITTI's labelled objects, as annotated vehicles' tracks would be (with --kitti)")
     parser.add_argument("--pitch-known", action="store_true",
                         help="give the estimator the camera's true pitch and roll over the road (from oxts)")
+    parser.add_argument("--scenes", action="store_true",
+                        help="the whole dash-cam path on --scene: reconstruct, popup scene --ego-poses auto against "
+                             "the oxts poses, with KITTI's intrinsics and with the crowd's f")
     args = parser.parse_args()
+    if args.scenes:
+        dashcam_scenes(args.scene)
+        return
     if args.kitti:
         calib_path = args.kitti / "calib" / f"{args.sequence}.txt"
         oxts_path = args.kitti / "oxts" / f"{args.sequence}.txt"

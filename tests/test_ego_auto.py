@@ -39,7 +39,7 @@ def test_auto_ego_poses_place_the_cars_as_well_as_the_oxts_poses(tmp_path, capsy
     truth = build_scene(load_tracks(SAMPLE / "truth.json", family="popup.truth"), ego_poses=poses)
     auto, oxts = load_scene(tmp_path / "auto.json"), load_scene(tmp_path / "oxts.json")
     e_auto, e_oxts = np.median(_world_errors(auto, truth)), np.median(_world_errors(oxts, truth))
-    assert e_auto <= 1.5 * e_oxts, (e_auto, e_oxts)  # the pass line (measured: 0.86 m against 0.86 m)
+    assert e_auto <= 1.5 * e_oxts, (e_auto, e_oxts)  # the line (measured: 1.00 m against 0.83 m, 1.20x)
     ego, ego_true = auto.actor("ego").pose, truth.actor("ego").pose
     travelled = np.linalg.norm(np.diff(ego_true[:, :2], axis=0), axis=1).sum()
     assert np.linalg.norm(ego[-1, :2] - ego_true[-1, :2]) < 0.03 * travelled  # measured 2.6% of 32.6 m
