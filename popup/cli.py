@@ -49,6 +49,11 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--f", type=float, default=None, help="focal length [px]; overrides the file and --camera")
     p.add_argument("--cx", type=float, default=None, help="principal point x [px]; overrides the file and --camera")
     p.add_argument("--cy", type=float, default=None, help="principal point y [px]; overrides the file and --camera")
+    p.add_argument("--ego-poses", type=Path, default=None,
+                   help="a moving camera's poses at every annotated frame: KITTI oxts (.txt) or a pose CSV; pf then "
+                        "filters in the world and finds the vehicles that stand still (give popup scene the same)")
+    p.add_argument("--calib", type=Path, default=None,
+                   help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
     p.add_argument("--out", type=Path, required=True, help="output folder (built whole, then moved into place)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -60,8 +65,10 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     from .calibration import read_camera_file
     from .estimators.reconstruct import reconstruct, save_reconstruction
     from .files import output_folder
+    from .scene_builder.placement import read_ego_poses
 
     ann = load_annotations(args.annotations)
+    poses = None if args.ego_poses is None else read_ego_poses(args.ego_poses, args.calib)
     if args.camera is not None:
         cam = read_camera_file(args.camera)
         ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion, pitch=cam.pitch,
@@ -70,7 +77,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
         result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
-                             seed=args.seed, engine=args.engine, progress=not args.quiet)
+                             seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=poses)
         save_reconstruction(result, args.annotations, tmp)
     for line in result.summary():
         print(line)

@@ -49,17 +49,40 @@ WITH_POSE = (OK, PREDICTED)
 """Statuses whose state has numbers."""
 
 
+MOVING, PARKED = "moving", "parked"
+MOTIONS = (MOVING, PARKED)
+"""The filter's motion models (:mod:`popup.estimators.pf`): ``moving`` drives the vehicle by white
+acceleration noise; ``parked`` (only with the camera's motion known) holds it nearly still in the world."""
+
+
 class FilterSummary(NamedTuple):
     """The ``pf`` forward pass of one target, frame by frame (all of its frames): the filtered mean
     ``(K, 6)`` and covariance ``(K, 6, 6)`` of ``[x, y, z, vx, vy, vz]`` [m, m/s] in the ground frame
-    of :attr:`Tracks.ground` (the camera frame when that is None),
-    the axial (mod pi) filtered yaw ``(K,)`` [rad] and its variance ``(K,)`` [rad^2], at ``times (K,)`` [s]."""
+    of :attr:`Tracks.ground` (the camera frame when that is None; the world of :class:`CameraMotion` when
+    the camera's motion was known), the axial (mod pi) filtered yaw ``(K,)`` [rad] and its variance ``(K,)``
+    [rad^2], at ``times (K,)`` [s]; the motion model it was filtered with (:data:`MOTIONS`) and, when both
+    were tried, ``log p(lines | parked) - log p(lines | moving)`` [nats]; and how far its camera-frame
+    depth follows the focal length, ``d log z / d log f`` (1: as deep as f is long; less for a parked car
+    whose parallax under a known motion pins its depth)."""
 
     times: NDArray[np.float64]
     mean: NDArray[np.float64]
     cov: NDArray[np.float64]
     yaw: NDArray[np.float64]
     yaw_var: NDArray[np.float64]
+    motion: str = MOVING
+    parked_log_odds: float | None = None
+    depth_elasticity: float = 1.0
+
+
+class CameraMotion(NamedTuple):
+    """A moving camera's known motion as the filter used it, one row per video frame: the ground frame of
+    frame ``k`` (:mod:`popup.geometry`) is at ``position[k]`` [m] in the filter's world, turned by
+    ``heading[k]`` [rad] about the ground normal (the camera's y axis when level; positive turns the
+    camera's x axis towards its -z, as a yaw does).  The world is the ground frame of the first frame."""
+
+    heading: NDArray[np.float64]
+    position: NDArray[np.float64]
 
 
 GIVEN, ESTIMATED, LEVEL = "given", "estimated", "level"
@@ -90,11 +113,13 @@ class CameraGround(NamedTuple):
 
 class TracksPosterior(NamedTuple):
     """The camera hypotheses every track's samples share: the focal length and its std [px] (std 0: known),
-    and the transition model's parameters (:data:`popup.estimators.posterior.TRANSITION_FIELDS`)."""
+    the transition model's parameters (:data:`popup.estimators.posterior.TRANSITION_FIELDS`), and the
+    camera's motion when the filter knew it (its summaries are then in that world, not the camera frame)."""
 
     f: float | None
     f_std: float
     transition: dict[str, Any]
+    camera_motion: CameraMotion | None = None
 
 
 class Track(NamedTuple):
@@ -176,7 +201,10 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
         if t.posterior is not None:
             p = t.posterior
             doc["posterior"] = {"times": p.times.tolist(), "mean": p.mean.tolist(), "cov": p.cov.tolist(),
-                                "yaw": p.yaw.tolist(), "yaw_var": p.yaw_var.tolist()}
+                                "yaw": p.yaw.tolist(), "yaw_var": p.yaw_var.tolist(), "motion": p.motion,
+                                **({} if p.parked_log_odds is None else
+                                   {"parked_log_odds": round(float(p.parked_log_odds), 3)}),
+                                "depth_elasticity": round(float(p.depth_elasticity), 6)}
         out_tracks.append(doc)
     out = {
         "format": tracks.format,
@@ -188,7 +216,11 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
     }
     if tracks.posterior is not None:
         tp = tracks.posterior
-        out["posterior"] = {"f": tp.f, "f_std": _num(tp.f_std), "transition": tp.transition}
+        post: dict[str, Any] = {"f": tp.f, "f_std": _num(tp.f_std), "transition": tp.transition}
+        if tp.camera_motion is not None:
+            post["camera_motion"] = {"heading": tp.camera_motion.heading.tolist(),
+                                     "position": tp.camera_motion.position.tolist()}
+        out["posterior"] = post
     return out
 
 
@@ -289,13 +321,7 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
                             summary))
     params = doc.get("params") or {}
     tp = root.get("posterior")
-    posterior = None
-    if tp is not None:
-        fv, sv, trans = tp.get("f"), tp.get("f_std"), tp["transition"]
-        if not isinstance(trans.value, dict):
-            raise trans.fail("expected an object")
-        posterior = TracksPosterior(None if fv is None else fv.number(positive=True),
-                                    math.nan if sv is None else sv.number(nonnegative=True), dict(trans.value))
+    posterior = None if tp is None else _parse_posterior(tp, tracks)
     return Tracks(str(doc.get("method", "")), params, camera, tuple(tracks), format=doc["format"],
                   posterior=posterior, ground=_parse_ground(c))
 
@@ -314,7 +340,46 @@ def _parse_summary(pd: JsonDoc, n: int) -> FilterSummary:
         arrays[name] = a
     if np.any(arrays["yaw_var"] < 0) or np.any(np.diagonal(arrays["cov"], axis1=1, axis2=2) < 0):
         raise pd.fail("expected non-negative variances")
-    return FilterSummary(**arrays)
+    mv = pd.get("motion")
+    motion = MOVING if mv is None else mv.str()
+    if motion not in MOTIONS:
+        raise mv.fail(f"expected one of {', '.join(MOTIONS)}, found '{motion}'")  # type: ignore[union-attr]
+    odds, el = pd.get("parked_log_odds"), pd.get("depth_elasticity")
+    elasticity = 1.0 if el is None else el.number(nonnegative=True)
+    if elasticity > 1.0:
+        raise el.fail(f"expected a number in [0, 1], found {elasticity}")  # type: ignore[union-attr]
+    return FilterSummary(**arrays, motion=motion, parked_log_odds=None if odds is None else odds.number(),
+                         depth_elasticity=elasticity)
+
+
+def _parse_posterior(tp: JsonDoc, tracks: list[Track]) -> TracksPosterior:
+    """The document's ``posterior`` block: f, its std, the transition and a moving camera's motion."""
+    fv, sv, trans = tp.get("f"), tp.get("f_std"), tp["transition"]
+    if not isinstance(trans.value, dict):
+        raise trans.fail("expected an object")
+    cm = tp.get("camera_motion")
+    motion = None
+    if cm is not None:
+        lengths = {len(t.frames) for t in tracks if t.posterior is not None}
+        if len(lengths) != 1:
+            raise cm.fail("expected tracks with posteriors, all over the same frames")
+        motion = _parse_motion(cm, lengths.pop())
+    return TracksPosterior(None if fv is None else fv.number(positive=True),
+                           math.nan if sv is None else sv.number(nonnegative=True), dict(trans.value), motion)
+
+
+def _parse_motion(cm: JsonDoc, n: int) -> CameraMotion:
+    """The posterior's ``camera_motion`` block: ``n`` frames of heading [rad] and position [m]."""
+    arrays = {}
+    for name, shape in (("heading", (n,)), ("position", (n, 3))):
+        try:
+            a = np.array(cm[name].value, dtype=float)
+        except (TypeError, ValueError):
+            raise cm[name].fail("expected numbers") from None
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise cm[name].fail(f"expected finite numbers of shape {shape} (one per frame)")
+        arrays[name] = a
+    return CameraMotion(**arrays)
 
 
 def load_tracks(path: str | Path, family: str = "popup.tracks") -> Tracks:

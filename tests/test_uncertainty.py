@@ -50,10 +50,12 @@ def crash_scene(crash_tracks):
 
 @pytest.fixture(scope="module")
 def kitti_scene(tmp_path_factory):
-    tracks = reconstruct(load_annotations(KITTI / "annotations.json"), "pf", progress=False).tracks
+    # As the demo runs it: the oxts poses known at reconstruct time too (popup reconstruct --ego-poses).
     poses = read_ego_poses(KITTI / "oxts.txt", KITTI / "calib.txt")
+    tracks = reconstruct(load_annotations(KITTI / "annotations.json"), "pf", progress=False, ego_poses=poses).tracks
     path = tmp_path_factory.mktemp("kitti") / "scene.json"
     save_scene(build_scene(tracks, ego_poses=poses, samples=20), path)
+    save_tracks(tracks, path.parent / "tracks.json")
     return path
 
 
@@ -67,14 +69,27 @@ def test_the_crash_is_near_certain_and_its_range_holds_the_true_time(crash_scene
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not the spread any more but the depth: with the calibrated posterior "
-                   "(PFConfig.line_correlation, frame_correlation) kitti-6's depth at t = 0 is 44.9 +- 5.1 m "
-                   "(true 52.1, 1.4 std short; was 42.9 +- 3.7) and kitti-4's 43.7 +- 4.4 (true 46.5), so the "
-                   "mean puts the two 1 m apart and an honest spread about it still gives contact probability "
-                   "0.56 (was 0.79)")
 def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
+    # Filtered in the world as parked, their depths at 46.5 and 52.1 m come out 47.4 +- 2.3 and 52.8 +- 3.0 m,
+    # 5.4 m apart (camera frame: 43.4 and 44.1 m, contact probability 0.62); measured p 0.02.
     pairs = {c.actors: c.probability for c in load_scene(kitti_scene).collisions}
     assert pairs.get(("kitti-4", "kitti-6"), 0.0) < 0.2
+
+
+@pytest.mark.slow
+def test_kitti_0001s_parked_cars_are_found_parked_and_pin_f(kitti_scene):
+    tracks = load_tracks(kitti_scene.parent / "tracks.json")
+    assert [t.posterior.motion for t in tracks.tracks] == ["parked"] * 3  # all three stand at the kerb
+    # f from their parallax: 750.1 +- 69.4 px (true 721.5); the camera frame's search gave 700.8 +- 130.6.
+    post = tracks.posterior
+    assert abs(post.f - 721.5377) < 2.0 * post.f_std and post.f_std < 0.6 * 130.6
+    truth = load_tracks(KITTI / "truth.json", family="popup.truth").by_target()
+    for t in tracks.tracks:
+        true = truth[t.target]
+        rows = np.searchsorted(true.frames, t.frames)
+        err = np.linalg.norm(t.states[:, [0, 2]] - true.states[rows][:, [0, 2]], axis=1)
+        assert np.median(err) < 1.2  # [m] measured 0.62-0.97 (with KITTI's f 0.31-0.42; camera frame 0.46-1.51)
+        assert np.all(err < 2.0 * np.hypot(t.std[:, 0], t.std[:, 2]))
 
 
 @pytest.mark.slow

@@ -72,9 +72,10 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Dimensions, camera_from_ground_rotation
-from ..tracks import ESTIMATED, GIVEN, LEVEL, CameraGround
+from ..tracks import ESTIMATED, GIVEN, LEVEL, MOVING, PARKED, CameraGround, CameraMotion
 from .engine import Kernels
 from .likelihood import paper_err
+from .moving_camera import FramePose, camera_motion, covariances_in_frames, frame_poses, states_in_frames
 from .observations import BOUNDS, FrameLines, check_config
 from .resampling import effective_sample_size, normalised_weights, systematic_resample
 
@@ -157,6 +158,20 @@ class PFConfig(NamedTuple):
     """Correlation of the focal-length evidence of two frames of one target (:func:`focal_search`): a
     target's ``K`` frames count as ``K / (1 + (K - 1) rho)`` independent ones.  Fitted on the tuning clips
     0000-0010 (f within 2 std in 9 of 11 at 0.3, 6 of 11 at 0), checked on the held-out ones."""
+    parked_accel_sigma: float = 0.05
+    """White acceleration noise of a ``parked`` vehicle [m/s^2], in all three axes (a camera with known motion:
+    :meth:`parked`)."""
+    parked_speed_prior: float = 0.3
+    """Initial velocity spread of a ``parked`` vehicle [m/s]."""
+    parked_yaw_sigma: float = 0.005
+    """Yaw random walk of a ``parked`` vehicle [rad/sqrt(s)]: it does not turn, and a sample whose heading
+    wanders by esmini's 0.1-rad trajectory filter cannot be replayed."""
+    parallax_grid: int = 11
+    """Focal lengths over the paper's bounds at which :func:`parallax_focal_search` filters each parked target."""
+    parked_prior_nats: float = 5.0
+    """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
+    parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
+    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-21 nats."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -174,6 +189,13 @@ class PFConfig(NamedTuple):
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
+
+    def parked(self) -> PFConfig:
+        """This configuration for a vehicle that stands still in the world (``parked_*`` fields)."""
+        return self._replace(accel_sigma=self.parked_accel_sigma, yaw_sigma=min(self.yaw_sigma, self.parked_yaw_sigma),
+                             vertical_accel_sigma=min(self.vertical_accel_sigma, self.parked_accel_sigma),
+                             speed_prior=self.parked_speed_prior,
+                             vertical_speed_prior=min(self.vertical_speed_prior, self.parked_speed_prior))
 
 
 # Rows of a particle cloud: position [m], velocity [m/s] in the camera frame, yaw [rad].
@@ -205,7 +227,10 @@ class TargetEstimate(NamedTuple):
     ok: NDArray[np.bool_]
     ground_y: NDArray[np.float64]  # (K,) depth of the bottom centre below the camera, along the ground normal [m]
     ground_y_std: NDArray[np.float64]  # (K,)
-    forward_pass: ForwardPass | None = None  # the filter's own pass (ground frame), None without lines
+    forward_pass: ForwardPass | None = None  # the filter's own pass (ground frame, or the world), None without lines
+    motion: str = MOVING  # the motion model it was filtered with
+    parked_log_odds: float | None = None  # log p(lines | parked) - log p(lines | moving) when both were tried
+    depth_elasticity: float = 1.0  # d log z / d log f: how far the depth follows f
 
 
 def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -242,11 +267,32 @@ def line_weight(lines: int, rho: float) -> float:
     return 1.0 / (1.0 + max(lines - 1, 0) * rho)
 
 
+def in_frame(p: NDArray, pose: FramePose) -> NDArray:
+    """World particles ``p`` (rows :data:`X` .. :data:`YAW`) in the ground frame of ``pose``'s frame."""
+    q = np.empty_like(p)
+    q[[X, Y, Z]] = pose.to_frame(p[[X, Y, Z]])
+    q[[VX, VY, VZ]] = pose.to_frame(p[[VX, VY, VZ]], vectors=True)
+    q[YAW] = np.mod(p[YAW] - pose.heading, np.pi)
+    return q
+
+
+def from_frame(p: NDArray, pose: FramePose) -> NDArray:
+    """Particles ``p`` in the ground frame of ``pose``'s frame, in the world (:func:`in_frame`'s inverse)."""
+    q = np.empty_like(p)
+    q[[X, Y, Z]] = pose.from_frame(p[[X, Y, Z]])
+    q[[VX, VY, VZ]] = pose.from_frame(p[[VX, VY, VZ]], vectors=True)
+    q[YAW] = np.mod(p[YAW] + pose.heading, np.pi)
+    return q
+
+
 def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx: float, cy: float,
                   config: PFConfig, kernels: Kernels, ground: NDArray | None = None,
-                  height: float | None = None) -> NDArray:
+                  height: float | None = None, pose: FramePose | None = None) -> NDArray:
     """Log-likelihood of a frame's lines for particles ``p`` (ground frame; ``ground`` the camera-from-ground
-    rotation, None for a level camera); ``height`` [m], when known, ties every bottom centre to the ground."""
+    rotation, None for a level camera; with a moving camera's ``pose``, the world); ``height`` [m], when
+    known, ties every bottom centre to the ground."""
+    if pose is not None:
+        p = in_frame(p, pose)
     hidden = -2.0 * config.sigma_px**2 * np.log(config.hidden_edge) if config.visibility else 0.0
     power = line_weight(len(obs.entries), config.line_correlation)
     x, y, z = p[X], p[Y], p[Z]
@@ -271,9 +317,10 @@ def _frame_loglik(p: NDArray, f: NDArray, obs: FrameLines, dims: Dimensions, cx:
 
 
 def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy: float, n: int,
-                   config: PFConfig, rng: np.random.Generator, ground: NDArray | None = None) -> NDArray:
+                   config: PFConfig, rng: np.random.Generator, ground: NDArray | None = None,
+                   pose: FramePose | None = None) -> NDArray:
     """Rows as :data:`X` ... :data:`YAW`; a mix of the bounds-uniform prior (ground frame) and a height-line
-    proposal (made in the camera frame, then turned into the ground frame)."""
+    proposal (made in the camera frame, then turned into the ground frame); with ``pose``, in the world."""
     bounds = np.array(config.bounds)
     lo, hi = bounds.T
     p = np.empty((7, n))
@@ -293,7 +340,7 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
         p[Y, :k] = np.clip((bottom[:, 1] - cy) * z / fk + 0.2 * rng.standard_normal(k), *bounds[1])
         if ground is not None:
             p[[X, Y, Z], :k] = ground.T @ p[[X, Y, Z], :k]
-    return p
+    return p if pose is None else from_frame(p, pose)
 
 
 def _draw_velocities(p: NDArray, config: PFConfig, rng: np.random.Generator) -> None:
@@ -368,7 +415,7 @@ def predict(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, floa
 
 def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, cy: float, config: PFConfig,
                     kernels: Kernels, rng: np.random.Generator, ground: NDArray | None = None,
-                    height: float | None = None) -> Cloud:
+                    height: float | None = None, pose: FramePose | None = None) -> Cloud:
     """Weight by the frame's lines in the largest powers that keep half the particles effective,
     resampling and roughening between the stages (adaptive tempering); each stage adds its
     normalising constant to ``log_z``."""
@@ -377,7 +424,7 @@ def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, 
     for stage in range(config.temper):
         if stage:
             cloud = roughened_resample(cloud, rng)
-        ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels, ground, height)
+        ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels, ground, height, pose)
         phi = 1.0 - done
         if stage < config.temper - 1 and effective_sample_size(cloud.log_w + phi * ll) < n / 2:
             lo_phi, hi_phi = 0.0, phi
@@ -395,13 +442,14 @@ def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, 
     return cloud
 
 
-def summarise(cloud: Cloud) -> Summary:
+def summarise(cloud: Cloud, pose: FramePose | None = None) -> Summary:
     """The frame's summary of the mode that holds the best particle: the cloud can keep a second
-    mode (another depth, the mirrored yaw) and its plain mean would fall between."""
+    mode (another depth, the mirrored yaw) and its plain mean would fall between.  With a moving
+    camera's ``pose`` the mode is judged by the depth in that frame."""
     p, fs, log_w, _ = cloud
     w = normalised_weights(log_w)
     i = int(np.argmax(w))
-    wl = w * _near(p, i)
+    wl = w * _near(p if pose is None else in_frame(p, pose), i)
     wl /= wl.sum()
     mean = p[:LINEAR] @ wl
     d = p[:LINEAR] - mean[:, None]
@@ -415,9 +463,11 @@ def summarise(cloud: Cloud) -> Summary:
 def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, cy: float,
             n: int, config: PFConfig, rng: np.random.Generator,
             kernels: Kernels, keep: int = 0, ground: NDArray | None = None,
-            height: float | None = None, keep_predictive: bool = False) -> ForwardPass:
+            height: float | None = None, keep_predictive: bool = False,
+            poses: tuple[FramePose, ...] | None = None) -> ForwardPass:
     """Filter one target through its frames (states in the ground frame of ``ground``, the
-    camera-from-ground rotation; None: a level camera, the camera frame).
+    camera-from-ground rotation; None: a level camera, the camera frame; with a moving camera's ``poses``,
+    one per frame, in their world: :mod:`popup.estimators.moving_camera`).
 
     ``f`` is a known focal length [px] or ``"walk"`` (a per-particle random
     walk, as in the paper).  ``keep`` > 0 also returns that many posterior
@@ -431,7 +481,8 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
     clouds = []
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
-    cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng, ground), fs, np.zeros(n))
+    cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng, ground,
+                                 None if poses is None else poses[first]), fs, np.zeros(n))
     mean = np.zeros((K, LINEAR))
     cov = np.zeros((K, LINEAR, LINEAR))
     yaw = np.zeros(K)
@@ -453,14 +504,15 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             if keep_predictive:
                 predictive.append((cloud.p.copy(), cloud.log_w.copy()))
             before = cloud.log_z
-            cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng, ground, height)
+            cloud = tempered_update(cloud, obs[k], dims, cx, cy, config, kernels, rng, ground, height,
+                                    None if poses is None else poses[k])
             frame_z[k] = cloud.log_z - before
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
                 cloud = roughened_resample(cloud, rng)
                 _draw_velocities(cloud.p, config, rng)
-        best[k], mean[k], cov[k], yaw[k], yaw_var[k], f_stats[k] = summarise(cloud)
+        best[k], mean[k], cov[k], yaw[k], yaw_var[k], f_stats[k] = summarise(cloud, None if poses is None else poses[k])
         if keep and len(obs[k].entries):
             draw = systematic_resample(cloud.log_w, rng)[:: max(n // keep, 1)]
             clouds.append(cloud.p[:, draw].copy())
@@ -511,11 +563,16 @@ def resolve_yaw(yaw: NDArray, velocity: NDArray, min_speed: float) -> NDArray:
 def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
                     config: PFConfig, rng: np.random.Generator,
                     kernels: Kernels, f_std: float = np.nan, ground: NDArray | None = None,
-                    height: float | None = None) -> TargetEstimate:
+                    height: float | None = None, motion: CameraMotion | None = None,
+                    model: str = MOVING, elasticity: float = 1.0) -> TargetEstimate:
     """States for one target's frames with a known (or per-particle, if None) focal length.
 
     ``ground`` is the camera-from-ground rotation (None: level camera) and ``height`` [m] the camera's
-    known height over the ground, if any.  States are bottom centres in the camera frame and the yaw
+    known height over the ground, if any; ``motion``, when the camera's motion is known, one entry per
+    frame (the filter then runs in its world, with the ``model`` of motion, ``moving`` or ``parked``);
+    ``elasticity`` is how far the depth follows f (``d log z / d log f``: 1 but for a parked car whose
+    parallax pins it, :func:`parallax_focal_search`), so how much of f's std goes into it.
+    States are bottom centres in the camera frame and the yaw
     about the ground normal (:mod:`popup.geometry`); ``ground_y`` is each frame's ground-frame depth of
     the bottom centre below the camera [m] (the camera height it implies) and ``ground_y_std`` its std.
     """
@@ -524,27 +581,27 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
         return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool),
                               np.full(K, np.nan), np.full(K, np.nan))
     times = np.array([o.time for o in obs])
-    fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, config, rng,
-                 kernels, ground=ground, height=height)
+    run = config.parked() if model == PARKED else config
+    fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, run, rng,
+                 kernels, ground=ground, height=height, poses=None if motion is None else frame_poses(motion))
+    if config.smoother:
+        m, P, yaw, yv = rts_smooth(fp, times, run)
+        pos, vel, pos_cov = m[:, :3], m[:, 3:LINEAR], P[:, :3, :3]
+    else:
+        pos, vel, pos_cov = fp.argmax[:, :3], fp.argmax[:, 3:LINEAR], fp.cov[:, :3, :3]
+        yaw, yv = fp.argmax[:, YAW], fp.yaw_var
+    if motion is not None:
+        # The filter's world -> each frame's ground frame.
+        pos, vel = states_in_frames(pos, motion), states_in_frames(vel, motion, vectors=True)
+        pos_cov, yaw = covariances_in_frames(pos_cov, motion), yaw - motion.heading
     states = np.zeros((K, 5))
     std = np.zeros((K, 5))
-    if config.smoother:
-        m, P, yaw, yv = rts_smooth(fp, times, config)
-        states[:, :3] = m[:, :3]
-        pos_cov = P[:, :3, :3]
-        std[:, :3] = np.sqrt(np.maximum(np.diagonal(P, axis1=1, axis2=2)[:, :3], 0.0))
-        velocity = m[:, [VX, VZ]]
-        states[:, 3] = yaw
-        std[:, 3] = np.sqrt(yv)
-    else:
-        states[:, :3] = fp.argmax[:, :3]
-        pos_cov = fp.cov[:, :3, :3]
-        std[:, :3] = np.sqrt(np.maximum(np.diagonal(fp.cov, axis1=1, axis2=2)[:, :3], 0.0))
-        velocity = fp.argmax[:, [VX, VZ]]
-        states[:, 3] = fp.argmax[:, YAW]
-        std[:, 3] = np.sqrt(fp.yaw_var)
+    states[:, :3] = pos
+    std[:, :3] = np.sqrt(np.maximum(np.diagonal(pos_cov, axis1=1, axis2=2), 0.0))
+    states[:, 3] = yaw
+    std[:, 3] = np.sqrt(yv)
     if config.yaw_from_motion and config.motion == "cv":
-        states[:, 3] = resolve_yaw(states[:, 3], velocity, config.min_speed)
+        states[:, 3] = resolve_yaw(states[:, 3], vel[:, [0, 2]], config.min_speed)
     states[:, 3] = np.mod(states[:, 3] + np.pi, 2 * np.pi) - np.pi
     ground_y, ground_y_std = states[:, 1].copy(), std[:, 1].copy()
     if ground is not None:
@@ -561,11 +618,31 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
             # A box of known size at a fixed place in the image is as deep as f is long, and no further
             # right or down (x = z (u - cx) / f): f's uncertainty goes into the camera-frame depth alone
             # (measured: a 10% longer f with the depth scaled moves the corners of a car 20 m away by
-            # 2 px; with x, y, z all scaled, as before, by 18 px).
-            std[:, 2] = np.hypot(std[:, 2], states[:, 2] * f_std / f)
+            # 2 px; with x, y, z all scaled, as before, by 18 px), less where parallax pins the depth.
+            spread = elasticity * states[:, 2] * f_std / f
+            std[:, 2] = np.hypot(std[:, 2], spread)
             normal_z = 0.0 if ground is None else float(ground[2, 1])  # the ground normal's depth component
-            ground_y_std = np.hypot(ground_y_std, normal_z * states[:, 2] * f_std / f)
-    return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std, fp)
+            ground_y_std = np.hypot(ground_y_std, normal_z * spread)
+    return TargetEstimate(states, std, np.ones(K, dtype=bool), ground_y, ground_y_std, fp, model,
+                          depth_elasticity=elasticity)
+
+
+def estimate_motion_model(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
+                          config: PFConfig, seed: list[int], kernels: Kernels, f_std: float,
+                          ground: NDArray | None, height: float | None, motion: CameraMotion,
+                          elasticity: float = 1.0) -> TargetEstimate:
+    """One target under a camera of known ``motion``, filtered ``moving`` and ``parked`` (each seeded
+    ``seed``; ``elasticity``, the parked depth's ``d log z / d log f``); the parked estimate when its
+    evidence beats the moving one's by ``parked_prior_nats``."""
+    runs = {model: estimate_target(obs, dims, f, cx, cy, config, np.random.default_rng(seed), kernels, f_std,
+                                   ground, height, motion, model, elasticity if model == PARKED else 1.0)
+            for model in (MOVING, PARKED)}
+    moving, parked = runs[MOVING], runs[PARKED]
+    if moving.forward_pass is None or parked.forward_pass is None:
+        return moving
+    odds = parked.forward_pass.log_evidence - moving.forward_pass.log_evidence
+    best = parked if odds > config.parked_prior_nats else moving
+    return best._replace(parked_log_odds=float(odds))
 
 
 def depth_scaled(p: NDArray, a: float, ground: NDArray | None) -> NDArray:
@@ -663,20 +740,75 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
         frames.append(line_weight(len(bf), config.frame_correlation) * bf)
         progress(1)
     per_frame = np.concatenate(frames)  # (frames, grid)
-    log_bf = per_frame.sum(axis=0)
-    fine = np.geomspace(lo, hi, 400)
-    u = np.log(fine)
-    log_post = np.interp(u, np.log(grid), log_bf)  # log-uniform prior: flat in log f
-    post = np.exp(log_post - log_post.max())
-    post /= post.sum()
-    u_best = float(u @ post)
-    f_best = float(np.exp(u_best))
-    f_std = float(np.sqrt(((fine - f_best) ** 2) @ post))
-    var_u = float(((u - u_best) ** 2) @ post)
+    f_best, f_std, var_u, fine, log_post = _log_uniform_posterior(grid, per_frame.sum(axis=0))
+    u_best = float(np.log(f_best))
     slopes = np.array([np.interp(u_best, np.log(grid), np.gradient(row, np.log(grid))) for row in per_frame])
     sandwich = var_u * float(np.sqrt(np.sum(slopes**2)))  # sqrt(J) / H in log f
     # Never wider than the prior itself: f lies within the bounds whatever the frames' disagreement.
     return f_best, min(max(f_std, f_best * sandwich), focal_prior_std()), fine, log_post
+
+
+def _log_uniform_posterior(grid: NDArray, log_lik: NDArray) -> tuple[float, float, float, NDArray, NDArray]:
+    """f's posterior under the log-uniform prior over the paper's bounds from its log-likelihood at ``grid``
+    [px] (interpolated in log f): its mean [px] (the exponential of the mean log f), std [px], the variance
+    of log f, and the fine grid [px] with its log posterior."""
+    lo, hi = BOUNDS[4]
+    fine = np.geomspace(lo, hi, 400)
+    u = np.log(fine)
+    log_post = np.interp(u, np.log(grid), log_lik)  # log-uniform prior: flat in log f
+    post = np.exp(log_post - log_post.max())
+    post /= post.sum()
+    u_best = float(u @ post)
+    f_best = float(np.exp(u_best))
+    return (f_best, float(np.sqrt(((fine - f_best) ** 2) @ post)), float(((u - u_best) ** 2) @ post), fine,
+            log_post)
+
+
+class ParallaxSearch(NamedTuple):
+    """:func:`parallax_focal_search`'s answer: f and its std [px], the fine grid [px] with its log posterior,
+    and each parked target's depth elasticity ``d log z / d log f`` (by target index)."""
+
+    f: float
+    f_std: float
+    grid: NDArray[np.float64]
+    log_posterior: NDArray[np.float64]
+    elasticity: dict[int, float]
+
+
+def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]], cx: float, cy: float,
+                          config: PFConfig, seed: int, kernels: Kernels, ground: NDArray | None,
+                          motion: CameraMotion, progress: Callable[[int], None] = _no_progress) -> ParallaxSearch:
+    """Shared focal length [px] from the vehicles that stand still under a camera of known motion.
+
+    A parked car's depth follows from how its image grows as the camera drives a known distance towards
+    it, whatever f, and its size in the image then says f: the depth scale that trades freely against f
+    in :func:`focal_search` is pinned, as firmly as the parallax is seen.  Each parked target ``(index,
+    lines, dimensions)`` is filtered in the world at every f of a grid over the paper's bounds (common
+    random numbers, seeded ``[seed, index, 2]``); its log evidences, discounted for its frames' correlation
+    as :func:`focal_search` does, are added.  How far its depth follows f under that posterior (its
+    *elasticity*, the posterior-weighted slope of log depth on log f: 1 without parallax, 0 where the
+    parallax alone fixes it) is what f's uncertainty leaves in its depth.
+    Measured on kitti-0001 (three parked cars, true f 721.5 px): 726.6 +- 68.9 px, against the camera
+    frame's 700.8 +- 130.6."""
+    lo, hi = BOUNDS[4]
+    grid = np.geomspace(lo, hi, config.parallax_grid)
+    total = np.zeros(len(grid))
+    log_depth = {}
+    search = config._replace(particles=config.search_particles)
+    for i, obs, dims in parked:
+        runs = [estimate_target(obs, dims, float(f), cx, cy, search, np.random.default_rng([seed, i, 2]), kernels,
+                                0.0, ground, None, motion, PARKED) for f in grid]
+        row = np.array([e.forward_pass.log_evidence for e in runs])  # type: ignore[union-attr]
+        total += line_weight(sum(len(o.entries) > 0 for o in obs), config.frame_correlation) * row
+        log_depth[i] = np.log(np.maximum([np.median(e.states[:, 2]) for e in runs], 1e-3))
+        progress(len(grid))
+    f_best, f_std, _, fine, log_post = _log_uniform_posterior(grid, total)
+    w = np.exp(total - total.max())
+    w /= w.sum()
+    u = np.log(grid) - np.log(grid) @ w
+    var_u = max(float((u**2) @ w), 1e-12)
+    elasticity = {i: float(np.clip(((lz - lz @ w) * u) @ w / var_u, 0.0, 1.0)) for i, lz in log_depth.items()}
+    return ParallaxSearch(f_best, min(f_std, focal_prior_std()), fine, log_post, elasticity)
 
 
 def focal_prior_std() -> float:
@@ -859,6 +991,7 @@ class VideoEstimate(NamedTuple):
     targets: list[TargetEstimate]
     camera: CameraEstimate
     search: GroundSearch | None  # the ground search's scores, None when nothing was searched
+    motion: CameraMotion | None = None  # the camera's known motion the targets were filtered under
 
 
 def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
@@ -880,12 +1013,14 @@ def _searches_ground(config: PFConfig, usable: int, pitch: float | None, roll: f
 
 
 def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pitch: float | None = None,
-                roll: float | None = None, height: float | None = None) -> int:
+                roll: float | None = None, height: float | None = None, moving: bool = False) -> int:
     """How many single-target filter runs :func:`estimate_video` makes for ``targets`` targets, ``usable``
     of them with lines (given what the user knows of the camera), for its ``progress``: the ground
     search's attitudes times the usable targets, the focal search's one per usable target, each target
-    once, and once more when their shared height ties them."""
-    runs = targets
+    once, and once more when their shared height ties them; each target twice (both motion models) when
+    the camera's motion is known (``moving``)."""
+    per_target = 2 if moving else 1
+    runs = per_target * targets
     if _searches_ground(config, usable, pitch, roll):
         attitudes = 0
         if pitch is None:
@@ -896,22 +1031,29 @@ def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pi
         runs += attitudes * usable
     if f is None and config.shared_focal and usable:
         runs += usable
+        if moving:  # upper bounds: the parallax search when some targets are parked, and the targets again
+            runs += config.parallax_grid * usable + per_target * targets
     shared_ground = config.shared_ground or pitch is not None or roll is not None
     if height is None and shared_ground and config.shared_height and usable >= 2:
-        runs += targets  # an upper bound: the tie is skipped when the implied height is not above min_height
+        # An upper bound: the tie is skipped when the implied height is not above min_height.
+        runs += per_target * targets
     return runs
 
 
 def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
                    roll: float | None = None, height: float | None = None,
+                   world_from_camera: NDArray | None = None,
                    progress: Callable[[int], None] = _no_progress) -> VideoEstimate:
     """Every target of one video with the camera they share: the ground attitude (unless given, or
     ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
     ``shared_focal`` is off: per particle), then each target (seeded ``[seed, i]``).
 
     ``observations`` lists each target's lines by frame and dimensions (targets without lines get no
-    estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera.
+    estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera, and
+    ``world_from_camera`` ``(K, 4, 4)``, one per frame, its poses when it moves and they are known: then
+    each target is filtered in the world, both moving and parked (:func:`estimate_motion_model`; the ground
+    and focal searches stay in the camera frame).
     ``progress(n)`` is called as each ``n`` single-target filter runs finish (:func:`filter_runs`
     counts them).
     """
@@ -933,15 +1075,32 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     if f is None and config.shared_focal and usable:
         f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground, progress)
 
+    motion = None
+    elasticity: dict[int, float] = {}  # the parked targets' d log z / d log f, once the parallax search ran
+    if world_from_camera is not None:
+        motion = camera_motion(world_from_camera, np.eye(3) if ground is None else ground)
+
     def each_target(cfg: PFConfig, h: float | None) -> list[TargetEstimate]:
         out = []
         for i, (obs, dims) in enumerate(observations):
-            out.append(estimate_target(obs, dims, f_use, cx, cy, cfg, np.random.default_rng([seed, i]), kernels,
-                                       f_std, ground, h))
-            progress(1)
+            if motion is None:
+                out.append(estimate_target(obs, dims, f_use, cx, cy, cfg, np.random.default_rng([seed, i]),
+                                           kernels, f_std, ground, h))
+                progress(1)
+            else:
+                out.append(estimate_motion_model(obs, dims, f_use, cx, cy, cfg, [seed, i], kernels, f_std,
+                                                 ground, h, motion, elasticity.get(i, 1.0)))
+                progress(2)
         return out
 
     targets = each_target(config, height)
+    if motion is not None and f is None and config.shared_focal:
+        parked = [(i, obs, dims) for i, ((obs, dims), e) in enumerate(zip(observations, targets)) if e.motion == PARKED]
+        if parked:
+            # Parked cars under a known motion pin f better than any camera-frame search: every target again at it.
+            found = parallax_focal_search(parked, cx, cy, config, seed, kernels, ground, motion, progress)
+            f_use, f_std, elasticity = found.f, found.f_std, found.elasticity
+            targets = each_target(config, height)
     h, h_std = (float(height), 0.0) if height is not None else camera_height(targets)
     if (height is None and ground is not None and config.shared_height
             and sum(e.ok.any() for e in targets) >= 2 and np.isfinite(h) and h > config.min_height):
@@ -950,4 +1109,4 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         targets = each_target(tied, h)
     modelled = ground is not None and (search is not None or pitch is not None or roll is not None)
     plane = CameraGround(pitch_, p_std, roll_, r_std, h, h_std, attitude) if modelled else None
-    return VideoEstimate(targets, CameraEstimate(f_use, f_std, plane), search)
+    return VideoEstimate(targets, CameraEstimate(f_use, f_std, plane), search, motion)

@@ -19,7 +19,11 @@ no further right or down, so its camera-frame depth is multiplied by ``f_k / f``
 the ground frame of the tracks' :class:`~popup.tracks.CameraGround` (the samples are drawn under its
 attitude and turned into the camera frame); the scene builder draws each sample's static camera
 attitude from that estimate (:mod:`popup.scene_builder.builder`), or, for tracks without a ground,
-fits it to the sample's boxes.
+fits it to the sample's boxes.  When the camera's motion was known (:attr:`TracksPosterior.camera_motion
+<popup.tracks.TracksPosterior>`), the summaries are in the filter's world and each sampled frame is moved
+into that frame's ground frame; a parked track is sampled under the parked transition, and its depth
+follows ``f_k`` only as far as its parallax leaves it free (``(f_k / f) ** depth_elasticity``,
+:class:`~popup.tracks.FilterSummary`).
 :func:`joint_samples` is the entry point.
 """
 
@@ -30,16 +34,20 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..tracks import FilterSummary, Tracks
+from ..tracks import PARKED, FilterSummary, Tracks
+from .moving_camera import states_in_frames
 from .pf import LINEAR, ForwardPass, PFConfig, rts_smooth, transition
 
-TRANSITION_FIELDS = ("motion", "accel_sigma", "vertical_accel_sigma", "walk_sigma", "y_sigma", "yaw_sigma")
+TRANSITION_FIELDS = ("motion", "accel_sigma", "vertical_accel_sigma", "walk_sigma", "y_sigma", "yaw_sigma",
+                     "parked_accel_sigma", "parked_yaw_sigma")
 """The :class:`~popup.estimators.pf.PFConfig` fields the transition (and so the sampler) depends on."""
 
 
-def motion_config(params: dict) -> PFConfig:
-    """The transition's configuration from a ``tracks.json`` posterior block's ``transition`` (defaults elsewhere)."""
-    return PFConfig(**{k: params[k] for k in TRANSITION_FIELDS if k in params})
+def motion_config(params: dict, summary: FilterSummary | None = None) -> PFConfig:
+    """The transition's configuration from a ``tracks.json`` posterior block's ``transition`` (defaults
+    elsewhere), for the motion model ``summary`` was filtered with."""
+    config = PFConfig(**{k: params[k] for k in TRANSITION_FIELDS if k in params})
+    return config.parked() if summary is not None and summary.motion == PARKED else config
 
 
 def summary_of(fp: ForwardPass, times: NDArray) -> FilterSummary:
@@ -109,7 +117,6 @@ def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSam
     post = tracks.posterior
     if post is None:
         return JointSamples({}, np.full(n, tracks.camera.f), seed)
-    config = motion_config(post.transition)
     f = float(post.f) if post.f is not None else float(tracks.camera.f)
     f_std = float(post.f_std) if np.isfinite(post.f_std) else 0.0
     f_k = f + f_std * np.random.default_rng([seed, batch, 0]).standard_normal(n)
@@ -118,16 +125,20 @@ def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSam
     for i, tr in enumerate(tracks.tracks):
         if tr.posterior is None:
             continue
+        config = motion_config(post.transition, tr.posterior)
         x, yaw = sample_trajectories(tr.posterior, config, n, np.random.default_rng([seed, batch, 1, i]))
         _, _, yaw_s, _ = smoothed(tr.posterior, config)
         states = np.full((n, len(tr.frames), 5), np.nan)
         pose = tr.has_pose
         pos = x[:, :, :3]
+        if post.camera_motion is not None:
+            pos = states_in_frames(pos, post.camera_motion)  # the filter's world -> each frame's ground frame
         if tracks.ground is not None:
             # The filter ran in the ground frame (FilterSummary); states are in the camera frame.
             pos = pos @ tracks.ground.camera_from_ground.T
-        # A box of known size at a fixed place in the image is as deep as f is long, no further right or down.
-        pos[:, :, 2] *= (f_k / f)[:, None]
+        # A box of known size at a fixed place in the image is as deep as f is long, no further right or
+        # down; a parked car under a known motion less so, as far as its parallax pins the depth.
+        pos[:, :, 2] *= ((f_k / f) ** tr.posterior.depth_elasticity)[:, None]
         states[:, :, :3] = pos
         # The axial deviation (mod pi, about 0) on top of the track's resolved yaw.
         dev = np.mod(yaw - yaw_s + np.pi / 2, np.pi) - np.pi / 2

@@ -22,6 +22,7 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
+from ..poses import EgoPoses
 from ..tracks import (
     FRONT_ANSWERS,
     OK,
@@ -30,6 +31,7 @@ from ..tracks import (
     UNOBSERVED,
     WITH_POSE,
     CameraGround,
+    CameraMotion,
     FilterSummary,
     Track,
     Tracks,
@@ -55,8 +57,11 @@ class Reconstruction(NamedTuple):
                f"{len(c.dropped_lines)} of {c.lines_total} lines"]
         for t in self.tracks.tracks:
             counts = {s: t.status.count(s) for s in (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED) if s in t.status}
+            p = t.posterior
+            motion = "" if p is None or p.parked_log_odds is None else (
+                f"; {p.motion} (parked {p.parked_log_odds:+.1f} nats against moving)")
             out.append(f"{t.target}: {counts.get(OK, 0)} of {len(t.status)} frames from their lines"
-                       + "".join(f", {n} {s}" for s, n in counts.items() if s != OK))
+                       + "".join(f", {n} {s}" for s, n in counts.items() if s != OK) + motion)
         post = self.tracks.posterior
         f_std = f" +- {post.f_std:.1f}" if post is not None and np.isfinite(post.f_std) and post.f_std > 0 else ""
         out.append(f"focal length: {self.tracks.camera.f:.1f}{f_std} px")
@@ -80,6 +85,8 @@ def save_reconstruction(result: Reconstruction, annotations: Path, out: Path) ->
     """Write ``out/tracks.json`` (naming its annotations, relative to it) and ``out/filtering.json``."""
     out.mkdir(parents=True, exist_ok=True)
     params = {**result.tracks.params, "annotations": os.path.relpath(Path(annotations).resolve(), out.resolve())}
+    if "ego_poses" in params:
+        params["ego_poses"] = os.path.relpath(params["ego_poses"], out.resolve())
     save_tracks(result.tracks._replace(params=params), out / "tracks.json")
     write_json(out / "filtering.json", result.filtering.to_json())
     return out / "tracks.json", out / "filtering.json"
@@ -100,6 +107,7 @@ class Problem(NamedTuple):
     kernels: Kernels
     progress: bool
     known: CameraSpec | None = None  # what the annotations know of the camera's pose over the ground
+    world_from_camera: NDArray | None = None  # (K, 4, 4) a moving camera's known poses, one per frame
 
 
 class Estimates(NamedTuple):
@@ -111,6 +119,7 @@ class Estimates(NamedTuple):
     f_std: float
     summaries: list[FilterSummary | None] | None = None
     ground: CameraGround | None = None  # the shared ground, where the estimator models one
+    motion: CameraMotion | None = None  # the camera's known motion the summaries' world follows
 
 
 def _baseline(problem: Problem, cfg: BaselineConfig) -> Estimates:
@@ -148,15 +157,17 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
     known = problem.known or CameraSpec(problem.f, problem.cx, problem.cy)
     obs = [(o, t.dimensions) for t, o in problem.observations]
     usable = sum(any(len(o.entries) for o in lines) for lines, _ in obs)
-    total = filter_runs(cfg, len(obs), usable, problem.f, known.pitch, known.roll, known.height)
+    moving = problem.world_from_camera is not None
+    total = filter_runs(cfg, len(obs), usable, problem.f, known.pitch, known.roll, known.height, moving)
     with _progress(total, problem.progress, "pf (ground, focal length, targets)", unit="filter") as bar:
         video = estimate_video(obs, problem.f, problem.cx, problem.cy, cfg, problem.seed, problem.kernels,
-                               pitch=known.pitch, roll=known.roll, height=known.height, progress=bar.update)
+                               pitch=known.pitch, roll=known.roll, height=known.height,
+                               world_from_camera=problem.world_from_camera, progress=bar.update)
         bar.update(total - bar.n)  # the height tie's runs, when its targets did not need it
     out = [(e.states, e.std, e.ok) for e in video.targets]
     f_use, f_std = video.camera.f, video.camera.f_std
     summaries = [_summary(o, e, f_use, cfg) for o, e in zip(problem.observations, video.targets)]
-    return Estimates(out, f_use, f_std, summaries, _ground(video, known))
+    return Estimates(out, f_use, f_std, summaries, _ground(video, known), video.motion)
 
 
 def _ground(video: VideoEstimate, known: CameraSpec) -> CameraGround | None:
@@ -172,7 +183,8 @@ def _summary(obs: tuple[Target, list[FrameLines]], est: TargetEstimate, f: float
     ground frame).  Only for the smoothed model with one shared f, which the samples are exact for."""
     if not cfg.smoother or f is None or est.forward_pass is None or not est.ok.any():
         return None
-    return summary_of(est.forward_pass, np.array([o.time for o in obs[1]]))
+    return summary_of(est.forward_pass, np.array([o.time for o in obs[1]]))._replace(
+        motion=est.motion, parked_log_odds=est.parked_log_odds, depth_elasticity=est.depth_elasticity)
 
 
 class Estimator(NamedTuple):
@@ -213,20 +225,29 @@ def method_config(method: str, options: Any = None, *, window: int | None = None
 
 def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = None, particles: int | None = None,
                 seed: int = 0, engine: str = "auto", progress: bool = True,
-                options: PFConfig | PaperPFConfig | BaselineConfig | None = None) -> Reconstruction:
+                options: PFConfig | PaperPFConfig | BaselineConfig | None = None,
+                ego_poses: EgoPoses | None = None) -> Reconstruction:
     """Filter outliers and estimate every target's per-frame state with ``method``.
 
     ``options`` (of the method's config type) overrides its configuration (the evaluation's ablations);
-    ``particles`` and ``window`` (paper-pf), when given, override its fields.
+    ``particles`` and ``window`` (paper-pf), when given, override its fields.  ``ego_poses``, a moving
+    camera's poses at every frame of the video, let ``pf`` filter in the world (vehicles that stand still
+    filtered as parked: :func:`~popup.estimators.pf.estimate_motion_model`); the tracks stay in the camera
+    frame.
     """
     cfg = method_config(method, options, window=window, particles=particles)
+    if ego_poses is not None and method != "pf":
+        raise InputError(None, "--ego-poses", f"only --method pf filters with the camera's poses, not {method}")
     ann = undistorted(ann)
     clean, report = filter_outliers(ann)
     W, H = ann.video.image_size
     problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
-                      ann.camera.cy, seed, kernels(engine), progress, ann.camera)
+                      ann.camera.cy, seed, kernels(engine), progress, ann.camera,
+                      None if ego_poses is None else poses_at(ego_poses, [fr.index for fr in ann.video.frames]))
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
+    if ego_poses is not None:
+        params["ego_poses"] = str(Path(ego_poses.path).resolve())
 
     tracks = []
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
@@ -256,9 +277,19 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     posterior = None
     if any(s is not None for s in summaries) and est.f is not None:
         posterior = TracksPosterior(float(est.f), float(est.f_std),
-                                    {k: getattr(cfg, k) for k in TRANSITION_FIELDS})
+                                    {k: getattr(cfg, k) for k in TRANSITION_FIELDS}, est.motion)
     return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior, ground=est.ground),
                           report)
+
+
+def poses_at(poses: EgoPoses, frames: list[int]) -> NDArray[np.float64]:
+    """The camera's pose ``(K, 4, 4)`` at each video frame, which ``poses`` must hold."""
+    index = {int(f): i for i, f in enumerate(poses.frames)}
+    missing = [f for f in frames if f not in index]
+    if missing:
+        raise InputError(poses.path, "", f"poses cover frames {poses.frames.min()}..{poses.frames.max()}, the "
+                                         f"annotations need frame {missing[0]}")
+    return poses.world_from_camera[[index[f] for f in frames]]
 
 
 def honest_status(estimated: NDArray[np.bool_], lines_used: NDArray[np.int64]) -> NDArray[np.str_]:

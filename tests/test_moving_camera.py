@@ -1,0 +1,186 @@
+"""A moving camera with known poses (popup reconstruct --ego-poses): the filter's world, the parked model,
+f from the parked cars' parallax, and what the tracks file keeps of it.
+
+The scene: a camera driving at 10 m/s along its optical axis, turning left at 2 deg/s, past a car parked
+50 m ahead on the right, and a car 20 m ahead driving away at 14 m/s in the next lane; 7 frames at 2 fps,
+a simulated crowd of the paper's noise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popup.cli import main
+from popup.estimators.moving_camera import FramePose, camera_motion, frame_poses, heading_rotation
+from popup.estimators.pf import PFConfig, from_frame, in_frame
+from popup.estimators.posterior import joint_samples
+from popup.estimators.reconstruct import reconstruct
+from popup.geometry import Camera, Dimensions, homogeneous
+from popup.poses import EgoPoses, write_pose_csv
+from popup.study.crowd import CrowdModel, simulate_crowd
+from popup.tracks import MOVING, OK, PARKED, Track, Tracks, load_tracks, save_tracks
+
+CAMERA = Camera(f=720.0, cx=620.0, cy=180.0, width=1242, height=375)
+TIMES = np.arange(0.0, 3.01, 0.5)
+SPEED, TURN = 10.0, math.radians(2.0)  # the camera's [m/s] and [rad/s], turning left
+PARKED_AT = np.array([-3.5, 1.6, 38.0])  # camera 0's frame [m]
+FAST = PFConfig(particles=6000, search_particles=4000, ground_particles=1500, fine_particles=1500)
+
+
+def _camera_poses() -> np.ndarray:
+    """Camera-to-camera-0 transforms ``(K, 4, 4)``: forward along z, turning left (camera x towards +z)."""
+    heading = -TURN * TIMES  # a left turn brings the optical axis towards -x: a negative yaw-sense turn
+    rot = heading_rotation(heading)
+    # Integrate the path: each step along the current optical axis.
+    forward = rot[:, :, 2]
+    step = np.diff(TIMES, prepend=0.0)[:, None] * SPEED * forward
+    return homogeneous(rot, np.cumsum(step, axis=0))
+
+
+def _truth(poses: np.ndarray) -> Tracks:
+    """Both cars in each frame's camera frame (a level camera: ground frame = camera frame)."""
+    n = len(TIMES)
+    ahead = np.column_stack([np.full(n, 3.5), np.full(n, 1.6), 20.0 + 14.0 * TIMES])  # driving away along +z
+    world = {"parked": (Dimensions(4.2, 1.8, 1.5), np.tile(PARKED_AT, (n, 1)), np.full(n, 1.6)),
+             "moving": (Dimensions(4.5, 1.8, 1.5), ahead, np.full(n, -math.pi / 2))}
+    tracks = []
+    for name, (dims, p_world, yaw_world) in world.items():
+        inv = np.linalg.inv(poses)
+        p_cam = np.einsum("kij,kj->ki", inv[:, :3, :3], p_world) + inv[:, :3, 3]
+        heading = np.arctan2(poses[:, 0, 2], poses[:, 0, 0])
+        states = np.column_stack([p_cam, yaw_world - heading, np.full(len(TIMES), CAMERA.f)])
+        tracks.append(Track(name, dims, np.arange(len(TIMES), dtype=np.int64) * 5, TIMES, states,
+                            np.zeros_like(states), (OK,) * len(TIMES), np.zeros(len(TIMES), dtype=np.int64)))
+    return Tracks("truth", {}, CAMERA, tuple(tracks), format="popup.truth/1")
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    poses = _camera_poses()
+    truth = _truth(poses)
+    ann = simulate_crowd(truth, (CAMERA.width, CAMERA.height), model=replace(CrowdModel.paper(), workers=8), seed=3)
+    ego = EgoPoses(truth.tracks[0].frames, poses, Path("drive.csv"))
+    with_ego = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego).tracks
+    without = reconstruct(ann, "pf", progress=False, options=FAST).tracks
+    return truth, ann, ego, with_ego, without
+
+
+def test_a_frame_pose_moves_points_and_yaw_as_the_camera_poses_do():
+    poses = _camera_poses()
+    motion = camera_motion(poses, np.eye(3))
+    np.testing.assert_allclose(motion.heading, -TURN * TIMES, atol=1e-12)
+    rng = np.random.default_rng(0)
+    p = np.vstack([rng.normal(0, 20, (3, 50)), rng.normal(0, 5, (3, 50)), rng.uniform(0, np.pi, 50)])
+    for k, pose in enumerate(frame_poses(motion)):
+        q = in_frame(p, pose)
+        inv = np.linalg.inv(poses[k])
+        np.testing.assert_allclose(q[:3], inv[:3, :3] @ p[:3] + inv[:3, 3:], atol=1e-9)
+        # A box's heading (cos yaw, 0, -sin yaw) turns with the camera.
+        heading = np.stack([np.cos(p[6]), np.zeros(50), -np.sin(p[6])])
+        turned = inv[:3, :3] @ heading
+        np.testing.assert_allclose(np.mod(np.arctan2(-turned[2], turned[0]), np.pi), q[6], atol=1e-9)
+        np.testing.assert_allclose(from_frame(q, pose), p, atol=1e-9)
+
+
+def test_a_pitched_mount_moves_in_its_ground_frame():
+    """A camera pitched 10 deg down driving straight: its ground frame moves along the ground, not along
+    the optical axis."""
+    from popup.geometry import camera_from_ground_rotation
+
+    g = camera_from_ground_rotation(math.radians(10.0), 0.0)
+    forward = g @ np.array([0.0, 0.0, 1.0])  # the ground's forward in camera coordinates
+    poses = homogeneous(np.repeat(np.eye(3)[None], 3, 0), np.outer([0.0, 5.0, 10.0], forward))
+    motion = camera_motion(poses, g)
+    np.testing.assert_allclose(motion.position, [[0, 0, 0], [0, 0, 5], [0, 0, 10]], atol=1e-12)
+    np.testing.assert_allclose(motion.heading, 0.0, atol=1e-12)
+    assert isinstance(frame_poses(motion)[1], FramePose)
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_the_parked_car_is_found_parked_and_the_moving_one_moving(drive):
+    _, _, _, tracks, _ = drive
+    models = {t.target: t.posterior.motion for t in tracks.tracks}
+    assert models == {"parked": PARKED, "moving": MOVING}
+    odds = {t.target: t.posterior.parked_log_odds for t in tracks.tracks}
+    assert odds["parked"] > FAST.parked_prior_nats and odds["moving"] < -50.0
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_known_motion_pins_the_parked_cars_depth_and_f(drive):
+    truth, _, _, tracks, without = drive
+    t_true, t_ego, t_cam = (x.by_target()["parked"] for x in (truth, tracks, without))
+    err_ego = np.linalg.norm(t_ego.states[:, :3] - t_true.states[:, :3], axis=1)
+    err_cam = np.linalg.norm(t_cam.states[:, :3] - t_true.states[:, :3], axis=1)
+    # Measured (crowd seeds 3 / 4): median 1.19 / 0.64 m with the poses, 1.85 / 1.72 m without; the depth's
+    # std at 38 m 1.7 / 1.8 m against 5.7 / 6.4; f 767 +- 76 / 732 +- 80 px against 791 +- 97 / 761 +- 106.
+    assert np.median(err_ego) < 0.8 * np.median(err_cam)
+    assert abs(t_ego.states[0, 2] - t_true.states[0, 2]) < 2.0 * t_ego.std[0, 2]
+    assert t_ego.std[0, 2] < 0.5 * t_cam.std[0, 2]
+    post = tracks.posterior
+    assert abs(post.f - CAMERA.f) < 2.0 * post.f_std and post.f_std < 0.9 * without.posterior.f_std
+    # One car 38 m away pins f only in part: its depth follows f part of the way.
+    assert 0.1 < t_ego.posterior.depth_elasticity < 0.9
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_the_moving_car_keeps_its_heading_from_its_world_motion(drive):
+    truth, _, _, tracks, _ = drive
+    est, true = tracks.by_target()["moving"], truth.by_target()["moving"]
+    d = np.abs(np.angle(np.exp(1j * (est.states[:, 3] - true.states[:, 3]))))
+    assert np.degrees(np.median(d)) < 10.0
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_the_motion_round_trips_through_the_tracks_file(drive, tmp_path):
+    _, _, _, tracks, _ = drive
+    save_tracks(tracks, tmp_path / "tracks.json")
+    again = load_tracks(tmp_path / "tracks.json")
+    np.testing.assert_array_equal(again.posterior.camera_motion.heading, tracks.posterior.camera_motion.heading)
+    np.testing.assert_array_equal(again.posterior.camera_motion.position, tracks.posterior.camera_motion.position)
+    assert [t.posterior.motion for t in again.tracks] == [t.posterior.motion for t in tracks.tracks]
+    doc = json.loads((tmp_path / "tracks.json").read_text())
+    doc["tracks"][0]["posterior"]["motion"] = "flying"
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(Exception, match=r"tracks\[0\]\.posterior\.motion.*parked"):
+        load_tracks(tmp_path / "bad.json")
+    doc = json.loads((tmp_path / "tracks.json").read_text())
+    doc["posterior"]["camera_motion"]["heading"] = doc["posterior"]["camera_motion"]["heading"][:3]
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(Exception, match=r"camera_motion\.heading.*one per frame"):
+        load_tracks(tmp_path / "bad.json")
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_samples_of_a_parked_car_centre_on_its_track(drive):
+    _, _, _, tracks, _ = drive
+    s = joint_samples(tracks, 400, seed=0)
+    tr = tracks.by_target()["parked"]
+    x = s.states["parked"][:, :, :3]
+    # The samples' mean is the track (smoothed, turned into each frame) to 4 standard errors, and their
+    # spread its std to 15% (400 draws: a std's standard error is 3.5%).
+    np.testing.assert_array_less(np.abs(x.mean(axis=0) - tr.states[:, :3]), 4 * tr.std[:, :3] / np.sqrt(400) + 1e-6)
+    np.testing.assert_allclose(x.std(axis=0), tr.std[:, :3], rtol=0.15)
+
+
+@pytest.mark.slow  # the drive reconstructed twice (15 s)
+def test_reconstruct_cli_takes_the_poses_and_refuses_ones_that_miss_a_frame(drive, tmp_path, capsys):
+    from popup.annotations import save_annotations
+
+    _, ann, ego, _, _ = drive
+    save_annotations(ann, tmp_path / "ann.json")
+    write_pose_csv(ego._replace(frames=ego.frames[:-1], world_from_camera=ego.world_from_camera[:-1]),
+                   tmp_path / "short.csv")
+    assert main(["reconstruct", str(tmp_path / "ann.json"), "--ego-poses", str(tmp_path / "short.csv"),
+                 "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "short.csv" in err[0] and "need frame 30" in err[0]
+    assert not (tmp_path / "out").exists()
+    assert main(["reconstruct", str(tmp_path / "ann.json"), "--method", "baseline", "--ego-poses",
+                 str(tmp_path / "short.csv"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "--ego-poses" in capsys.readouterr().err and not (tmp_path / "out").exists()
