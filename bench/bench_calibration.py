@@ -158,7 +158,9 @@ def contact_calibration() -> None:
     scores = []
     print("\ncontact probability of each vehicle pair against the truth")
     for name, opts in cases.items():
-        tracks = reconstruct(load_annotations(scenes / name / "annotations.json"), "pf", progress=False).tracks
+        # As the demo: a moving camera's poses go to reconstruct too.
+        tracks = reconstruct(load_annotations(scenes / name / "annotations.json"), "pf", progress=False,
+                             ego_poses=opts.get("ego_poses")).tracks
         truth = load_tracks(scenes / name / "truth.json", family="popup.truth")
         est = {c.actors: c for c in build_scene(tracks, **opts).collisions}
         true = {c.actors for c in build_scene(truth, **opts).collisions}

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from popup.annotations import load_annotations
-from popup.demo import RECIPES, shipped_scenes, true_collision
+from popup.demo import RECIPES, recipe_ego_poses, shipped_scenes, true_collision
 from popup.estimators.reconstruct import reconstruct, save_reconstruction
 from popup.geometry import wrap_angle
 from popup.scene import Actor, ActorPoses, Scene, load_scene
@@ -42,7 +42,7 @@ def scene_of(name: str, work: Path) -> Path:
     """``popup reconstruct --method pf`` and ``popup scene`` of a sample, as the demo runs them."""
     folder, recipe = shipped_scenes() / name, RECIPES[name]
     ann = folder / "annotations.json"
-    result = reconstruct(load_annotations(ann), "pf", progress=False)
+    result = reconstruct(load_annotations(ann), "pf", progress=False, ego_poses=recipe_ego_poses(folder, recipe))
     tracks, _ = save_reconstruction(result, ann, work)
     return build_scene_cli(tracks, work / "scene.json", camera_height=recipe.camera_height,
                            ego_poses=folder / recipe.ego_poses if recipe.ego_poses else None,
@@ -100,9 +100,10 @@ def bench_scene(name: str, work: Path) -> list[str]:
     scene_path = scene_of(name, work)
     scene = load_scene(scene_path)
     truth = true_collision(shipped_scenes() / name, RECIPES[name])
-    own_contact = min((c.time for c in scene.collisions), default=None)
+    own_contact = min((c.time for c in scene.collisions if c.likely), default=None)
+    unlikely = "".join(f"; unlikely {c.describe()}" for c in scene.collisions if not c.likely)
     lines = [f"### {name} (pf reconstruction, {len(scene.actors)} actors, {len(scene.times)} steps; "
-             f"first contact: truth {_t(truth)} s, scene {_t(own_contact)} s)", "",
+             f"first contact [s]: truth {_t(truth)}, scene {_t(own_contact)}{unlikely})", "",
              "| exporter | largest xy error [m] | largest heading error [deg] | extra / missing steps | "
              "first contact, read-back boxes [s] | first contact, simulator's own [s] | seconds |",
              "|---|---|---|---|---|---|---|"]
@@ -128,7 +129,8 @@ def bench_scene(name: str, work: Path) -> list[str]:
         if exporter_name == "commonroad":
             pairs = json.loads((out / "criticality.json").read_text())["pairs"]
             ttc0 = [p["min_ttc_at_s"] for p in pairs if p["min_ttc_s"] == 0.0]
-            own = f"TTC 0 at {_t(min(ttc0, default=None))}"
+            first = min(ttc0, default=None)
+            own = "TTC > 0 throughout" if first is None else f"TTC 0 at {_t(first)}"
         lines.append(f"| {exporter_name} | {pos:.3f} | {yaw:.2f} | {extra} / {missing} "
                      f"| {_t(contact_of(scene, back))} | {own} | {time.perf_counter() - t0:.1f} |")
     lines += ["", f"({time.perf_counter() - start:.0f} s in all)", ""]

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from popup.annotations import load_annotations
+from popup.demo import RECIPES, recipe_ego_poses
 from popup.estimators.reconstruct import reconstruct
 from popup.export import export_scene, replay_export
 from popup.samples import synthetic_crash
@@ -63,7 +64,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("synthetic-crash", "kitti-0001"):
             t = time.perf_counter()
-            tracks = reconstruct(load_annotations(ROOT / name / "annotations.json"), "pf", progress=False).tracks
+            tracks = reconstruct(load_annotations(ROOT / name / "annotations.json"), "pf", progress=False,
+                                 ego_poses=recipe_ego_poses(ROOT / name, RECIPES[name])).tracks
             print(f"{name}: reconstruct (pf, keeping the posterior) {time.perf_counter() - t:.1f} s")
             base = run(tracks, name, 0, to, Path(tmp))
             print("  single scene: " + ", ".join(f"{k} {v:.2f} s" for k, v in base.items()))

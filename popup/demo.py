@@ -17,7 +17,8 @@ verify         :func:`popup.verify.verify_cli`                        ``verify/`
 The camera of each scene is placed as its :data:`RECIPES` entry says
 (``kitti-0001``: moving, from its KITTI ego poses; ``synthetic-crash``: a
 static camera of known height).  The key numbers -- position error against
-the scene's ``truth.json``, and the first collision as the scene, SUMO and
+the scene's ``truth.json``, and the first collision as the scene (its first
+likely contact, :attr:`popup.scene.Collision.likely`), SUMO and
 MuJoCo report it beside the true one (from the sample's own ``scene.json``, or
 the scene built from its truth) -- go
 to ``<out>/summary.json`` and into the returned lines.
@@ -45,6 +46,7 @@ from .errors import InputError
 from .estimators.reconstruct import reconstruct, save_reconstruction
 from .export import export_scene, exporter_names, exporters_with, replay_export
 from .files import read_json, write_json
+from .poses import EgoPoses
 from .render.overlay import overlay_cli
 from .samples.synthetic_crash import CAMERA_HEIGHT
 from .scene import Collision, load_scene
@@ -153,7 +155,8 @@ def position_errors(tracks: Tracks, truth: Tracks) -> NDArray[np.float64]:
 
 
 def _first(collisions: Iterable[Collision]) -> float | None:
-    return min((c.time for c in collisions), default=None)
+    """The first likely contact [s] (:attr:`popup.scene.Collision.likely`); None when there is none."""
+    return min((c.time for c in collisions if c.likely), default=None)
 
 
 def simulator_collisions(export: Path) -> dict[str, float | None]:
@@ -171,10 +174,16 @@ def true_collision(folder: Path, recipe: Recipe) -> float | None:
         return truth.source.get("first_contact", _first(truth.collisions))
     if not (folder / "truth.json").exists():
         return None
-    poses = read_ego_poses(folder / recipe.ego_poses, folder / recipe.calib if recipe.calib else None) \
-        if recipe.ego_poses else None
+    poses = recipe_ego_poses(folder, recipe)
     truth_tracks = load_tracks(folder / "truth.json", family="popup.truth")
     return _first(build_scene(truth_tracks, camera_height=recipe.camera_height, ego_poses=poses).collisions)
+
+
+def recipe_ego_poses(folder: Path, recipe: Recipe) -> EgoPoses | None:
+    """The sample's camera poses, when its camera moves."""
+    if not recipe.ego_poses:
+        return None
+    return read_ego_poses(folder / recipe.ego_poses, folder / recipe.calib if recipe.calib else None)
 
 
 def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | None = None) -> SceneResult:
@@ -190,7 +199,9 @@ def demo_scene(name: str, out: Path, progress: bool = True, scenes_dir: Path | N
     outputs: dict[str, Path] = {}
     stage("reconstruct (pf)")
     ann_path = folder / "annotations.json"
-    result = reconstruct(load_annotations(ann_path), "pf", progress=progress)
+    # As popup reconstruct --ego-poses: a moving camera's known poses let the filter find what stands still.
+    result = reconstruct(load_annotations(ann_path), "pf", progress=progress,
+                         ego_poses=recipe_ego_poses(folder, recipe))
     tracks_path, outputs["filtering"] = save_reconstruction(result, ann_path, out)
     outputs["tracks"] = tracks_path
     truth_path = folder / "truth.json"

@@ -154,6 +154,11 @@ class Road(NamedTuple):
     source: str | None = None
 
 
+LIKELY_CONTACT = 0.5
+"""A contact at least this probable over the samples is reported as a collision (first collision, red in
+the pictures); a less likely one is listed with its probability, and drawn grey."""
+
+
 class Collision(NamedTuple):
     """First contact of two actors: time [s], their ids, and the overlap centroid ``(2,)`` [m].
 
@@ -168,6 +173,11 @@ class Collision(NamedTuple):
     time_range: tuple[float, float] | None = None
     position_std: NDArray[np.float64] | None = None
     samples: int = 0
+
+    @property
+    def likely(self) -> bool:
+        """At least :data:`LIKELY_CONTACT` probable, or of unknown probability (the mean's, or truth's)."""
+        return self.probability is None or self.probability >= LIKELY_CONTACT
 
     def describe(self) -> str:
         """One line for people: who, when, where, and how likely."""

@@ -43,6 +43,12 @@ measure its worth:
     particles live in the ground frame, so the motion model's "vertical" is the
     ground normal.  Off: boxes upright in the camera frame (a level camera).
 
+A moving camera's known poses (``world_from_camera`` of :func:`estimate_video`)
+    Each target is filtered in the world (:mod:`popup.estimators.moving_camera`), both ``moving`` and
+    ``parked`` (:meth:`PFConfig.parked`: nearly still, not turning), and the better by
+    ``parked_prior_nats`` is kept (:func:`estimate_motion_model`); parked cars' parallax then gives f
+    (:func:`parallax_focal_search`).  The ground and camera-frame focal searches do not use the poses.
+
 ``line_correlation``, ``frame_correlation``
     An honest spread (issue 13).  A crowd's lines of one frame share most of their error (every worker
     misjudges the same rounded car body), so each frame's line likelihood is raised to the power
@@ -171,7 +177,8 @@ class PFConfig(NamedTuple):
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
-    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-21 nats."""
+    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-22 nats; the synthetic drive of
+    ``tests/test_moving_camera.py``: its car driving away, moving by 230 nats and more."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -788,7 +795,7 @@ def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]]
     as :func:`focal_search` does, are added.  How far its depth follows f under that posterior (its
     *elasticity*, the posterior-weighted slope of log depth on log f: 1 without parallax, 0 where the
     parallax alone fixes it) is what f's uncertainty leaves in its depth.
-    Measured on kitti-0001 (three parked cars, true f 721.5 px): 726.6 +- 68.9 px, against the camera
+    Measured on kitti-0001 (three parked cars, true f 721.5 px): 750.1 +- 69.4 px, against the camera
     frame's 700.8 +- 130.6."""
     lo, hi = BOUNDS[4]
     grid = np.geomspace(lo, hi, config.parallax_grid)

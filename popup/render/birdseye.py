@@ -10,7 +10,7 @@ A scene with joint posterior samples also shows, per actor, a fan of up to
 :data:`FAN` sample paths (thin, translucent) and the 2-sigma ellipse of its
 bottom centre over the samples every second; its contacts are labelled with
 their probability and first-contact range (a contact of the mean alone, of
-unknown probability, says so).
+unknown probability, says so), in red when likely (:data:`popup.scene.LIKELY_CONTACT`) and grey when not.
 """
 
 from __future__ import annotations
@@ -101,18 +101,21 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
     ax.add_patch(Polygon(np.array(wedge), closed=True, color="black", alpha=0.12, zorder=2))
     ax.plot(*cam[0], marker="^", color="black", ms=8, zorder=5, ls="none", label="camera")
     for c in scene.collisions:
-        ax.plot(*c.position, marker="x", color="red", ms=12, mew=3, zorder=7, ls="none")
+        colour = "red" if c.likely else "dimgray"  # an unlikely contact is listed, not alarmed
+        ax.plot(*c.position, marker="x", color=colour, ms=12 if c.likely else 7, mew=3 if c.likely else 1.5,
+                zorder=7, ls="none")
         if c.probability is None:
             label = f"contact {c.actors[0]} / {c.actors[1]} (mean only, probability unknown)\nt = {c.time:.1f} s"
         else:
             lo, hi = c.time_range or (c.time, c.time)
-            label = (f"contact {c.actors[0]} / {c.actors[1]}: p = {c.probability:.2f}\n"
+            unlikely = "" if c.likely else ", unlikely"
+            label = (f"contact {c.actors[0]} / {c.actors[1]}: p = {c.probability:.2f}{unlikely}\n"
                      f"t = {c.time:.2f} s (10-90%: {lo:.2f}-{hi:.2f} s)")
             if c.position_std is not None:
                 ring = ellipse(np.diag(np.asarray(c.position_std) ** 2)).T + c.position
-                ax.plot(ring[:, 0], ring[:, 1], color="red", lw=1.0, ls=":", zorder=7)
-        ax.annotate(label, tuple(c.position), textcoords="offset points", xytext=(8, -18), color="red", fontsize=8,
-                    zorder=7)
+                ax.plot(ring[:, 0], ring[:, 1], color=colour, lw=1.0, ls=":", zorder=7)
+        ax.annotate(label, tuple(c.position), textcoords="offset points", xytext=(8, -18), color=colour,
+                    fontsize=8, zorder=7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (camera forward at the first frame)")
     ax.set_ylabel("y [m] (left)")
