@@ -328,16 +328,8 @@ def parse_tracks(doc: Any, source: Path | None = None, family: str = "popup.trac
 
 def _parse_summary(pd: JsonDoc, n: int) -> FilterSummary:
     """A track's ``posterior`` block: ``n`` frames of the filter's summaries, checked for shape and finiteness."""
-    shapes = {"times": (n,), "mean": (n, 6), "cov": (n, 6, 6), "yaw": (n,), "yaw_var": (n,)}
-    arrays = {}
-    for name, shape in shapes.items():
-        try:
-            a = np.array(pd[name].value, dtype=float)
-        except (TypeError, ValueError):
-            raise pd[name].fail("expected numbers") from None
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise pd[name].fail(f"expected finite numbers of shape {shape} (one per state)")
-        arrays[name] = a
+    arrays = _finite_arrays(pd, {"times": (n,), "mean": (n, 6), "cov": (n, 6, 6), "yaw": (n,), "yaw_var": (n,)},
+                            "state")
     if np.any(arrays["yaw_var"] < 0) or np.any(np.diagonal(arrays["cov"], axis1=1, axis2=2) < 0):
         raise pd.fail("expected non-negative variances")
     mv = pd.get("motion")
@@ -370,16 +362,21 @@ def _parse_posterior(tp: JsonDoc, tracks: list[Track]) -> TracksPosterior:
 
 def _parse_motion(cm: JsonDoc, n: int) -> CameraMotion:
     """The posterior's ``camera_motion`` block: ``n`` frames of heading [rad] and position [m]."""
+    return CameraMotion(**_finite_arrays(cm, {"heading": (n,), "position": (n, 3)}, "frame"))
+
+
+def _finite_arrays(doc: JsonDoc, shapes: dict[str, tuple[int, ...]], per: str) -> dict[str, NDArray[np.float64]]:
+    """``doc``'s fields ``shapes`` names as arrays of finite numbers of those shapes (one row per ``per``)."""
     arrays = {}
-    for name, shape in (("heading", (n,)), ("position", (n, 3))):
+    for name, shape in shapes.items():
         try:
-            a = np.array(cm[name].value, dtype=float)
+            a = np.array(doc[name].value, dtype=float)
         except (TypeError, ValueError):
-            raise cm[name].fail("expected numbers") from None
+            raise doc[name].fail("expected numbers") from None
         if a.shape != shape or not np.all(np.isfinite(a)):
-            raise cm[name].fail(f"expected finite numbers of shape {shape} (one per frame)")
+            raise doc[name].fail(f"expected finite numbers of shape {shape} (one per {per})")
         arrays[name] = a
-    return CameraMotion(**arrays)
+    return arrays
 
 
 def load_tracks(path: str | Path, family: str = "popup.tracks") -> Tracks:

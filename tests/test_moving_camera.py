@@ -2,8 +2,8 @@
 f from the parked cars' parallax, and what the tracks file keeps of it.
 
 The scene: a camera driving at 10 m/s along its optical axis, turning left at 2 deg/s, past a car parked
-50 m ahead on the right, and a car 20 m ahead driving away at 14 m/s in the next lane; 7 frames at 2 fps,
-a simulated crowd of the paper's noise.
+38 m ahead on the right and one 45 m ahead on the left, and a car 20 m ahead driving away at 14 m/s in
+the next lane; 7 frames at 2 fps, a simulated crowd of the paper's noise.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ CAMERA = Camera(f=720.0, cx=620.0, cy=180.0, width=1242, height=375)
 TIMES = np.arange(0.0, 3.01, 0.5)
 SPEED, TURN = 10.0, math.radians(2.0)  # the camera's [m/s] and [rad/s], turning left
 PARKED_AT = np.array([-3.5, 1.6, 38.0])  # camera 0's frame [m]
+PARKED_LEFT = np.array([5.0, 1.6, 45.0])
 FAST = PFConfig(particles=6000, search_particles=4000, ground_particles=1500, fine_particles=1500)
 
 
@@ -48,6 +49,7 @@ def _truth(poses: np.ndarray) -> Tracks:
     n = len(TIMES)
     ahead = np.column_stack([np.full(n, 3.5), np.full(n, 1.6), 20.0 + 14.0 * TIMES])  # driving away along +z
     world = {"parked": (Dimensions(4.2, 1.8, 1.5), np.tile(PARKED_AT, (n, 1)), np.full(n, 1.6)),
+             "parked-left": (Dimensions(4.0, 1.7, 1.45), np.tile(PARKED_LEFT, (n, 1)), np.full(n, -1.5)),
              "moving": (Dimensions(4.5, 1.8, 1.5), ahead, np.full(n, -math.pi / 2))}
     tracks = []
     for name, (dims, p_world, yaw_world) in world.items():
@@ -106,7 +108,7 @@ def test_a_pitched_mount_moves_in_its_ground_frame():
 def test_the_parked_car_is_found_parked_and_the_moving_one_moving(drive):
     _, _, _, tracks, _ = drive
     models = {t.target: t.posterior.motion for t in tracks.tracks}
-    assert models == {"parked": PARKED, "moving": MOVING}
+    assert models == {"parked": PARKED, "parked-left": PARKED, "moving": MOVING}
     odds = {t.target: t.posterior.parked_log_odds for t in tracks.tracks}
     assert odds["parked"] > FAST.parked_prior_nats and odds["moving"] < -50.0
 
@@ -114,17 +116,22 @@ def test_the_parked_car_is_found_parked_and_the_moving_one_moving(drive):
 @pytest.mark.slow  # the drive reconstructed twice (15 s)
 def test_known_motion_pins_the_parked_cars_depth_and_f(drive):
     truth, _, _, tracks, without = drive
+
+    def errors(tr):
+        est, true = tr.by_target(), truth.by_target()
+        return np.concatenate([np.linalg.norm(est[name].states[:, :3] - true[name].states[:, :3], axis=1)
+                               for name in ("parked", "parked-left")])
+
+    # Measured (crowd seeds 3 / 4): the parked cars' median 0.35 / 0.43 m with the poses, 0.73 / 1.75 m
+    # without; the right one's depth std at 38 m 1.5 m against 5.0 / 5.2; f 724.7 +- 55.1 / 724.9 +- 55.9 px
+    # against 722.8 +- 82.5 / 667.0 +- 81.6.
+    assert np.median(errors(tracks)) < 0.7 * np.median(errors(without))
     t_true, t_ego, t_cam = (x.by_target()["parked"] for x in (truth, tracks, without))
-    err_ego = np.linalg.norm(t_ego.states[:, :3] - t_true.states[:, :3], axis=1)
-    err_cam = np.linalg.norm(t_cam.states[:, :3] - t_true.states[:, :3], axis=1)
-    # Measured (crowd seeds 3 / 4): median 1.19 / 0.64 m with the poses, 1.85 / 1.72 m without; the depth's
-    # std at 38 m 1.7 / 1.8 m against 5.7 / 6.4; f 767 +- 76 / 732 +- 80 px against 791 +- 97 / 761 +- 106.
-    assert np.median(err_ego) < 0.8 * np.median(err_cam)
     assert abs(t_ego.states[0, 2] - t_true.states[0, 2]) < 2.0 * t_ego.std[0, 2]
     assert t_ego.std[0, 2] < 0.5 * t_cam.std[0, 2]
     post = tracks.posterior
     assert abs(post.f - CAMERA.f) < 2.0 * post.f_std and post.f_std < 0.9 * without.posterior.f_std
-    # One car 38 m away pins f only in part: its depth follows f part of the way.
+    # Two cars 38 and 45 m away pin f only in part: their depths follow f part of the way.
     assert 0.1 < t_ego.posterior.depth_elasticity < 0.9
 
 
@@ -184,3 +191,20 @@ def test_reconstruct_cli_takes_the_poses_and_refuses_ones_that_miss_a_frame(driv
     assert main(["reconstruct", str(tmp_path / "ann.json"), "--method", "baseline", "--ego-poses",
                  str(tmp_path / "short.csv"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert "--ego-poses" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow  # a parked car reconstructed twice (5 s)
+def test_a_camera_that_stands_still_leaves_f_to_the_camera_frame_search():
+    """No drive, no parallax: f stays the camera-frame search's (a parallax search on a still camera
+    only adds its noise; KITTI 0002's camera waits at a light and its f went from 696 to 601 px)."""
+    still = homogeneous(np.repeat(np.eye(3)[None], len(TIMES), 0), np.zeros((len(TIMES), 3)))
+    parked = _truth(still)
+    parked = parked._replace(tracks=parked.tracks[:2])  # the two parked cars
+    ann = simulate_crowd(parked, (CAMERA.width, CAMERA.height), model=replace(CrowdModel.paper(), workers=8), seed=3)
+    ego = EgoPoses(parked.tracks[0].frames, still, Path("still.csv"))
+    with_ego = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego).tracks
+    without = reconstruct(ann, "pf", progress=False, options=FAST).tracks
+    assert [t.posterior.motion for t in with_ego.tracks] == [PARKED, PARKED]
+    # Measured without the gate (parallax_travel 0): 705.9 against 705.3 px.
+    assert with_ego.posterior.f == without.posterior.f and with_ego.posterior.f_std == without.posterior.f_std
+    assert with_ego.tracks[0].posterior.depth_elasticity == 1.0

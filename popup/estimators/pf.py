@@ -172,6 +172,15 @@ class PFConfig(NamedTuple):
     parked_yaw_sigma: float = 0.005
     """Yaw random walk of a ``parked`` vehicle [rad/sqrt(s)]: it does not turn, and a sample whose heading
     wanders by esmini's 0.1-rad trajectory filter cannot be replayed."""
+    parallax_travel: float = 0.25
+    """A parked target joins :func:`parallax_focal_search` when the camera drove at least this fraction of
+    its median depth between its first and last frames with lines: less, and its image barely grows (a
+    camera waiting at a light, KITTI 0002's: 0.2 m against 28 m, and f went 696 to 601 px on noise)."""
+    parallax_targets: int = 2
+    """:func:`parallax_focal_search` runs when at least this many targets are parked (and seen with parallax):
+    one "parked" car may be a slow one that a parked hypothesis at another depth explains as well (KITTI
+    0014's target approaches at 2.5 m/s, is filtered parked by 24 nats, and its parallax alone gave f 612
+    px, true 721.5, and 7.6 m errors)."""
     parallax_grid: int = 11
     """Focal lengths over the paper's bounds at which :func:`parallax_focal_search` filters each parked target."""
     parked_prior_nats: float = 5.0
@@ -187,8 +196,9 @@ class PFConfig(NamedTuple):
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first field out of its range."""
         check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1,
-                            "ground_particles": 1, "fine_particles": 1},
-                     positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma"))
+                            "ground_particles": 1, "fine_particles": 1, "parallax_grid": 2, "parallax_targets": 1},
+                     positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma",
+                               "parked_accel_sigma", "parked_speed_prior", "parked_yaw_sigma"))
         if self.motion not in ("cv", "random-walk"):
             raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
         for name in ("line_correlation", "frame_correlation"):
@@ -1047,6 +1057,14 @@ def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pi
     return runs
 
 
+def _parallax(obs: list[FrameLines], estimate: TargetEstimate, motion: CameraMotion) -> float:
+    """How far the camera drove between the target's first and last frames with lines, over its median
+    depth: how much its image grows (or shrinks) from the camera's motion alone."""
+    seen = [k for k, o in enumerate(obs) if len(o.entries)]
+    travel = float(np.linalg.norm(motion.position[seen[-1]] - motion.position[seen[0]]))
+    return travel / max(float(np.median(estimate.states[seen, 2])), 1e-3)
+
+
 def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
                    roll: float | None = None, height: float | None = None,
@@ -1102,8 +1120,9 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
 
     targets = each_target(config, height)
     if motion is not None and f is None and config.shared_focal:
-        parked = [(i, obs, dims) for i, ((obs, dims), e) in enumerate(zip(observations, targets)) if e.motion == PARKED]
-        if parked:
+        parked = [(i, obs, dims) for i, ((obs, dims), e) in enumerate(zip(observations, targets))
+                  if e.motion == PARKED and _parallax(obs, e, motion) >= config.parallax_travel]
+        if len(parked) >= config.parallax_targets:
             # Parked cars under a known motion pin f better than any camera-frame search: every target again at it.
             found = parallax_focal_search(parked, cx, cy, config, seed, kernels, ground, motion, progress)
             f_use, f_std, elasticity = found.f, found.f_std, found.elasticity

@@ -58,8 +58,10 @@ class Reconstruction(NamedTuple):
         for t in self.tracks.tracks:
             counts = {s: t.status.count(s) for s in (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED) if s in t.status}
             p = t.posterior
-            motion = "" if p is None or p.parked_log_odds is None else (
-                f"; {p.motion} (parked {p.parked_log_odds:+.1f} nats against moving)")
+            odds = None if p is None else p.parked_log_odds
+            motion = "" if p is None or odds is None else (
+                f"; {p.motion} (parked {odds:+.1f} nats against moving)" if odds > -1e4 else
+                f"; {p.motion} (parked below -10000 nats against moving)")
             out.append(f"{t.target}: {counts.get(OK, 0)} of {len(t.status)} frames from their lines"
                        + "".join(f", {n} {s}" for s, n in counts.items() if s != OK) + motion)
         post = self.tracks.posterior
