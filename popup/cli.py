@@ -63,7 +63,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
 def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations, with_camera
     from .calibration import read_camera_file
-    from .estimators.reconstruct import reconstruct, save_reconstruction
+    from .estimators.reconstruct import EGO_POSES_FILE, reconstruct, save_reconstruction
     from .files import output_folder
     from .scene_builder.placement import read_ego_poses
 
@@ -81,7 +81,8 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
         save_reconstruction(result, args.annotations, tmp)
     for line in result.summary():
         print(line)
-    print(f"wrote {args.out / 'tracks.json'} and {args.out / 'filtering.json'}")
+    kept = f" and the poses it used, {args.out / EGO_POSES_FILE}" if result.ego_poses is not None else ""
+    print(f"wrote {args.out / 'tracks.json'} and {args.out / 'filtering.json'}{kept}")
     return 0
 
 

@@ -21,8 +21,9 @@ from popup.estimators.moving_camera import FramePose, camera_motion, frame_poses
 from popup.estimators.pf import PFConfig, from_frame, in_frame
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
-from popup.geometry import Camera, Dimensions, homogeneous
+from popup.geometry import Camera, Dimensions, homogeneous, world_from_camera_rotation
 from popup.poses import EgoPoses, write_pose_csv
+from popup.scene import load_scene
 from popup.study.crowd import CrowdModel, simulate_crowd
 from popup.tracks import MOVING, OK, PARKED, Track, Tracks, load_tracks, save_tracks
 
@@ -42,6 +43,12 @@ def _camera_poses() -> np.ndarray:
     forward = rot[:, :, 2]
     step = np.diff(TIMES, prepend=0.0)[:, None] * SPEED * forward
     return homogeneous(rot, np.cumsum(step, axis=0))
+
+
+def _z_up(poses: np.ndarray) -> np.ndarray:
+    """Camera-to-camera-0 transforms as world-from-camera poses in a z-up world (:mod:`popup.poses`), the
+    first camera level, looking along world +x."""
+    return homogeneous(world_from_camera_rotation(), np.zeros(3)) @ poses
 
 
 def _truth(poses: np.ndarray) -> Tracks:
@@ -67,7 +74,7 @@ def drive(tmp_path_factory):
     poses = _camera_poses()
     truth = _truth(poses)
     ann = simulate_crowd(truth, (CAMERA.width, CAMERA.height), model=replace(CrowdModel.paper(), workers=8), seed=3)
-    ego = EgoPoses(truth.tracks[0].frames, poses, Path("drive.csv"))
+    ego = EgoPoses(truth.tracks[0].frames, _z_up(poses), Path("drive.csv"))
     with_ego = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego).tracks
     without = reconstruct(ann, "pf", progress=False, options=FAST).tracks
     return truth, ann, ego, with_ego, without
@@ -191,6 +198,18 @@ def test_reconstruct_cli_takes_the_poses_and_refuses_ones_that_miss_a_frame(driv
     assert main(["reconstruct", str(tmp_path / "ann.json"), "--method", "baseline", "--ego-poses",
                  str(tmp_path / "short.csv"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert "--ego-poses" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    # Good poses: kept beside the tracks, and popup scene places the camera with them unasked.
+    write_pose_csv(ego, tmp_path / "drive.csv")
+    assert main(["reconstruct", str(tmp_path / "ann.json"), "--ego-poses", str(tmp_path / "drive.csv"),
+                 "--particles", "3000", "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert "; parked (parked +" in capsys.readouterr().out
+    kept = tmp_path / "out" / "ego-poses.csv"
+    assert load_tracks(tmp_path / "out" / "tracks.json").params["ego_poses"] == "ego-poses.csv" and kept.exists()
+    for name, extra in (("auto.json", []), ("given.json", ["--ego-poses", str(tmp_path / "drive.csv")])):
+        assert main(["scene", str(tmp_path / "out" / "tracks.json"), "--out", str(tmp_path / name), *extra]) == 0
+    a, b = (load_scene(tmp_path / n) for n in ("auto.json", "given.json"))
+    np.testing.assert_allclose(a.actor("ego").pose, b.actor("ego").pose, atol=1e-6)
+    np.testing.assert_allclose(a.actor("parked").pose, b.actor("parked").pose, atol=1e-6)
 
 
 @pytest.mark.slow  # a parked car reconstructed twice (5 s)
@@ -201,7 +220,7 @@ def test_a_camera_that_stands_still_leaves_f_to_the_camera_frame_search():
     parked = _truth(still)
     parked = parked._replace(tracks=parked.tracks[:2])  # the two parked cars
     ann = simulate_crowd(parked, (CAMERA.width, CAMERA.height), model=replace(CrowdModel.paper(), workers=8), seed=3)
-    ego = EgoPoses(parked.tracks[0].frames, still, Path("still.csv"))
+    ego = EgoPoses(parked.tracks[0].frames, _z_up(still), Path("still.csv"))
     with_ego = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego).tracks
     without = reconstruct(ann, "pf", progress=False, options=FAST).tracks
     assert [t.posterior.motion for t in with_ego.tracks] == [PARKED, PARKED]

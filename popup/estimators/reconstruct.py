@@ -22,7 +22,7 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
-from ..poses import EgoPoses
+from ..poses import EgoPoses, write_pose_csv
 from ..tracks import (
     FRONT_ANSWERS,
     OK,
@@ -46,10 +46,14 @@ from .paper_pf import PaperPFConfig, estimate_frame
 from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video, filter_runs, focal_prior_std
 from .posterior import TRANSITION_FIELDS, summary_of
 
+EGO_POSES_FILE = "ego-poses.csv"
+"""Where :func:`save_reconstruction` keeps the camera poses the filter used, beside ``tracks.json``."""
+
 
 class Reconstruction(NamedTuple):
     tracks: Tracks
     filtering: FilterReport
+    ego_poses: EgoPoses | None = None  # the moving camera's poses the filter used
 
     def summary(self) -> list[str]:
         c = self.filtering
@@ -84,11 +88,14 @@ class Reconstruction(NamedTuple):
 
 
 def save_reconstruction(result: Reconstruction, annotations: Path, out: Path) -> tuple[Path, Path]:
-    """Write ``out/tracks.json`` (naming its annotations, relative to it) and ``out/filtering.json``."""
+    """Write ``out/tracks.json`` (naming its annotations, relative to it) and ``out/filtering.json``; with a
+    moving camera's poses, those too, as a pose CSV beside them (:data:`EGO_POSES_FILE`), which ``popup
+    scene`` reads when given no other camera placement."""
     out.mkdir(parents=True, exist_ok=True)
     params = {**result.tracks.params, "annotations": os.path.relpath(Path(annotations).resolve(), out.resolve())}
-    if "ego_poses" in params:
-        params["ego_poses"] = os.path.relpath(params["ego_poses"], out.resolve())
+    if result.ego_poses is not None:
+        write_pose_csv(result.ego_poses, out / EGO_POSES_FILE)
+        params["ego_poses"] = EGO_POSES_FILE
     save_tracks(result.tracks._replace(params=params), out / "tracks.json")
     write_json(out / "filtering.json", result.filtering.to_json())
     return out / "tracks.json", out / "filtering.json"
@@ -248,8 +255,6 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
                       None if ego_poses is None else poses_at(ego_poses, [fr.index for fr in ann.video.frames]))
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
-    if ego_poses is not None:
-        params["ego_poses"] = str(Path(ego_poses.path).resolve())
 
     tracks = []
     frames = np.array([fr.index for fr in ann.video.frames], dtype=np.int64)
@@ -281,7 +286,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
         posterior = TracksPosterior(float(est.f), float(est.f_std),
                                     {k: getattr(cfg, k) for k in TRANSITION_FIELDS}, est.motion)
     return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior, ground=est.ground),
-                          report)
+                          report, ego_poses)
 
 
 def poses_at(poses: EgoPoses, frames: list[int]) -> NDArray[np.float64]:

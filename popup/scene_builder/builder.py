@@ -420,7 +420,8 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
     """``popup scene``: read tracks, build the scene, write ``out`` atomically; angles in degrees.
 
     ``ego_poses="auto"`` estimates the camera's motion from the video (:func:`auto_ego_poses`) and writes
-    the poses beside the scene as ``<scene>-ego.csv``."""
+    the poses beside the scene as ``<scene>-ego.csv``.  Given neither poses nor a camera height, the
+    poses ``popup reconstruct --ego-poses`` kept beside the tracks (``params.ego_poses``) are used."""
     tracks = load_tracks(tracks_path)
     for name, value in (("--pitch", pitch_deg), ("--roll", roll_deg)):
         if value is not None and (not math.isfinite(value) or abs(value) >= 90):
@@ -431,6 +432,9 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
         poses, camera_height = auto_ego_poses(tracks, Path(tracks_path), camera_height, progress)
         assert poses is not None
         poses = poses._replace(path=write_pose_csv(poses, out.parent / f"{out.stem}-ego.csv"))
+    elif ego_poses is None and camera_height is None and isinstance(tracks.params.get("ego_poses"), str):
+        # popup reconstruct --ego-poses kept the poses the filter used beside the tracks.
+        poses = read_ego_poses(Path(tracks_path).parent / tracks.params["ego_poses"])
     else:
         poses = read_ego_poses(Path(ego_poses), calib) if ego_poses is not None else None
     if road is not None:
