@@ -210,6 +210,12 @@ def test_reconstruct_cli_takes_the_poses_and_refuses_ones_that_miss_a_frame(driv
     a, b = (load_scene(tmp_path / n) for n in ("auto.json", "given.json"))
     np.testing.assert_allclose(a.actor("ego").pose, b.actor("ego").pose, atol=1e-6)
     np.testing.assert_allclose(a.actor("parked").pose, b.actor("parked").pose, atol=1e-6)
+    kept.unlink()  # the tracks moved without their poses: one line, nothing written
+    capsys.readouterr()
+    assert main(["scene", str(tmp_path / "out" / "tracks.json"), "--out", str(tmp_path / "lost.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "params.ego_poses" in err[0] and "ego-poses.csv" in err[0]
+    assert not (tmp_path / "lost.json").exists()
 
 
 @pytest.mark.slow  # a parked car reconstructed twice (5 s)

@@ -434,7 +434,11 @@ def build_scene_cli(tracks_path: Path, out: Path, *, camera_height: float | None
         poses = poses._replace(path=write_pose_csv(poses, out.parent / f"{out.stem}-ego.csv"))
     elif ego_poses is None and camera_height is None and isinstance(tracks.params.get("ego_poses"), str):
         # popup reconstruct --ego-poses kept the poses the filter used beside the tracks.
-        poses = read_ego_poses(Path(tracks_path).parent / tracks.params["ego_poses"])
+        kept = Path(tracks_path).parent / tracks.params["ego_poses"]
+        if not kept.is_file():
+            raise InputError(tracks_path, "params.ego_poses", f"the tracks were filtered with the poses in "
+                             f"{kept.name}, which is not beside them (give --ego-poses, or --camera-height)")
+        poses = read_ego_poses(kept)
     else:
         poses = read_ego_poses(Path(ego_poses), calib) if ego_poses is not None else None
     if road is not None:
