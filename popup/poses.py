@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError
 from .files import write_text
@@ -78,3 +79,18 @@ def write_pose_csv(poses: EgoPoses, path: str | Path) -> Path:
         rows.append(f"{int(frame)}," + ",".join(f"{v:.9g}" for v in (x, y, z, roll[k], pitch[k], yaw[k])))
     write_text(Path(path), "\n".join(rows) + "\n")
     return Path(path)
+
+
+def interpolate_poses(poses: EgoPoses, frames: NDArray, needed_by: str = "the tracks") -> NDArray[np.float64]:
+    """Poses ``world_from_camera`` at (fractional) ``frames``: linear in position, spherical-linear in rotation;
+    exact at the frames ``poses`` holds.  Frames outside them are an error naming ``needed_by``."""
+    lo, hi = poses.frames[0], poses.frames[-1]
+    outside = (frames < lo - 1e-9) | (frames > hi + 1e-9)
+    if outside.any():
+        raise InputError(poses.path, "", f"poses cover frames {lo}..{hi}, {needed_by} need frame "
+                                         f"{frames[outside][0]:g}")
+    if len(poses.frames) == 1:
+        return np.repeat(poses.world_from_camera, len(frames), axis=0)
+    slerp = Slerp(poses.frames.astype(float), Rotation.from_matrix(poses.world_from_camera[:, :3, :3]))
+    position = np.stack([np.interp(frames, poses.frames, poses.world_from_camera[:, i, 3]) for i in range(3)], -1)
+    return homogeneous(slerp(frames).as_matrix(), position)

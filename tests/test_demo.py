@@ -47,7 +47,7 @@ def test_key_numbers_are_sane(demo):
     kitti, crash = summary["scenes"]["kitti-0001"], summary["scenes"]["synthetic-crash"]
     assert kitti["position_error_m"]["states"] == 21  # 3 cars x 7 annotated frames
     assert kitti["position_error_m"]["median"] < 2.5
-    # Truth has no contact on kitti-0001, nor has the scene: its parked pair touches in 2% of the samples,
+    # Truth has no contact on kitti-0001, nor has the scene: its parked pair touches in 1% of the samples,
     # listed with that probability and not counted as a collision.
     assert kitti["collision_time_s"]["truth"] is None and kitti["collision_time_s"]["scene"] is None
     assert crash["position_error_m"]["median"] < 2.0

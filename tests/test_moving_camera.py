@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from popup.cli import main
-from popup.estimators.moving_camera import FramePose, camera_motion, frame_poses, heading_rotation
+from popup.errors import InputError
+from popup.estimators.moving_camera import camera_motion, frame_poses, heading_rotation
 from popup.estimators.pf import PFConfig, from_frame, in_frame
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
@@ -108,7 +109,9 @@ def test_a_pitched_mount_moves_in_its_ground_frame():
     motion = camera_motion(poses, g)
     np.testing.assert_allclose(motion.position, [[0, 0, 0], [0, 0, 5], [0, 0, 10]], atol=1e-12)
     np.testing.assert_allclose(motion.heading, 0.0, atol=1e-12)
-    assert isinstance(frame_poses(motion)[1], FramePose)
+    # A point 10 m ahead on the ground is under the camera of the last frame, not 10 m up its tilted axis.
+    np.testing.assert_allclose(frame_poses(motion)[2].to_frame(np.array([[0.0], [0.0], [10.0]])).ravel(), 0.0,
+                               atol=1e-12)
 
 
 @pytest.mark.slow  # the drive reconstructed twice (15 s)
@@ -161,12 +164,12 @@ def test_the_motion_round_trips_through_the_tracks_file(drive, tmp_path):
     doc = json.loads((tmp_path / "tracks.json").read_text())
     doc["tracks"][0]["posterior"]["motion"] = "flying"
     (tmp_path / "bad.json").write_text(json.dumps(doc))
-    with pytest.raises(Exception, match=r"tracks\[0\]\.posterior\.motion.*parked"):
+    with pytest.raises(InputError, match=r"tracks\[0\]\.posterior\.motion.*parked"):
         load_tracks(tmp_path / "bad.json")
     doc = json.loads((tmp_path / "tracks.json").read_text())
     doc["posterior"]["camera_motion"]["heading"] = doc["posterior"]["camera_motion"]["heading"][:3]
     (tmp_path / "bad.json").write_text(json.dumps(doc))
-    with pytest.raises(Exception, match=r"camera_motion\.heading.*one per frame"):
+    with pytest.raises(InputError, match=r"camera_motion\.heading.*one per frame"):
         load_tracks(tmp_path / "bad.json")
 
 

@@ -186,7 +186,7 @@ class PFConfig(NamedTuple):
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
-    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-22 nats; the synthetic drive of
+    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-23 nats; the synthetic drive of
     ``tests/test_moving_camera.py``: its car driving away, moving by 230 nats and more."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
@@ -805,7 +805,7 @@ def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]]
     as :func:`focal_search` does, are added.  How far its depth follows f under that posterior (its
     *elasticity*, the posterior-weighted slope of log depth on log f: 1 without parallax, 0 where the
     parallax alone fixes it) is what f's uncertainty leaves in its depth.
-    Measured on kitti-0001 (three parked cars, true f 721.5 px): 750.1 +- 69.4 px, against the camera
+    Measured on kitti-0001 (three parked cars, true f 721.5 px): 746.2 +- 66.5 px, against the camera
     frame's 700.8 +- 130.6."""
     lo, hi = BOUNDS[4]
     grid = np.geomspace(lo, hi, config.parallax_grid)

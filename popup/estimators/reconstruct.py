@@ -22,7 +22,7 @@ from ..errors import InputError
 from ..files import write_json
 from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
-from ..poses import EgoPoses, write_pose_csv
+from ..poses import EgoPoses, interpolate_poses, write_pose_csv
 from ..tracks import (
     FRONT_ANSWERS,
     OK,
@@ -252,7 +252,9 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     W, H = ann.video.image_size
     problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
                       ann.camera.cy, seed, kernels(engine), progress, ann.camera,
-                      None if ego_poses is None else poses_at(ego_poses, [fr.index for fr in ann.video.frames]))
+                      None if ego_poses is None else
+                      interpolate_poses(ego_poses, np.array([fr.index for fr in ann.video.frames], dtype=float),
+                                        "the annotations"))
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
 
@@ -287,16 +289,6 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
                                     {k: getattr(cfg, k) for k in TRANSITION_FIELDS}, est.motion)
     return Reconstruction(Tracks(method, params, camera, tuple(tracks), posterior=posterior, ground=est.ground),
                           report, ego_poses)
-
-
-def poses_at(poses: EgoPoses, frames: list[int]) -> NDArray[np.float64]:
-    """The camera's pose ``(K, 4, 4)`` at each video frame, which ``poses`` must hold."""
-    index = {int(f): i for i, f in enumerate(poses.frames)}
-    missing = [f for f in frames if f not in index]
-    if missing:
-        raise InputError(poses.path, "", f"poses cover frames {poses.frames.min()}..{poses.frames.max()}, the "
-                                         f"annotations need frame {missing[0]}")
-    return poses.world_from_camera[[index[f] for f in frames]]
 
 
 def honest_status(estimated: NDArray[np.bool_], lines_used: NDArray[np.int64]) -> NDArray[np.str_]:

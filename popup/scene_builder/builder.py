@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Camera, homogeneous, world_from_camera_rotation
-from ..poses import EgoPoses, write_pose_csv
+from ..poses import EgoPoses, interpolate_poses, write_pose_csv
 from ..scene import Actor, CameraTrack, Road, SampleCameras, Scene, save_scene
 from ..tracks import ESTIMATED, Track, Tracks, load_tracks
 from .actors import ego_actor, track_actor
@@ -65,7 +65,6 @@ from .placement import (
     KITTI_CAMERA_HEIGHT,
     auto_ego_poses,
     estimate_attitude,
-    interpolate_poses,
     level_frame,
     ok_states,
     read_ego_poses,

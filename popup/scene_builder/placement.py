@@ -1,4 +1,4 @@
-"""Where the camera is: ego poses read and interpolated, a static camera's attitude, and the level world frame."""
+"""Where the camera is: ego poses read, a static camera's attitude, and the level world frame."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation, Slerp
 
 from ..annotations import load_annotations
 from ..egomotion import ego_poses, estimate_egomotion, folder_frames
@@ -92,17 +91,3 @@ def level_frame(camera_pose: NDArray, height: float) -> NDArray[np.float64]:
     rot = rotation_zyx(np.zeros(1), np.zeros(1), np.array([-psi]))[0]
     origin = camera_pose[:3, 3] - np.array([0.0, 0.0, height])
     return homogeneous(rot, -rot @ origin)
-
-
-def interpolate_poses(poses: EgoPoses, frames: NDArray) -> NDArray[np.float64]:
-    """Poses at fractional frames: linear in position, spherical-linear in rotation."""
-    lo, hi = poses.frames[0], poses.frames[-1]
-    outside = (frames < lo - 1e-9) | (frames > hi + 1e-9)
-    if outside.any():
-        raise InputError(poses.path, "", f"poses cover frames {lo}..{hi}, the tracks need frame "
-                                         f"{frames[outside][0]:g}")
-    if len(poses.frames) == 1:
-        return np.repeat(poses.world_from_camera, len(frames), axis=0)
-    slerp = Slerp(poses.frames.astype(float), Rotation.from_matrix(poses.world_from_camera[:, :3, :3]))
-    position = np.stack([np.interp(frames, poses.frames, poses.world_from_camera[:, i, 3]) for i in range(3)], -1)
-    return homogeneous(slerp(frames).as_matrix(), position)
