@@ -108,7 +108,8 @@ class FilterReport(NamedTuple):
 def _iou_1d(a0: np.ndarray, a1: np.ndarray, b0: float, b1: float) -> np.ndarray:
     inter = np.clip(np.minimum(a1, b1) - np.maximum(a0, b0), 0.0, None)
     union = np.maximum(a1, b1) - np.minimum(a0, b0)
-    return inter / union
+    # Zero union: both intervals are the same point (a crop squeezed to the image's edge), which overlap fully.
+    return np.divide(inter, union, out=np.ones_like(inter, dtype=float), where=union > 0)
 
 
 def _iqr_outliers(values: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray, float]:

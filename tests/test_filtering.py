@@ -69,3 +69,20 @@ def test_filters_need_enough_work_to_judge(clip_0000):
                                          if s.frame != frame or s.worker in ("w0", "w-wrong")))
     _, report = filter_outliers(few)
     assert report.dropped_sets == () and all(d.frame != frame for d in report.dropped_lines)
+
+
+def test_crops_squeezed_to_the_image_edge_are_kept_and_a_far_one_still_dropped(clip_0000):
+    # Crops clipped to zero width at the image's right edge (a vehicle leaving the frame) overlap the median
+    # fully; one elsewhere is another vehicle.  Before, 0 / 0 gave NaN overlaps (kept by accident, warned).
+    ann = five_workers(clip_0000)
+    frame = ann.video.frames[0].index
+    subs = list(ann.submissions)
+    here = [i for i, s in enumerate(subs) if s.frame == frame]
+    edge = float(ann.video.image_size[0])
+    for i in here:
+        subs[i] = subs[i]._replace(crop=np.array([edge, subs[i].crop[1], edge, subs[i].crop[3]]))
+    far = subs[here[0]]
+    subs[here[0]] = far._replace(crop=np.array([edge - 400.0, far.crop[1], edge - 300.0, far.crop[3]]))
+    with np.errstate(all="raise"):
+        _, report = filter_outliers(ann._replace(submissions=tuple(subs)))
+    assert [(d.worker, d.frame) for d in report.dropped_sets] == [(far.worker, frame)]
