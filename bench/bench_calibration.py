@@ -8,13 +8,17 @@ coverage from the central intervals of 200 joint samples (:func:`popup.estimator
 as ``popup scene --samples`` draws them), which must
 agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
 study's tuning clips 0000-0010 and held-out clips 0011-0020) and pf's median position error [m].
-``--ground known`` gives the filter KITTI's level attitude (no ground search: quicker, and what is measured
-is the same posterior spread); ``--ground estimate`` runs the study's ground search too.
+``--ground known`` gives the filter the camera's true attitude (no ground search: quicker, and what is
+measured is the same posterior spread); ``--ground estimate`` runs the study's ground search too.
+``--viewpoint`` re-sees the vehicles from one of the study's cameras (``popup.study.clips.VIEWPOINTS``) or
+from KITTI's place with another focal length (``FOCAL_VIEWPOINTS``: is the spread calibrated away from
+the centre of f's prior?).
 ``--contacts`` adds the contact probabilities of the two sample scenes' vehicle pairs against their truth
 (the synthetic crash: contact; kitti-0001's parked cars: none), with their Brier score.
 
     .venv/bin/python bench/bench_calibration.py [--kitti ../shared/data/kitti_tracking] [--sequences 0000,0002]
         [--particles 20000] [--ground known|estimate] [--seed 0] [--option line_correlation=0] [--contacts]
+        [--viewpoint level|wide-560px|tele-930px|1080p|pole-15deg|...] [--option f_bounds=500,1000]
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from popup.errors import InputError
 from popup.estimators.pf import PFConfig
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
-from popup.study.clips import load_clip, simulate_clip
+from popup.study.clips import FOCAL_VIEWPOINTS, LEVEL, VIEWPOINTS, Viewpoint, load_clip, seen_from, simulate_clip
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed
 
@@ -40,16 +44,17 @@ QUANTITIES = ("x", "z", "yaw", "f")
 
 
 def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, known_ground: bool,
-                seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+                seed: int = 0, view: Viewpoint = LEVEL) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Per quantity, ``(states, 2)``: |error| / std and the |error|'s rank among 200 samples' |deviations|;
     and the clip's point errors (median position error [m], f error [px]) and f's std [px].
 
     ``pf`` runs as ``popup reconstruct`` does (the study's seed) and the samples are the ones ``popup
     scene --samples`` draws (:func:`popup.estimators.posterior.joint_samples`)."""
-    clip = load_clip(kitti, sequence)
+    clip = seen_from(load_clip(kitti, sequence), view)
     sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(seed, clip.sequence))
     assert clip.truth is not None  # simulate_clip refuses a clip without a target
-    ann = with_camera(sim.annotations, pitch=0.0, roll=0.0) if known_ground else sim.annotations
+    pitch, roll = clip.attitude or (0.0, 0.0)
+    ann = with_camera(sim.annotations, pitch=pitch, roll=roll) if known_ground else sim.annotations
     tracks = reconstruct(ann, "pf", particles=particles, seed=seed, progress=False, options=config).tracks
     est, truth = tracks.tracks[0], clip.truth.tracks[0]
     assert tracks.posterior is not None
@@ -89,6 +94,8 @@ def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, flo
 def _option(text: str) -> tuple[str, object]:
     name, _, value = text.partition("=")
     default = getattr(PFConfig(), name)
+    if "," in value:  # a range, e.g. f_bounds=500,1000
+        return name, tuple(float(v) for v in value.split(","))
     return name, type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true")
 
 
@@ -102,6 +109,9 @@ def main() -> None:
     parser.add_argument("--option", action="append", default=[], help="a PFConfig field=value (repeatable)")
     parser.add_argument("--seed", type=int, default=0, help="the study's seed: each clip's crowd and the filter")
     parser.add_argument("--contacts", action="store_true")
+    views = {v.name: v for v in VIEWPOINTS + FOCAL_VIEWPOINTS}
+    parser.add_argument("--viewpoint", choices=sorted(views), default=LEVEL.name,
+                        help="the camera the clips' vehicles are re-seen from (popup.study.clips)")
     args = parser.parse_args()
     config = PFConfig()._replace(**dict(_option(o) for o in args.option))
     per_split: dict[str, dict[str, list]] = {s: {k: [] for k in QUANTITIES} for s in ("tuning", "held-out")}
@@ -110,7 +120,8 @@ def main() -> None:
         seq = f"{int(seq):04d}"
         start = time.perf_counter()
         try:
-            errs, point = clip_errors(args.kitti, seq, config, args.particles, args.ground == "known", args.seed)
+            errs, point = clip_errors(args.kitti, seq, config, args.particles, args.ground == "known", args.seed,
+                                      views[args.viewpoint])
         except InputError as exc:  # a clip the study has no target in
             print(f"{seq}: skipped ({exc.message})")
             continue
@@ -123,7 +134,8 @@ def main() -> None:
               f"f {point['f_px']:.0f} +- {point['f_std_px']:.1f} px (error {point['f_error_px']:.0f}); "
               + ", ".join(f"{k} within 1/2 std {100 * np.mean(v[:, 0] <= 1):.0f}/{100 * np.mean(v[:, 0] <= 2):.0f}%"
                           for k, v in errs.items() if k != "f"), flush=True)
-    print(f"\n{args.particles} particles, ground {args.ground}, seed {args.seed}, options {args.option or 'default'}")
+    print(f"\n{args.particles} particles, viewpoint {args.viewpoint}, ground {args.ground}, seed {args.seed}, "
+          f"options {args.option or 'default'}")
     print(f"coverage [%] of the reported 1/2/3-sigma (a calibrated Gaussian: {GAUSSIAN}); in brackets the "
           "same central intervals of 200 joint samples")
     for split, parts in per_split.items():

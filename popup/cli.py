@@ -49,6 +49,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--f", type=float, default=None, help="focal length [px]; overrides the file and --camera")
     p.add_argument("--cx", type=float, default=None, help="principal point x [px]; overrides the file and --camera")
     p.add_argument("--cy", type=float, default=None, help="principal point y [px]; overrides the file and --camera")
+    p.add_argument("--f-range", default=None, metavar="LO,HI",
+                   help="pf: the focal length's prior range [px] when f is unknown (default: 500-1000 px scaled to "
+                        "the frames' width, a 64-102 deg horizontal field of view; a 140-deg dash-cam needs less)")
     p.add_argument("--ego-poses", type=Path, default=None,
                    help="a moving camera's poses at every annotated frame: KITTI oxts (.txt) or a pose CSV; pf then "
                         "filters in the world and finds the vehicles that stand still (give popup scene the same)")
@@ -58,6 +61,22 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_reconstruct)
+
+
+def _pf_with_f_range(text: str, method: str):
+    """``pf``'s configuration with the focal prior ``LO,HI`` [px] of ``--f-range``."""
+    from .errors import InputError
+    from .estimators.pf import PFConfig
+
+    if method != "pf":
+        raise InputError(None, "--f-range", f"only --method pf searches the focal length, not {method}")
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(None, "--f-range", f"expected two focal lengths LO,HI [px], found {text!r}") from None
+    if not 0.0 < lo < hi < float("inf"):
+        raise InputError(None, "--f-range", f"expected 0 < LO < HI [px], found {text!r}")
+    return PFConfig(f_bounds=(lo, hi))
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
@@ -74,10 +93,12 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
         ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion, pitch=cam.pitch,
                           roll=cam.roll, height=cam.height, moving=cam.moving)
     ann = with_camera(ann, args.f, args.cx, args.cy)
+    options = None if args.f_range is None else _pf_with_f_range(args.f_range, args.method)
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
         result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
-                             seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=poses)
+                             seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=poses,
+                             options=options)
         save_reconstruction(result, args.annotations, tmp)
     for line in result.summary():
         print(line)

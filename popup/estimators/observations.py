@@ -13,6 +13,16 @@ from ..errors import InputError
 
 BOUNDS = ((-30.0, 30.0), (-4.0, 4.0), (1.0, 140.0), (0.0, np.pi), (500.0, 1000.0))
 """The paper's bounds: x, y, z [m], yaw [rad], f [px]."""
+KITTI_WIDTH_PX = 1242
+"""The width of KITTI's frames [px], the images the paper's focal bounds were set for."""
+
+
+def focal_bounds(width_px: float) -> tuple[float, float]:
+    """The focal length's prior range [px] for frames ``width_px`` wide: the paper's 500-1000 px on KITTI's
+    1242-px frames scaled with the width, i.e. a horizontal field of view of 63.7-102.3 deg at any
+    resolution (a 1920-px dash-cam: 773-1546 px)."""
+    lo, hi = BOUNDS[4]
+    return lo * width_px / KITTI_WIDTH_PX, hi * width_px / KITTI_WIDTH_PX
 
 
 class FrameLines(NamedTuple):

@@ -182,12 +182,16 @@ class PFConfig(NamedTuple):
     0014's target approaches at 2.5 m/s, is filtered parked by 24 nats, and its parallax alone gave f 612
     px, true 721.5, and 7.6 m errors)."""
     parallax_grid: int = 11
-    """Focal lengths over the paper's bounds at which :func:`parallax_focal_search` filters each parked target."""
+    """Focal lengths over the prior's range (:meth:`PFConfig.focal_range`) at which :func:`parallax_focal_search` filters each parked target."""
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
     kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-23 nats; the synthetic drive of
     ``tests/test_moving_camera.py``: its car driving away, moving by 230 nats and more."""
+    f_bounds: tuple[float, float] | None = None
+    """The focal length's prior range [px] (log-uniform); None: the paper's 500-1000 px.
+    :func:`popup.estimators.reconstruct.reconstruct` sets it from the frames' width
+    (:func:`~popup.estimators.observations.focal_bounds`)."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -206,6 +210,12 @@ class PFConfig(NamedTuple):
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
+        if self.f_bounds is not None and not 0.0 < self.f_bounds[0] < self.f_bounds[1]:
+            raise InputError(None, "f_bounds", f"expected 0 < low < high [px], found {tuple(self.f_bounds)!r}")
+
+    def focal_range(self) -> tuple[float, float]:
+        """:attr:`f_bounds`, or the paper's 500-1000 px when unset [px]."""
+        return BOUNDS[4] if self.f_bounds is None else (float(self.f_bounds[0]), float(self.f_bounds[1]))
 
     def parked(self) -> PFConfig:
         """This configuration for a vehicle that stands still in the world (``parked_*`` fields)."""
@@ -493,9 +503,9 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     when known, ties the bottom centres to the ground below the camera.
     """
     K = len(obs)
-    lo, hi = np.array(BOUNDS).T  # the paper's focal bounds
+    f_lo, f_hi = config.focal_range()
     in_state = f == "walk"
-    fs = np.exp(rng.uniform(np.log(lo[4]), np.log(hi[4]), n)) if in_state else np.full(n, float(f))
+    fs = np.exp(rng.uniform(np.log(f_lo), np.log(f_hi), n)) if in_state else np.full(n, float(f))
     clouds = []
     first = next((k for k, o in enumerate(obs) if len(o.entries)), 0)
     cloud = Cloud(_initial_cloud(obs[first], dims, fs, cx, cy, n, config, rng, ground,
@@ -516,7 +526,7 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
     for k in range(first, K):
         if k > first:
             cloud = predict(cloud, max(obs[k].time - obs[k - 1].time, 1e-3), config,
-                            (lo[4], hi[4]) if in_state else None, rng)
+                            (f_lo, f_hi) if in_state else None, rng)
         if len(obs[k].entries):
             if keep_predictive:
                 predictive.append((cloud.p.copy(), cloud.log_w.copy()))
@@ -734,7 +744,7 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     Bayes factor ``p(lines | f) / p(lines | f0)``
     (:func:`_focal_log_bf_predictive`).  The factors of all frames and all targets
     (they share the camera) are multiplied with a log-uniform prior over the
-    paper's bounds; the likelihood is often nearly flat in f, and then the
+    prior's range (:meth:`PFConfig.focal_range`); the likelihood is often nearly flat in f, and then the
     posterior mean stays near the prior's centre.
 
     The std is the larger of that posterior's and the sandwich (Godambe) std of its mode, ``sqrt(J) / H``
@@ -745,7 +755,7 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
     much.  (Measured on the study's tuning clips: f errors of 10-60 px against a posterior std of 2-20 px.)
     ``ground`` is the camera-from-ground rotation of the ground the boxes stand on (None: level).
     """
-    lo, hi = BOUNDS[4]
+    lo, hi = config.focal_range()
     f0 = float(np.sqrt(lo * hi))
     grid = np.geomspace(lo, hi, 21)
     frames = []
@@ -757,19 +767,20 @@ def focal_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: fl
         frames.append(line_weight(len(bf), config.frame_correlation) * bf)
         progress(1)
     per_frame = np.concatenate(frames)  # (frames, grid)
-    f_best, f_std, var_u, fine, log_post = _log_uniform_posterior(grid, per_frame.sum(axis=0))
+    f_best, f_std, var_u, fine, log_post = _log_uniform_posterior(grid, per_frame.sum(axis=0), (lo, hi))
     u_best = float(np.log(f_best))
     slopes = np.array([np.interp(u_best, np.log(grid), np.gradient(row, np.log(grid))) for row in per_frame])
     sandwich = var_u * float(np.sqrt(np.sum(slopes**2)))  # sqrt(J) / H in log f
     # Never wider than the prior itself: f lies within the bounds whatever the frames' disagreement.
-    return f_best, min(max(f_std, f_best * sandwich), focal_prior_std()), fine, log_post
+    return f_best, min(max(f_std, f_best * sandwich), focal_prior_std((lo, hi))), fine, log_post
 
 
-def _log_uniform_posterior(grid: NDArray, log_lik: NDArray) -> tuple[float, float, float, NDArray, NDArray]:
-    """f's posterior under the log-uniform prior over the paper's bounds from its log-likelihood at ``grid``
+def _log_uniform_posterior(grid: NDArray, log_lik: NDArray,
+                           bounds: tuple[float, float]) -> tuple[float, float, float, NDArray, NDArray]:
+    """f's posterior under the log-uniform prior over ``bounds`` [px] from its log-likelihood at ``grid``
     [px] (interpolated in log f): its mean [px] (the exponential of the mean log f), std [px], the variance
     of log f, and the fine grid [px] with its log posterior."""
-    lo, hi = BOUNDS[4]
+    lo, hi = bounds
     fine = np.geomspace(lo, hi, 400)
     u = np.log(fine)
     log_post = np.interp(u, np.log(grid), log_lik)  # log-uniform prior: flat in log f
@@ -800,14 +811,14 @@ def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]]
     A parked car's depth follows from how its image grows as the camera drives a known distance towards
     it, whatever f, and its size in the image then says f: the depth scale that trades freely against f
     in :func:`focal_search` is pinned, as firmly as the parallax is seen.  Each parked target ``(index,
-    lines, dimensions)`` is filtered in the world at every f of a grid over the paper's bounds (common
+    lines, dimensions)`` is filtered in the world at every f of a grid over the prior's range (common
     random numbers, seeded ``[seed, index, 2]``); its log evidences, discounted for its frames' correlation
     as :func:`focal_search` does, are added.  How far its depth follows f under that posterior (its
     *elasticity*, the posterior-weighted slope of log depth on log f: 1 without parallax, 0 where the
     parallax alone fixes it) is what f's uncertainty leaves in its depth.
     Measured on kitti-0001 (three parked cars, true f 721.5 px): 746.2 +- 66.5 px, against the camera
     frame's 700.8 +- 130.6."""
-    lo, hi = BOUNDS[4]
+    lo, hi = config.focal_range()
     grid = np.geomspace(lo, hi, config.parallax_grid)
     total = np.zeros(len(grid))
     log_depth = {}
@@ -819,19 +830,19 @@ def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]]
         total += line_weight(sum(len(o.entries) > 0 for o in obs), config.frame_correlation) * row
         log_depth[i] = np.log(np.maximum([np.median(e.states[:, 2]) for e in runs], 1e-3))
         progress(len(grid))
-    f_best, f_std, _, fine, log_post = _log_uniform_posterior(grid, total)
+    f_best, f_std, _, fine, log_post = _log_uniform_posterior(grid, total, (lo, hi))
     w = np.exp(total - total.max())
     w /= w.sum()
     u = np.log(grid) - np.log(grid) @ w
     var_u = max(float((u**2) @ w), 1e-12)
     elasticity = {i: float(np.clip(((lz - lz @ w) * u) @ w / var_u, 0.0, 1.0)) for i, lz in log_depth.items()}
-    return ParallaxSearch(f_best, min(f_std, focal_prior_std()), fine, log_post, elasticity)
+    return ParallaxSearch(f_best, min(f_std, focal_prior_std((lo, hi))), fine, log_post, elasticity)
 
 
-def focal_prior_std() -> float:
-    """Std [px] of the focal length's log-uniform prior over the paper's bounds (144 px over [500, 1000]):
-    what f's std is when the lines say nothing about it."""
-    lo, hi = BOUNDS[4]
+def focal_prior_std(bounds: tuple[float, float] = BOUNDS[4]) -> float:
+    """Std [px] of the focal length's log-uniform prior over ``bounds`` [px] (144 px over the paper's
+    [500, 1000]): what f's std is when the lines say nothing about it."""
+    lo, hi = bounds
     return float(np.std(np.geomspace(lo, hi, 400)))
 
 
@@ -871,7 +882,7 @@ def attitude_log_evidence_terms(observations: list[tuple[list[FrameLines], Dimen
     predictive log-likelihood, at the best focal length of the grid when f is unknown), then one for the
     focal length's prior and the rest of its posterior."""
     ground = camera_from_ground_rotation(pitch, roll)
-    lo, hi = BOUNDS[4]
+    lo, hi = config.focal_range()
     f0 = float(np.sqrt(lo * hi)) if f is None else float(f)
     grid = np.geomspace(lo, hi, 11)
     frames, bfs = [], []

@@ -41,7 +41,7 @@ from ..tracks import (
 from .baseline import BaselineConfig, fit_frame
 from .engine import Kernels, kernels
 from .heading import answered_lines, apply_front_answers, front_votes
-from .observations import BOUNDS, FrameLines, frame_lines
+from .observations import FrameLines, focal_bounds, frame_lines
 from .paper_pf import PaperPFConfig, estimate_frame
 from .pf import PFConfig, TargetEstimate, VideoEstimate, estimate_video, filter_runs, focal_prior_std
 from .posterior import TRANSITION_FIELDS, summary_of
@@ -71,10 +71,11 @@ class Reconstruction(NamedTuple):
         post = self.tracks.posterior
         f_std = f" +- {post.f_std:.1f}" if post is not None and np.isfinite(post.f_std) and post.f_std > 0 else ""
         out.append(f"focal length: {self.tracks.camera.f:.1f}{f_std} px")
-        if f_std and post is not None and post.f_std > 0.5 * focal_prior_std():
-            lo, hi = BOUNDS[4]
+        bounds = tuple(self.tracks.params.get("f_bounds") or focal_bounds(self.tracks.camera.width))
+        if f_std and post is not None and post.f_std > 0.5 * focal_prior_std(bounds):
+            lo, hi = bounds
             out.append(f"  the lines barely pin it (knowing nothing, f's std over {lo:.0f}-{hi:.0f} px is "
-                       f"{focal_prior_std():.0f} px), and every depth scales with it: give --f or --camera "
+                       f"{focal_prior_std(bounds):.0f} px), and every depth scales with it: give --f or --camera "
                        "(popup calibrate) when the camera is known")
         g = self.tracks.ground
         if g is not None:
@@ -232,6 +233,14 @@ def method_config(method: str, options: Any = None, *, window: int | None = None
     return cfg
 
 
+def with_focal_bounds(cfg: Any, width_px: float) -> Any:
+    """``pf``'s configuration with f's prior range set from the frames' width when it is unset
+    (:func:`~popup.estimators.observations.focal_bounds`); any other configuration as it is."""
+    if isinstance(cfg, PFConfig) and cfg.f_bounds is None:
+        return cfg._replace(f_bounds=focal_bounds(width_px))
+    return cfg
+
+
 def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = None, particles: int | None = None,
                 seed: int = 0, engine: str = "auto", progress: bool = True,
                 options: PFConfig | PaperPFConfig | BaselineConfig | None = None,
@@ -250,6 +259,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     ann = undistorted(ann)
     clean, report = filter_outliers(ann)
     W, H = ann.video.image_size
+    cfg = with_focal_bounds(cfg, W)
     problem = Problem([(t, frame_lines(clean, t.id)) for t in ann.targets], ann.camera.f, ann.camera.cx,
                       ann.camera.cy, seed, kernels(engine), progress, ann.camera,
                       None if ego_poses is None else

@@ -38,7 +38,8 @@ down by :data:`CAMERA_PITCH`.  The crowd draws its lines on the rendered,
 ground-upright boxes; the annotations say nothing of the camera's pitch,
 roll or height, which ``popup reconstruct`` estimates.  The annotations give the
 focal length (as known for a calibrated traffic camera): left free, the
-search is bounded by the paper's 500-1000 px.  Both cars keep their speed
+search runs over 515-1031 px, the paper's 500-1000 px scaled to the 1280-px
+frames (:func:`popup.estimators.observations.focal_bounds`).  Both cars keep their speed
 up to the impact and the clip ends soon after it because the pf's
 constant-velocity smoother spreads a hard deceleration over the whole track
 (with a late-braking car and a 1 s slide, even error-free lines came out
@@ -302,8 +303,8 @@ popup scene out/{NAME}/tracks.json --camera-height {CAMERA_HEIGHT:g} --out out/{
 ```
 
 The crowd's lines are drawn on the rendered boxes, upright on the road; the annotations do not give the pitch.
-The focal length is given, as it is known for a calibrated traffic camera (the search is bounded by the paper's
-500-1000 px).  Both cars keep their speed up to the impact, and the
+The focal length is given, as it is known for a calibrated traffic camera (left free, it is searched over
+515-1031 px: the paper's 500-1000 px scaled to these 1280-px frames).  Both cars keep their speed up to the impact, and the
 clip ends {(LAST_FRAME / FPS - COLLISION_TIME):.2f} s after it, because the pf's constant-velocity smoother
 spreads a hard deceleration over the whole track.
 

@@ -58,7 +58,9 @@ class Viewpoint(NamedTuple):
     ``roll`` [rad] (:mod:`popup.geometry`'s ground attitude).  ``None`` height: KITTI's own camera.
     ``lens``: the crowd sees the frames through this distortion, and the annotations give it with the
     true focal length (a calibrated camera); ``f_known`` gives the focal length without a lens.
-    ``reference``: the viewpoint the study compares it with."""
+    ``reference``: the viewpoint the study compares it with.  ``f``: the virtual camera's focal length
+    [px] (None: KITTI's), at KITTI's place when ``height`` is None; ``image_size`` its frames (None:
+    :data:`VIRTUAL_IMAGE_SIZE` with KITTI's cx; given: principal point at the centre) [px]."""
 
     name: str
     height: float | None = None
@@ -67,6 +69,8 @@ class Viewpoint(NamedTuple):
     lens: Distortion | None = None
     f_known: bool = False
     reference: str = "level"
+    f: float | None = None
+    image_size: tuple[int, int] | None = None
 
 
 KITTI_CAMERA_HEIGHT = 1.65
@@ -88,6 +92,12 @@ focal length given, and the same through :data:`BARREL_LENS`; the two poles with
 (a calibrated traffic camera whose mounting is unknown).  Those with f given are compared with
 ``calibrated``: with f unknown a pitch is partly traded for a focal length (the lines of one car pin
 neither well), and the ratio would mix the two."""
+FOCAL_VIEWPOINTS = (Viewpoint("wide-560px", f=560.0), Viewpoint("tele-930px", f=930.0),
+                    Viewpoint("1080p", f=721.5377 * 1920 / 1242, image_size=(1920, 1080)))
+"""KITTI's level camera, at its place, with another focal length [px] (a wide dash-cam, a narrower CCTV
+lens): KITTI's 721.5 px lies 2% from the centre of f's log-uniform prior over 500-1000 px, so KITTI
+alone cannot tell a calibrated spread from one that leans on the prior's centre; and a 1920 x 1080
+camera with KITTI's field of view (f 1115 px, above the paper's 1000-px bound)."""
 
 
 class KittiClip(NamedTuple):
@@ -214,16 +224,19 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     occlusion keeps KITTI's label (a higher camera sees over more, so this errs towards harder); no
     frame images (KITTI's pictures are not of this view).  ``LEVEL`` returns the clip as it is.
     """
-    if clip.truth is None or (view.height is None and view.lens is None and not view.f_known):
+    virtual = view.height is not None or view.f is not None or view.image_size is not None
+    if clip.truth is None or (not virtual and view.lens is None and not view.f_known):
         return clip
-    if view.height is None:
+    if not virtual:
         # KITTI's camera itself; through a lens KITTI's (rectified) pictures are not what the crowd saw.
         return clip._replace(lens=view.lens, f_known=view.f_known, viewpoint=view.name,
                              frame_images=clip.frame_images if view.lens is None else {})
     rot = camera_from_ground_rotation(view.pitch, view.roll)
-    centre = np.array([0.0, -(view.height - KITTI_CAMERA_HEIGHT), 0.0])  # in KITTI's camera frame (y down)
-    W, H = VIRTUAL_IMAGE_SIZE
-    cam = Camera(clip.camera.f, clip.camera.cx, H / 2.0, W, H)
+    height = KITTI_CAMERA_HEIGHT if view.height is None else view.height
+    centre = np.array([0.0, -(height - KITTI_CAMERA_HEIGHT), 0.0])  # in KITTI's camera frame (y down)
+    W, H = VIRTUAL_IMAGE_SIZE if view.image_size is None else view.image_size
+    cx = clip.camera.cx if view.image_size is None else W / 2.0
+    cam = Camera(clip.camera.f if view.f is None else view.f, cx, H / 2.0, W, H)
 
     def move(state: NDArray) -> NDArray:
         out = np.array(state, dtype=float)

@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..estimators.engine import kernels
 from ..estimators.observations import frame_lines
 from ..estimators.pf import PFConfig, VideoEstimate, estimate_video
-from ..estimators.reconstruct import ESTIMATORS, method_config, reconstruct
+from ..estimators.reconstruct import ESTIMATORS, method_config, reconstruct, with_focal_bounds
 from ..files import output_folder, write_json, write_text
 from ..filtering import filter_outliers
 from ..geometry import orientation_error, paper_angular_diff, wrap_angle
@@ -129,7 +129,7 @@ def _pf_video(annotations: Annotations, config: PFConfig, particles: int, seed: 
               attitude: tuple[float, float] | None) -> VideoEstimate:
     """``pf`` as :func:`popup.estimators.reconstruct.reconstruct` runs it (outlier filter, then every target
     with the shared camera), with the camera's attitude given when ``attitude`` is."""
-    cfg = method_config("pf", config, particles=particles)
+    cfg = with_focal_bounds(method_config("pf", config, particles=particles), annotations.video.image_size[0])
     annotations = undistorted(annotations)  # a lens viewpoint's lines, as reconstruct undistorts them
     clean, _ = filter_outliers(annotations)
     obs = [(frame_lines(clean, t.id), t.dimensions) for t in annotations.targets]
