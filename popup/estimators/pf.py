@@ -182,7 +182,8 @@ class PFConfig(NamedTuple):
     0014's target approaches at 2.5 m/s, is filtered parked by 24 nats, and its parallax alone gave f 612
     px, true 721.5, and 7.6 m errors)."""
     parallax_grid: int = 11
-    """Focal lengths over the prior's range (:meth:`PFConfig.focal_range`) at which :func:`parallax_focal_search` filters each parked target."""
+    """Focal lengths over the prior's range (:meth:`PFConfig.focal_range`) at which
+    :func:`parallax_focal_search` filters each parked target."""
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
