@@ -149,3 +149,24 @@ def test_a_pole_camera_sees_the_same_vehicles_from_above():
 def test_parse_conditions_defaults():
     assert "pf:no-robust" in parse_conditions(None, quick=False)
     assert parse_conditions(["pf", "pf", "baseline"], quick=False) == ("pf", "baseline")
+
+
+def test_calibration_across_focal_lengths_pools_the_prior_spread_viewpoints():
+    from popup.study.clips import PRIOR_SPREAD
+    from popup.study.evaluate import calibration_across_f, viewpoint_name
+    from popup.study.stats import Run
+
+    def run(seq, view, ratio_x, f_ratio):
+        k = len(ratio_x)
+        std = np.column_stack([ratio_x, np.full(k, 0.5), np.full(k, 0.5)])
+        return Run(seq, viewpoint_name("pf", view), None, np.arange(k), np.ones(k), np.ones(k), np.ones(k),
+                   np.ones(k), 1.0, 0.1, std_ratio=std, f_std_ratio=f_ratio)
+
+    # KITTI's f near the prior's centre: errors well inside 1 std; the other lenses: outside 1, inside 2.
+    runs = [run("0011", "level", [0.5, 0.5], 0.3), run("0011", "wide-560px", [1.5, 1.5], 1.5),
+            run("0011", "tele-930px", [1.5, 2.5], 2.5), run("0011", "pole-30deg", [9.0, 9.0], 9.0)]
+    across = calibration_across_f(runs, ["level", "pole-30deg", *PRIOR_SPREAD[1:]], ("pf",), {"held-out": ("0011",)})
+    cal = across["held-out"]["pf"]
+    assert cal["x"]["n"] == 6 and cal["x"]["within_1"] == pytest.approx(2 / 6)  # the pole is not pooled
+    assert cal["x"]["within_2"] == pytest.approx(5 / 6) and cal["f"]["within_2"] == pytest.approx(2 / 3)
+    assert calibration_across_f(runs, ["level", "wide-560px"], ("pf",), {"held-out": ("0011",)}) == {}

@@ -81,23 +81,28 @@ vehicles a level 375-px-high image would hold (principal point in the middle of 
 LEVEL = Viewpoint("level")
 BARREL_LENS = Distortion("opencv", (-0.28, 0.07, 0.0, 0.0, 0.0))
 """A strong wide-angle barrel distortion on KITTI's intrinsics: the image corners move 243 px."""
+FOCAL_VIEWPOINTS = (Viewpoint("wide-560px", f=560.0), Viewpoint("tele-930px", f=930.0),
+                    Viewpoint("1080p", f=721.5377 * 1920 / 1242, image_size=(1920, 1080)))
+"""KITTI's level camera, at its place, with another focal length [px]: a wider and a narrower lens, and a
+1920 x 1080 camera with KITTI's field of view (f 1115 px, above the paper's 1000-px bound).  KITTI's
+721.5 px lies near the centre of f's log-uniform prior (its 53rd percentile over 500-1000 px), so KITTI
+alone cannot tell a calibrated spread from one that leans on the prior's centre; 560 and 930 px are at
+its 16th and 90th (:data:`PRIOR_SPREAD`)."""
+PRIOR_SPREAD = ("level", "wide-560px", "tele-930px")
+"""The viewpoints whose true focal lengths spread over f's prior (16th, 53rd and 90th percentiles): the
+study's calibration across them is the one a camera of unknown f can expect."""
 VIEWPOINTS = (LEVEL, Viewpoint("pole-15deg", 6.0, float(np.radians(15.0))),
               Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))),
               Viewpoint("calibrated", f_known=True),
               Viewpoint("lens", lens=BARREL_LENS, f_known=True, reference="calibrated"),
               Viewpoint("pole-15deg-calibrated", 6.0, float(np.radians(15.0)), f_known=True, reference="calibrated"),
-              Viewpoint("pole-30deg-calibrated", 6.0, float(np.radians(30.0)), f_known=True, reference="calibrated"))
+              Viewpoint("pole-30deg-calibrated", 6.0, float(np.radians(30.0)), f_known=True, reference="calibrated"),
+              *FOCAL_VIEWPOINTS)
 """KITTI's camera; a camera raised to 6 m and pitched down 15 and 30 degrees; KITTI's camera with its
 focal length given, and the same through :data:`BARREL_LENS`; the two poles with the focal length given
-(a calibrated traffic camera whose mounting is unknown).  Those with f given are compared with
-``calibrated``: with f unknown a pitch is partly traded for a focal length (the lines of one car pin
-neither well), and the ratio would mix the two."""
-FOCAL_VIEWPOINTS = (Viewpoint("wide-560px", f=560.0), Viewpoint("tele-930px", f=930.0),
-                    Viewpoint("1080p", f=721.5377 * 1920 / 1242, image_size=(1920, 1080)))
-"""KITTI's level camera, at its place, with another focal length [px] (a wide dash-cam, a narrower CCTV
-lens): KITTI's 721.5 px lies 2% from the centre of f's log-uniform prior over 500-1000 px, so KITTI
-alone cannot tell a calibrated spread from one that leans on the prior's centre; and a 1920 x 1080
-camera with KITTI's field of view (f 1115 px, above the paper's 1000-px bound)."""
+(a calibrated traffic camera whose mounting is unknown); :data:`FOCAL_VIEWPOINTS`.  Those with f given
+are compared with ``calibrated``: with f unknown a pitch is partly traded for a focal length (the lines
+of one car pin neither well), and the ratio would mix the two."""
 
 
 class KittiClip(NamedTuple):

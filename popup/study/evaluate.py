@@ -47,7 +47,7 @@ from ..files import output_folder, write_json, write_text
 from ..filtering import filter_outliers
 from ..geometry import orientation_error, paper_angular_diff, wrap_angle
 from ..tracks import Tracks
-from .clips import LEVEL, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
+from .clips import LEVEL, PRIOR_SPREAD, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
 from .crowd import CrowdModel
 from .stats import (
     CALIBRATED,
@@ -318,6 +318,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     summary = summary_tables(runs, conds, splits)
     missing = {str(lvl): summary_tables(runs, missing_conds, {"all": splits["all"]}, lvl)["all"] for lvl in levels}
     viewpoint = viewpoint_tables(runs, cameras, [v.name for v in views], view_conds, seen, splits["all"])
+    across_f = calibration_across_f(runs, [v.name for v in views], view_conds, splits)
     params = {"particles": particles, "seed": seed, "quick": quick, "conditions": list(conds),
               "viewpoints": [v.name for v in views], "viewpoint_conditions": list(view_conds),
               "sequences": list(wanted), "workers": workers, "wall_seconds": round(wall, 1)}
@@ -329,6 +330,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
         "crowd": {"figures": stats.figures(), "counts": {k: getattr(stats, k) for k in
                   ("sets", "sets_dropped", "entries", "entries_self_filtered", "lines", "lines_dropped")}},
         "summary": summary, "missing_annotation": missing, "viewpoints": viewpoint,
+        "calibration_across_f": across_f,
         "runs": [{"sequence": r.sequence, "condition": r.condition, "self_filter": r.self_filter,
                   "frames": r.frames.tolist(), "distance_m": _list(r.distance), "position_error_m": _list(r.position),
                   "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
@@ -347,6 +349,17 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
         figures = draw_figures(tmp, runs, conds, stats, missing_conds, levels)
         write_text(tmp / "REPORT.md", report_markdown(results, runs, statistics_table(stats), figures))
     return Path(out) / "REPORT.md"
+
+
+def calibration_across_f(runs: list[Run], views: list[str], conditions: tuple[str, ...],
+                         splits: dict[str, tuple[str, ...]]) -> dict[str, dict[str, Any]]:
+    """Per split and condition, the coverage (:func:`~popup.study.stats.coverage`) pooled over the
+    viewpoints of :data:`~popup.study.clips.PRIOR_SPREAD`, whose true focal lengths spread over f's prior;
+    empty unless all of them ran."""
+    if not set(PRIOR_SPREAD) <= set(views):
+        return {}
+    return {split: {c: coverage(runs, tuple(viewpoint_name(c, v) for v in PRIOR_SPREAD), seqs, None)
+                    for c in conditions} for split, seqs in splits.items()}
 
 
 def _reference_ratios(pos: NDArray, ori: NDArray, ref_pos: NDArray, ref_ori: NDArray) -> dict[str, float]:
@@ -472,6 +485,28 @@ def calibration_markdown(summary: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def calibration_across_f_markdown(across: dict[str, dict[str, Any]]) -> list[str]:
+    """REPORT.md's coverage table pooled over cameras whose focal lengths spread over f's prior."""
+    if not across:
+        return []
+    lines = ["### Across focal lengths", "",
+             "The same coverage, pooled over the clips seen by KITTI's camera and by the same camera with f = 560 "
+             "and 930 px (viewpoints " + ", ".join(f"`{v}`" for v in PRIOR_SPREAD) + ": the 53rd, 16th and 90th "
+             "percentiles of f's prior).  A posterior is calibrated when the truth is drawn from its prior; "
+             "KITTI's 721.5 px alone is one draw near the prior's centre, where a posterior that barely leaves "
+             "its prior looks over-dispersed in depth.", "",
+             "| split | condition | " + " | ".join(f"{k} (n) within 1 / 2 / 3 std" for k in CALIBRATED) + " |",
+             "|---|---|" + "---:|" * len(CALIBRATED)]
+    for split, per in across.items():
+        for c, cal in per.items():
+            if not cal:
+                continue
+            cells = [f"({cal[k]['n']}) " + " / ".join(f"{100 * cal[k][f'within_{s}']:.0f}" for s in SIGMAS)
+                     if k in cal else "–" for k in CALIBRATED]
+            lines.append(f"| {split} | {c} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, figures: dict[str, str]) -> str:
     """The study's REPORT.md (also committed as docs/EVALUATION.md for the full study)."""
     prm = results["params"]
@@ -532,6 +567,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
         lines.append("")
 
     lines += calibration_markdown(results["summary"])
+    lines += calibration_across_f_markdown(results.get("calibration_across_f") or {})
     lines += ["## Missing-annotation study (all clips)", "",
               "The same clips and crowd (same drawn lines), with a forced fraction of entries self-filtered "
               "(hardest entries most likely; 'crowd' = the simulated crowd's own rate).", "",
@@ -560,7 +596,10 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                   "the poles with the focal length given and the attitude unknown (a calibrated traffic camera "
                   "whose mounting nobody measured), compared with `calibrated`: with f unknown as well, the "
                   "lines of one car trade a pitch for a focal length (a depth scale c moves the pitch to "
-                  "about atan(tan(pitch) / c)), and its ratio mixes the two estimates.",
+                  "about atan(tan(pitch) / c)), and its ratio mixes the two estimates.  `wide-560px`, "
+                  "`tele-930px` and `1080p` are KITTI's level camera with another lens, at KITTI's place "
+                  "(`popup.study.clips.FOCAL_VIEWPOINTS`; 1080p: 1920 x 1080 px with KITTI's field of view, "
+                  "f 1115 px, searched over the paper's range scaled to the width).",
                   "", "| viewpoint | condition | position median [m] | x level | x ref. | orientation median [deg] | "
                   "x level | x ref. | pitch error [deg] | roll error [deg] |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]

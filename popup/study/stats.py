@@ -147,13 +147,14 @@ GAUSSIAN_COVERAGE = (0.6827, 0.9545, 0.9973)
 """The share of a Gaussian within 1, 2 and 3 standard deviations of its mean."""
 
 
-def coverage(runs: list[Run], condition: str, sequences: tuple[str, ...],
+def coverage(runs: list[Run], condition: str | tuple[str, ...], sequences: tuple[str, ...],
              self_filter: float | None) -> dict[str, dict[str, float]]:
     """How often the truth lies within 1, 2 and 3 reported std of the estimate: per quantity of
     :data:`CALIBRATED` (x, z, yaw mod pi: every estimated state; f: one value per clip), the count and
     the shares ``within_1`` .. ``within_3`` (a calibrated Gaussian: :data:`GAUSSIAN_COVERAGE`).  Empty
-    when the condition reports no std."""
-    chosen = [r for r in runs if r.condition == condition and r.sequence in sequences and r.self_filter == self_filter]
+    when the condition reports no std.  Several conditions (a condition on several viewpoints) are pooled."""
+    names = (condition,) if isinstance(condition, str) else condition
+    chosen = [r for r in runs if r.condition in names and r.sequence in sequences and r.self_filter == self_filter]
     ratios = {k: np.concatenate([r.std_ratio[:, j] for r in chosen if r.std_ratio is not None] or [np.array([])])
               for j, k in enumerate(CALIBRATED[:3])}
     ratios["f"] = np.array([r.f_std_ratio for r in chosen])
