@@ -146,6 +146,30 @@ def test_a_pole_camera_sees_the_same_vehicles_from_above():
         parse_viewpoints(["level", "drone"])
 
 
+def test_a_static_pole_sees_the_vehicles_drive_past_in_the_world():
+    """Issue 10: a traffic camera stands still; the study's static poles take the ego's motion out."""
+    clip = load_clip(KITTI, "0000")
+    views = {v.name: v for v in VIEWPOINTS}
+    level = seen_from(clip, views["level"]._replace(name="still", height=1.65, static=True))
+    cam, still = clip.truth.tracks[0], level.truth.tracks[0]
+    # The full 3-D poses, independently of the planar motion the viewpoint uses: within 5 cm on KITTI's road.
+    first = np.linalg.inv(clip.poses[cam.frames[0]])
+    for state, frame, moved in zip(cam.states, cam.frames, still.states):
+        world = first @ clip.poses[frame] @ np.append(state[:3], 1.0)
+        assert np.hypot(*(world[[0, 2]] - moved[[0, 2]])) < 0.05
+    # Its world travel, as the target selection measured it (20.4 m), not the 7.1 m it moved in the ego's view.
+    assert np.linalg.norm(still.states[-1, [0, 2]] - still.states[0, [0, 2]]) == pytest.approx(20.4, abs=0.1)
+    # Heading in the world: the direction of travel (KITTI's rotation_y: x turns towards -z).
+    step = still.states[-1, [0, 2]] - still.states[-3, [0, 2]]
+    yaw = still.states[-2, 3]
+    assert np.degrees(np.arccos(np.dot([np.cos(yaw), -np.sin(yaw)], step / np.linalg.norm(step)))) < 10.0
+    pole = seen_from(clip, views["static-pole-30deg"])
+    assert pole.attitude == pytest.approx((np.radians(30.0), 0.0))
+    raised = still.states[:, :3] - [0.0, -(6.0 - 1.65), 0.0]
+    np.testing.assert_allclose(np.linalg.norm(pole.truth.tracks[0].states[:, :3], axis=1),
+                               np.linalg.norm(raised, axis=1), rtol=1e-12)
+
+
 def test_parse_conditions_defaults():
     assert "pf:no-robust" in parse_conditions(None, quick=False)
     assert parse_conditions(["pf", "pf", "baseline"], quick=False) == ("pf", "baseline")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +18,7 @@ from ..annotations import (
     save_annotations,
 )
 from ..errors import InputError
+from ..estimators.moving_camera import camera_motion, frame_poses
 from ..geometry import (
     Camera,
     Dimensions,
@@ -60,7 +61,9 @@ class Viewpoint(NamedTuple):
     true focal length (a calibrated camera); ``f_known`` gives the focal length without a lens.
     ``reference``: the viewpoint the study compares it with.  ``f``: the virtual camera's focal length
     [px] (None: KITTI's), at KITTI's place when ``height`` is None; ``image_size`` its frames (None:
-    :data:`VIRTUAL_IMAGE_SIZE` with KITTI's cx; given: principal point at the centre) [px]."""
+    :data:`VIRTUAL_IMAGE_SIZE` with KITTI's cx; given: principal point at the centre) [px].  ``static``:
+    the camera stands where KITTI's was at the clip's first frame (a traffic camera on a pole) instead of
+    riding with the ego vehicle."""
 
     name: str
     height: float | None = None
@@ -71,6 +74,7 @@ class Viewpoint(NamedTuple):
     reference: str = "level"
     f: float | None = None
     image_size: tuple[int, int] | None = None
+    static: bool = False
 
 
 KITTI_CAMERA_HEIGHT = 1.65
@@ -91,18 +95,26 @@ its 16th and 90th (:data:`PRIOR_SPREAD`)."""
 PRIOR_SPREAD = ("level", "wide-560px", "tele-930px")
 """The viewpoints whose true focal lengths spread over f's prior (16th, 53rd and 90th percentiles): the
 study's calibration across them is the one a camera of unknown f can expect."""
+STATIC_POLES = (Viewpoint("static-pole-15deg", 6.0, float(np.radians(15.0)), static=True),
+                Viewpoint("static-pole-30deg", 6.0, float(np.radians(30.0)), static=True),
+                Viewpoint("static-pole-15deg-calibrated", 6.0, float(np.radians(15.0)), f_known=True,
+                          reference="calibrated", static=True),
+                Viewpoint("static-pole-30deg-calibrated", 6.0, float(np.radians(30.0)), f_known=True,
+                          reference="calibrated", static=True))
+"""Traffic cameras: 6 m up, pitched 15 and 30 degrees, standing where KITTI's camera was at the clip's first
+frame while the vehicles drive past (the ego's motion taken out with its oxts poses); f unknown, and given."""
 VIEWPOINTS = (LEVEL, Viewpoint("pole-15deg", 6.0, float(np.radians(15.0))),
               Viewpoint("pole-30deg", 6.0, float(np.radians(30.0))),
               Viewpoint("calibrated", f_known=True),
               Viewpoint("lens", lens=BARREL_LENS, f_known=True, reference="calibrated"),
               Viewpoint("pole-15deg-calibrated", 6.0, float(np.radians(15.0)), f_known=True, reference="calibrated"),
               Viewpoint("pole-30deg-calibrated", 6.0, float(np.radians(30.0)), f_known=True, reference="calibrated"),
-              *FOCAL_VIEWPOINTS)
-"""KITTI's camera; a camera raised to 6 m and pitched down 15 and 30 degrees; KITTI's camera with its
-focal length given, and the same through :data:`BARREL_LENS`; the two poles with the focal length given
-(a calibrated traffic camera whose mounting is unknown); :data:`FOCAL_VIEWPOINTS`.  Those with f given
-are compared with ``calibrated``: with f unknown a pitch is partly traded for a focal length (the lines
-of one car pin neither well), and the ratio would mix the two."""
+              *STATIC_POLES, *FOCAL_VIEWPOINTS)
+"""KITTI's camera; a camera raised to 6 m and pitched down 15 and 30 degrees, riding with the ego; KITTI's
+camera with its focal length given, and the same through :data:`BARREL_LENS`; the two poles with the focal
+length given (a calibrated camera whose mounting is unknown); :data:`STATIC_POLES`;
+:data:`FOCAL_VIEWPOINTS`.  Those with f given are compared with ``calibrated``: with f unknown a pitch is
+partly traded for a focal length (the lines of one car pin neither well), and the ratio would mix the two."""
 
 
 class KittiClip(NamedTuple):
@@ -120,6 +132,7 @@ class KittiClip(NamedTuple):
     viewpoint: str = "level"
     lens: Distortion | None = None
     f_known: bool = False
+    poses: NDArray[np.float64] | None = None  # (frames, 4, 4) world from KITTI's camera, by frame number
 
 
 def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
@@ -215,7 +228,7 @@ def load_clip(kitti_root: str | Path, sequence: str, track_ids: list[int] | None
         image = paths.images / f"{fr:06d}.png"
         if image.is_file():
             images[fr] = image
-    return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images)
+    return KittiClip(seq, calib.camera, choice, truth, visibility, distractors, images, poses=poses)
 
 
 def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
@@ -243,12 +256,18 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     cx = clip.camera.cx if view.image_size is None else W / 2.0
     cam = Camera(clip.camera.f if view.f is None else view.f, cx, H / 2.0, W, H)
 
-    def move(state: NDArray) -> NDArray:
+    first = int(clip.truth.tracks[0].frames[0])
+    still = _still_camera(clip, first) if view.static else None
+
+    def move(state: NDArray, frame: int) -> NDArray:
         out = np.array(state, dtype=float)
+        if still is not None:
+            out = still(out, frame)
         out[..., :3] = (out[..., :3] - centre) @ rot.T
         return out
 
-    tracks = tuple(t._replace(states=move(t.states)) for t in clip.truth.tracks)
+    tracks = tuple(t._replace(states=np.array([move(st, int(fr)) for st, fr in zip(t.states, t.frames)]))
+                   for t in clip.truth.tracks)
     truth = clip.truth._replace(camera=cam, tracks=tracks)
     visibility = {}
     for t in tracks:
@@ -263,11 +282,33 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
             visibility[(t.target, int(fr))] = Visibility(float(np.clip(1.0 - kept, 0.0, 1.0)), old.occluded)
     distractors = {}
     for fr, others in clip.distractors.items():
-        moved = [Distractor(move(d.state), d.dimensions) for d in others]
+        moved = [Distractor(move(d.state, int(fr)), d.dimensions) for d in others]
         distractors[fr] = tuple(d for d in moved if np.all(ground_cuboid_corners(
             d.state[0], d.state[1], d.state[2], d.state[3], d.dimensions, rot)[:, 2] > 0.5))
     return clip._replace(camera=cam, truth=truth, visibility=visibility, distractors=distractors, frame_images={},
                          attitude=(view.pitch, view.roll), viewpoint=view.name, f_known=view.f_known)
+
+
+def _still_camera(clip: KittiClip, first: int) -> Callable[[NDArray, int], NDArray]:
+    """A map of a state ``(x, y, z, yaw)`` in KITTI's camera frame at ``frame`` [m, rad] to the same state
+    in KITTI's camera frame at frame ``first``, with the ego's motion over the ground (its heading and
+    position, :func:`popup.estimators.moving_camera.camera_motion`) taken out."""
+    if clip.poses is None:
+        raise InputError(None, "viewpoint", f"KITTI {clip.sequence}: a static camera needs the ego's oxts poses")
+    frames = sorted({int(fr) for t in clip.truth.tracks for fr in t.frames} | set(clip.distractors)) \
+        if clip.truth is not None else []
+    index = {fr: k for k, fr in enumerate([first, *[f for f in frames if f != first]])}
+    motion = camera_motion(clip.poses[list(index)], np.eye(3))
+    poses = frame_poses(motion)
+
+    def still(state: NDArray, frame: int) -> NDArray:
+        pose = poses[index[frame]]
+        out = np.array(state, dtype=float)
+        out[:3] = pose.from_frame(out[:3, None])[:, 0]
+        out[3] = np.angle(np.exp(1j * (out[3] + pose.heading)))  # KITTI's rotation_y in (-pi, pi]
+        return out
+
+    return still
 
 
 def simulate_clip(clip: KittiClip, model: CrowdModel, seed: int) -> CrowdSimulation:

@@ -582,7 +582,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                 lines.append(f"| {label} | {c} | {100 * st['coverage']:.0f}% | {_f(a['position']['median'])} | "
                              f"{_f(np.degrees(a['orientation']['median']) if a['orientation']['n'] else None, 1)} |")
     if results.get("viewpoints"):
-        lines += ["", "## Viewpoints: a camera on a pole", "",
+        lines += ["", "## Viewpoints: poles, lenses, focal lengths", "",
                   "The same clips' vehicles re-seen by a virtual camera riding where KITTI's does, raised to 6 m "
                   "and pitched down (`popup.study.clips.seen_from`; 1242 x 1000 px, KITTI's focal length), the "
                   "crowd simulated on them with the clip's seed.  `pf` estimates the ground (pitch, roll) and f "
@@ -596,7 +596,11 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                   "the poles with the focal length given and the attitude unknown (a calibrated traffic camera "
                   "whose mounting nobody measured), compared with `calibrated`: with f unknown as well, the "
                   "lines of one car trade a pitch for a focal length (a depth scale c moves the pitch to "
-                  "about atan(tan(pitch) / c)), and its ratio mixes the two estimates.  `wide-560px`, "
+                  "about atan(tan(pitch) / c)), and its ratio mixes the two estimates.  The `static-pole-*` "
+                  "viewpoints are traffic cameras: the same heights and pitches, standing where KITTI's camera "
+                  "was at the clip's first frame while the vehicles drive past (the ego's motion taken out with "
+                  "its oxts poses), so the vehicles are seen at other, mostly larger, distances than from KITTI's "
+                  "camera.  `wide-560px`, "
                   "`tele-930px` and `1080p` are KITTI's level camera with another lens, at KITTI's place "
                   "(`popup.study.clips.FOCAL_VIEWPOINTS`; 1080p: 1920 x 1080 px with KITTI's field of view, "
                   "f 1115 px, searched over the paper's range scaled to the width).",
