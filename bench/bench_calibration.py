@@ -18,7 +18,7 @@ the centre of f's prior?).
 
     .venv/bin/python bench/bench_calibration.py [--kitti ../shared/data/kitti_tracking] [--sequences 0000,0002]
         [--particles 20000] [--ground known|estimate] [--seed 0] [--option line_correlation=0] [--contacts]
-        [--viewpoint level|wide-560px|tele-930px|1080p|pole-15deg|...] [--option f_bounds=500,1000]
+        [--viewpoint level|wide-560px|tele-930px|1080p|static-level|pole-15deg|...] [--option f_bounds=500,1000]
 """
 
 from __future__ import annotations
@@ -34,7 +34,16 @@ from popup.errors import InputError
 from popup.estimators.pf import PFConfig
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
-from popup.study.clips import FOCAL_VIEWPOINTS, LEVEL, VIEWPOINTS, Viewpoint, load_clip, seen_from, simulate_clip
+from popup.study.clips import (
+    FOCAL_VIEWPOINTS,
+    KITTI_CAMERA_HEIGHT,
+    LEVEL,
+    VIEWPOINTS,
+    Viewpoint,
+    load_clip,
+    seen_from,
+    simulate_clip,
+)
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed
 
@@ -109,7 +118,10 @@ def main() -> None:
     parser.add_argument("--option", action="append", default=[], help="a PFConfig field=value (repeatable)")
     parser.add_argument("--seed", type=int, default=0, help="the study's seed: each clip's crowd and the filter")
     parser.add_argument("--contacts", action="store_true")
-    views = {v.name: v for v in VIEWPOINTS + FOCAL_VIEWPOINTS}
+    # The static poles' reference: a camera at KITTI's height, level, standing where the poles stand.
+    still = (Viewpoint("static-level", KITTI_CAMERA_HEIGHT, static=True),
+             Viewpoint("static-level-calibrated", KITTI_CAMERA_HEIGHT, f_known=True, static=True))
+    views = {v.name: v for v in VIEWPOINTS + FOCAL_VIEWPOINTS + still}
     parser.add_argument("--viewpoint", choices=sorted(views), default=LEVEL.name,
                         help="the camera the clips' vehicles are re-seen from (popup.study.clips)")
     args = parser.parse_args()
