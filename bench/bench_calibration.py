@@ -35,7 +35,6 @@ from popup.estimators.pf import PFConfig
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
 from popup.study.clips import (
-    FOCAL_VIEWPOINTS,
     KITTI_CAMERA_HEIGHT,
     LEVEL,
     VIEWPOINTS,
@@ -121,7 +120,7 @@ def main() -> None:
     # The static poles' reference: a camera at KITTI's height, level, standing where the poles stand.
     still = (Viewpoint("static-level", KITTI_CAMERA_HEIGHT, static=True),
              Viewpoint("static-level-calibrated", KITTI_CAMERA_HEIGHT, f_known=True, static=True))
-    views = {v.name: v for v in VIEWPOINTS + FOCAL_VIEWPOINTS + still}
+    views = {v.name: v for v in VIEWPOINTS + still}
     parser.add_argument("--viewpoint", choices=sorted(views), default=LEVEL.name,
                         help="the camera the clips' vehicles are re-seen from (popup.study.clips)")
     args = parser.parse_args()

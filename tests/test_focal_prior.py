@@ -59,7 +59,7 @@ def test_a_1080p_camera_finds_its_focal_length_above_the_papers_bound(hd_clip):
     assert fixed.camera.f <= 1000.0 and error < 0.5 * old_error
     # The warning that the lines barely pin f names the range it searched.
     lines = [ln for ln in result.summary() if "barely pin" in ln]
-    assert lines and "773-1546 px" in lines[0]
+    assert lines and "773-1546 px, a 64-102 deg field of view" in lines[0] and "--f-range" in lines[0]
 
 
 @pytest.mark.parametrize("value, match", [("1000,500", "0 < LO < HI"), ("abc", "two focal lengths"),

@@ -74,9 +74,11 @@ class Reconstruction(NamedTuple):
         bounds = tuple(self.tracks.params.get("f_bounds") or focal_bounds(self.tracks.camera.width))
         if f_std and post is not None and post.f_std > 0.5 * focal_prior_std(bounds):
             lo, hi = bounds
-            out.append(f"  the lines barely pin it (knowing nothing, f's std over {lo:.0f}-{hi:.0f} px is "
-                       f"{focal_prior_std(bounds):.0f} px), and every depth scales with it: give --f or --camera "
-                       "(popup calibrate) when the camera is known")
+            fov = [np.degrees(2 * np.arctan(self.tracks.camera.width / 2 / f)) for f in (hi, lo)]
+            out.append(f"  the lines barely pin it (knowing nothing, f's std over {lo:.0f}-{hi:.0f} px, a "
+                       f"{fov[0]:.0f}-{fov[1]:.0f} deg field of view, is {focal_prior_std(bounds):.0f} px), and "
+                       "every depth scales with it: give --f or --camera (popup calibrate) when the camera is "
+                       "known, or --f-range for a lens outside that range")
         g = self.tracks.ground
         if g is not None:
             def pm(value: float, std: float, scale: float, unit: str) -> str:
