@@ -102,7 +102,7 @@ def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, flo
 def _option(text: str) -> tuple[str, object]:
     name, _, value = text.partition("=")
     default = getattr(PFConfig(), name)
-    if "," in value:  # a range, e.g. f_bounds=500,1000
+    if "," in value or default is None:  # a range, e.g. f_bounds=500,1000
         return name, tuple(float(v) for v in value.split(","))
     return name, type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true")
 

@@ -211,8 +211,14 @@ class PFConfig(NamedTuple):
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
-        if self.f_bounds is not None and not 0.0 < self.f_bounds[0] < self.f_bounds[1]:
-            raise InputError(None, "f_bounds", f"expected 0 < low < high [px], found {tuple(self.f_bounds)!r}")
+        if self.f_bounds is not None:
+            try:
+                lo, hi = (float(v) for v in self.f_bounds)
+            except (TypeError, ValueError):
+                found = f"found {self.f_bounds!r}"
+                raise InputError(None, "f_bounds", f"expected two focal lengths [px], {found}") from None
+            if not 0.0 < lo < hi < np.inf:
+                raise InputError(None, "f_bounds", f"expected 0 < low < high < inf [px], found {self.f_bounds!r}")
 
     def focal_range(self) -> tuple[float, float]:
         """:attr:`f_bounds`, or the paper's 500-1000 px when unset [px]."""

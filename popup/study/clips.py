@@ -87,8 +87,9 @@ BARREL_LENS = Distortion("opencv", (-0.28, 0.07, 0.0, 0.0, 0.0))
 """A strong wide-angle barrel distortion on KITTI's intrinsics: the image corners move 243 px."""
 FOCAL_VIEWPOINTS = (Viewpoint("wide-560px", f=560.0), Viewpoint("tele-930px", f=930.0),
                     Viewpoint("1080p", f=721.5377 * 1920 / 1242, image_size=(1920, 1080)))
-"""KITTI's level camera, at its place, with another focal length [px]: a wider and a narrower lens, and a
-1920 x 1080 camera with KITTI's field of view (f 1115 px, above the paper's 1000-px bound).  KITTI's
+"""A level camera at KITTI's place with another focal length [px] (frames :data:`VIRTUAL_IMAGE_SIZE`): a wider
+and a narrower lens, and a 1920 x 1080 camera with the field of view of KITTI's 721.5-px clips (f 1115 px,
+above the paper's 1000-px bound).  KITTI's
 721.5 px lies near the centre of f's log-uniform prior (its 53rd percentile over 500-1000 px), so KITTI
 alone cannot tell a calibrated spread from one that leans on the prior's centre; 560 and 930 px are at
 its 16th and 90th (:data:`PRIOR_SPREAD`)."""
@@ -132,7 +133,7 @@ class KittiClip(NamedTuple):
     viewpoint: str = "level"
     lens: Distortion | None = None
     f_known: bool = False
-    poses: NDArray[np.float64] | None = None  # (frames, 4, 4) world from KITTI's camera, by frame number
+    poses: NDArray[np.float64] | None = None  # (frames, 4, 4) world from camera 0 (oxts), by frame number
 
 
 def select_target(labels: KittiLabels, world_from_cam0: NDArray, sequence: str) -> TargetChoice:
@@ -242,7 +243,7 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
     occlusion keeps KITTI's label (a higher camera sees over more, so this errs towards harder); no
     frame images (KITTI's pictures are not of this view).  ``LEVEL`` returns the clip as it is.
     """
-    virtual = view.height is not None or view.f is not None or view.image_size is not None
+    virtual = view.height is not None or view.f is not None or view.image_size is not None or view.static
     if clip.truth is None or (not virtual and view.lens is None and not view.f_known):
         return clip
     if not virtual:
@@ -266,8 +267,13 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
         out[..., :3] = (out[..., :3] - centre) @ rot.T
         return out
 
-    tracks = tuple(t._replace(states=np.array([move(st, int(fr)) for st, fr in zip(t.states, t.frames)]))
-                   for t in clip.truth.tracks)
+    def moved_track(t):
+        states = np.array([move(st, int(fr)) for st, fr in zip(t.states, t.frames)])
+        if states.shape[1] > 4:
+            states[:, 4] = cam.f  # the virtual camera's focal length, not KITTI's
+        return t._replace(states=states)
+
+    tracks = tuple(moved_track(t) for t in clip.truth.tracks)
     truth = clip.truth._replace(camera=cam, tracks=tracks)
     visibility = {}
     for t in tracks:
@@ -292,7 +298,9 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
 def _still_camera(clip: KittiClip, first: int) -> Callable[[NDArray, int], NDArray]:
     """A map of a state ``(x, y, z, yaw)`` in KITTI's camera frame at ``frame`` [m, rad] to the same state
     in KITTI's camera frame at frame ``first``, with the ego's motion over the ground (its heading and
-    position, :func:`popup.estimators.moving_camera.camera_motion`) taken out."""
+    position, :func:`popup.estimators.moving_camera.camera_motion`) taken out.  The motion is camera 0's
+    (:attr:`KittiClip.poses`) applied to the labels' camera-2 coordinates, 6 cm to its side: off by
+    ``(I - R) t_cam2``, at most 3.5 cm on 0000's turning target."""
     if clip.poses is None:
         raise InputError(None, "viewpoint", f"KITTI {clip.sequence}: a static camera needs the ego's oxts poses")
     frames = sorted({int(fr) for t in clip.truth.tracks for fr in t.frames} | set(clip.distractors)) \
