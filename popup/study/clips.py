@@ -299,8 +299,8 @@ def _still_camera(clip: KittiClip, first: int) -> Callable[[NDArray, int], NDArr
     """A map of a state ``(x, y, z, yaw)`` in KITTI's camera frame at ``frame`` [m, rad] to the same state
     in KITTI's camera frame at frame ``first``, with the ego's motion over the ground (its heading and
     position, :func:`popup.estimators.moving_camera.camera_motion`) taken out.  The motion is camera 0's
-    (:attr:`KittiClip.poses`) applied to the labels' camera-2 coordinates, 6 cm to its side: off by
-    ``(I - R) t_cam2``, at most 3.5 cm on 0000's turning target."""
+    (:attr:`KittiClip.poses`) applied to the labels' camera-2 coordinates, 6 cm to its side, and kept
+    planar: on 0000's turning target within 7 cm of the full 3-D motion of camera 2."""
     if clip.poses is None:
         raise InputError(None, "viewpoint", f"KITTI {clip.sequence}: a static camera needs the ego's oxts poses")
     frames = sorted({int(fr) for t in clip.truth.tracks for fr in t.frames} | set(clip.distractors)) \
