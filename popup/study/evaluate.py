@@ -471,18 +471,24 @@ def calibration_markdown(summary: dict[str, Any]) -> list[str]:
              "scales with f).  `pf`'s two correlation parameters (`PFConfig.line_correlation`, `frame_correlation`) "
              "were fitted on the tuning clips 0000-0010 only; the held-out clips 0011-0020 check them.  "
              "Pass line (issue 13), held-out: x and z 63-73% within 1 std and 93-97% within 2; f within 2 std "
-             "in at least 90% of clips.", "",
-             "| split | condition | " + " | ".join(f"{k} (n) within 1 / 2 / 3 std" for k in CALIBRATED) + " |",
+             "in at least 90% of clips.", ""]
+    blocks = {split: {c: st.get("calibration") or {} for c, st in block["conditions"].items()}
+              for split, block in summary.items()}
+    return lines + _coverage_table(blocks) + [""]
+
+
+def _coverage_table(blocks: dict[str, dict[str, Any]]) -> list[str]:
+    """A markdown table of coverages (:func:`~popup.study.stats.coverage`) by split and condition."""
+    lines = ["| split | condition | " + " | ".join(f"{k} (n) within 1 / 2 / 3 std" for k in CALIBRATED) + " |",
              "|---|---|" + "---:|" * len(CALIBRATED)]
-    for split, block in summary.items():
-        for c, st in block["conditions"].items():
-            cal = st.get("calibration") or {}
+    for split, per in blocks.items():
+        for c, cal in per.items():
             if not cal:
                 continue
             cells = [f"({cal[k]['n']}) " + " / ".join(f"{100 * cal[k][f'within_{s}']:.0f}" for s in SIGMAS)
                      if k in cal else "–" for k in CALIBRATED]
             lines.append(f"| {split} | {c} | " + " | ".join(cells) + " |")
-    return lines + [""]
+    return lines
 
 
 def calibration_across_f_markdown(across: dict[str, dict[str, Any]]) -> list[str]:
@@ -494,17 +500,8 @@ def calibration_across_f_markdown(across: dict[str, dict[str, Any]]) -> list[str
              "and 930 px (viewpoints " + ", ".join(f"`{v}`" for v in PRIOR_SPREAD) + ": the 53rd, 16th and 90th "
              "percentiles of f's prior).  A posterior is calibrated when the truth is drawn from its prior; "
              "KITTI's 721.5 px alone is one draw near the prior's centre, where a posterior that barely leaves "
-             "its prior looks over-dispersed in depth.", "",
-             "| split | condition | " + " | ".join(f"{k} (n) within 1 / 2 / 3 std" for k in CALIBRATED) + " |",
-             "|---|---|" + "---:|" * len(CALIBRATED)]
-    for split, per in across.items():
-        for c, cal in per.items():
-            if not cal:
-                continue
-            cells = [f"({cal[k]['n']}) " + " / ".join(f"{100 * cal[k][f'within_{s}']:.0f}" for s in SIGMAS)
-                     if k in cal else "–" for k in CALIBRATED]
-            lines.append(f"| {split} | {c} | " + " | ".join(cells) + " |")
-    return lines + [""]
+             "its prior looks over-dispersed in depth.", ""]
+    return lines + _coverage_table(across) + [""]
 
 
 def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, figures: dict[str, str]) -> str:
