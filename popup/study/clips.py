@@ -29,7 +29,7 @@ from ..geometry import (
 )
 from ..kitti import KittiLabels, read_kitti_calib, read_labels, read_oxts_poses, sequence_paths, truth_tracks
 from ..lens import Distortion
-from ..tracks import Tracks, save_tracks
+from ..tracks import Track, Tracks, save_tracks
 from .crowd import KITTI_FPS, CrowdModel, CrowdSimulation, Distractor, Visibility, simulate_crowd_detail
 
 SAMPLED_FRAMES = 10
@@ -267,10 +267,9 @@ def seen_from(clip: KittiClip, view: Viewpoint) -> KittiClip:
         out[..., :3] = (out[..., :3] - centre) @ rot.T
         return out
 
-    def moved_track(t):
+    def moved_track(t: Track) -> Track:
         states = np.array([move(st, int(fr)) for st, fr in zip(t.states, t.frames)])
-        if states.shape[1] > 4:
-            states[:, 4] = cam.f  # the virtual camera's focal length, not KITTI's
+        states[:, 4] = cam.f  # the virtual camera's focal length, not KITTI's
         return t._replace(states=states)
 
     tracks = tuple(moved_track(t) for t in clip.truth.tracks)
@@ -301,10 +300,9 @@ def _still_camera(clip: KittiClip, first: int) -> Callable[[NDArray, int], NDArr
     position, :func:`popup.estimators.moving_camera.camera_motion`) taken out.  The motion is camera 0's
     (:attr:`KittiClip.poses`) applied to the labels' camera-2 coordinates, 6 cm to its side, and kept
     planar: on 0000's turning target within 7 cm of the full 3-D motion of camera 2."""
-    if clip.poses is None:
+    if clip.poses is None or clip.truth is None:
         raise InputError(None, "viewpoint", f"KITTI {clip.sequence}: a static camera needs the ego's oxts poses")
-    frames = sorted({int(fr) for t in clip.truth.tracks for fr in t.frames} | set(clip.distractors)) \
-        if clip.truth is not None else []
+    frames = sorted({int(fr) for t in clip.truth.tracks for fr in t.frames} | set(clip.distractors))
     index = {fr: k for k, fr in enumerate([first, *[f for f in frames if f != first]])}
     motion = camera_motion(clip.poses[list(index)], np.eye(3))
     poses = frame_poses(motion)
