@@ -83,9 +83,21 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
     f_err = abs(f - f_true)
     out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - f) < f_err))))
     position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
+    heading = np.degrees(np.abs(np.angle(np.exp(1j * (est.states[est.ok, 3] - truth.states[est.ok, 3])))))
     point = {"position_median_m": float(np.median(position)), "f_error_px": float(f_err), "f_std_px": float(f_std),
-             "f_px": float(f), "position_m": position}
+             "f_px": float(f), "position_m": position, "heading_deg": heading,
+             "turn_deg_s": turn_rate_deg_s(truth.states[:, 3], truth.times)}
     return {k: np.array(v).reshape(-1, 2) for k, v in out.items()}, point
+
+
+TURNING_DEG_S = 5.0
+"""A target turning faster than this [deg/s] between two sampled frames counts as a turner."""
+
+
+def turn_rate_deg_s(yaw: np.ndarray, times: np.ndarray) -> float:
+    """The fastest turn between consecutive truth states, in the camera frame (axial yaw [rad], times [s])."""
+    step = np.abs(np.angle(np.exp(2j * np.diff(yaw))) / 2)
+    return float(np.degrees(np.max(step / np.maximum(np.diff(times), 1e-3)))) if len(step) else 0.0
 
 
 def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, float]]:
@@ -157,10 +169,17 @@ def main() -> None:
               f"{np.median(pos):.2f} m (mean {np.mean(pos):.2f}), median f error "
               f"{np.median([p['f_error_px'] for p in points[split]]):.0f} px, median f std "
               f"{np.median([p['f_std_px'] for p in points[split]]):.1f} px; pooled over the states: median "
-              f"position error {np.median(np.concatenate([p['position_m'] for p in points[split]])):.2f} m")
+              f"position error {np.median(np.concatenate([p['position_m'] for p in points[split]])):.2f} m, "
+              f"heading error {np.median(np.concatenate([p['heading_deg'] for p in points[split]])):.1f} deg")
         for k, row in coverage_rows(parts).items():
             print(f"  {k:4s} n={row['n']:4d}: " + " / ".join(f"{row[f'std{s}']:.1f} ({row[f'samples{s}']:.1f})"
                                                             for s in SIGMAS))
+        for label, turning in (("turning", True), ("straight", False)):
+            yaw = [v for v, p in zip(parts["yaw"], points[split]) if (p["turn_deg_s"] > TURNING_DEG_S) == turning]
+            if yaw:
+                v = np.concatenate(yaw)[:, 0]
+                print(f"  yaw of the {len(yaw)} clips {'faster' if turning else 'no faster'} than {TURNING_DEG_S:.0f} "
+                      f"deg/s: n={len(v)}: " + " / ".join(f"{100 * np.mean(v <= s):.1f}" for s in SIGMAS))
     if args.contacts:
         contact_calibration()
 

@@ -109,8 +109,13 @@ class PFConfig(NamedTuple):
     """White acceleration noise along the camera's y axis [m/s^2] (cv)."""
     y_sigma: float = 0.1
     """Vertical random walk of the bottom centre [m/sqrt(s)] (random-walk)."""
-    yaw_sigma: float = 0.15
-    """Yaw random walk [rad/sqrt(s)]."""
+    yaw_sigma: float = 0.3
+    """Yaw random walk [rad/sqrt(s)]: 12 deg of turn at 1 std between frames 0.5 s apart, what the study's
+    turning cars do (up to 25-33 deg/s).  Measured with ``bench/bench_calibration.py --particles 10000``
+    over seeds 0-2: at 0.15 the yaw's 1/2-std intervals held the truth in 64/85% of the tuning clips' states
+    and 53/86% of the held-out ones (cars turning faster than 5 deg/s: 41/73%); at 0.3, 66/91% and 66/94%,
+    the held-out median heading error 7.9 to 5.8 deg (tuning 4.2 to 4.8), positions within the seeds'
+    spread."""
     f_sigma: float = 10.0
     """Focal random walk when not shared [px/sqrt(s)]."""
     speed_prior: float = 10.0
