@@ -67,11 +67,15 @@ def test_pf_std_covers_the_truth_on_two_kitti_clips():
         assert cov[k]["n"] == 20
         assert 0.5 <= cov[k]["within_1"] and cov[k]["within_2"] >= 0.8, (k, cov[k])
     assert cov["f"]["within_3"] == 1.0, cov["f"]
+    # Both targets turn (up to 25 and 28 deg/s in the camera frame); with the yaw's random walk at 0.15
+    # rad/sqrt(s) the smoothed yaw lagged the turn with a std too small for it: 20 / 75% within 1 / 2 std
+    # (70 / 90% measured at 0.3).
+    assert cov["yaw"]["within_1"] >= 0.5 and cov["yaw"]["within_2"] >= 0.85, cov["yaw"]
     # With the focal search's depth-only scaling the lines, not the prior's centre, set f: 0000's single
     # car 13-19 m away then gets f some 100 px off with a std to match (the ratio above), and its depth
     # follows (median 2.2 m; 0.66 m when the old search sat at the prior's 707 px, near KITTI's 721.5).
     assert np.nanmedian(runs[0].position) < 3.2 and np.nanmedian(runs[1].position) < 4.5  # 0000: 20% of 16 m
-    assert all(r.f_error < 180.0 for r in runs)  # measured 130 and 50 px, each within 1.1 of its std
+    assert all(r.f_error < 180.0 for r in runs)  # measured 102 and 17 px, each within 1.1 of its std
 
 
 def test_f_uncertainty_widens_the_depth_alone():

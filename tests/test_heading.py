@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from popup.annotations import load_annotations
+from popup.estimators.heading import apply_front_answers, continuous_yaw
 from popup.estimators.reconstruct import reconstruct
 from popup.scene_builder import build_scene
 from popup.scene_builder.placement import read_ego_poses
@@ -95,3 +96,23 @@ def test_kitti_0001_end_to_end_a_car_that_leaves_is_gone_and_no_label_is_nan(kit
     label_id = next(k for k, v in meta["tracks"].items() if v == "kitti-4")
     frames_labelled = {int(r[0]) for r in rows if r[1] == label_id}
     assert frames_labelled and max(frames_labelled) <= 20  # labelled while present, never after it left
+
+
+def test_front_answers_turn_the_whole_track_not_single_frames():
+    """One end-on frame that the answers get wrong does not turn the car round for half a second; a state
+    that came out turned by pi (from motion) is first made continuous with its neighbours."""
+    states = np.zeros((5, 5))
+    states[:, 3] = np.radians([84.5, 86.1, 91.2 + 180.0, 93.8, 90.9])
+    votes = np.array([-3, 3, -6, 3, 4])  # frame 2 is turned round, so its 6 answers count for the track
+    out = apply_front_answers(states, votes)
+    np.testing.assert_allclose(np.degrees(out[:, 3]), [84.5, 86.1, 91.2, 93.8, 90.9], atol=1e-9)
+    # The same answers against the track: every frame turns.
+    out = apply_front_answers(states, -votes)
+    np.testing.assert_allclose(np.degrees(out[:, 3]), [264.5, 266.1, 271.2, 273.8, 270.9], atol=1e-9)
+    # No answers: nothing is decided here (a turned state stays as the motion left it).
+    np.testing.assert_array_equal(apply_front_answers(states, np.zeros(5, int)), states)
+
+
+def test_continuous_yaw_keeps_a_turn_and_skips_missing_states():
+    yaw = np.radians([10.0, np.nan, 60.0 + 180.0, 110.0, 160.0, 210.0 - 180.0])
+    np.testing.assert_allclose(np.degrees(continuous_yaw(yaw)), [10.0, np.nan, 60.0, 110.0, 160.0, 210.0])

@@ -3,9 +3,13 @@
 A worker who draws a length line may say which end is the vehicle's front
 (``front_end``).  For a state, each such answer votes for the yaw as estimated
 or for the yaw turned by pi: the line's front end should lie nearer the
-projected centre of the box's front face than of its back face.  States with
-more votes against flip; states without answers follow the nearest state with
-answers (a vehicle does not turn round between frames).
+projected centre of the box's front face than of its back face.  A vehicle does
+not turn round between frames, so the votes are pooled over the track: its yaw is
+first made continuous (no step of more than 90 degrees between states), then the
+whole track turns by pi when more answers are against it than for it.  Per state,
+a car seen end-on (its length line nearly along the line of sight) gets few and
+fragile votes: kitti-0001's parked kitti-4 had 3 against at its first frame and
+21 for over its seven frames.
 """
 
 from __future__ import annotations
@@ -55,15 +59,30 @@ def answered_lines(submissions: list[Submission], frames: NDArray) -> list[list[
     return out
 
 
+def continuous_yaw(yaw: NDArray) -> NDArray[np.float64]:
+    """``yaw`` [rad] with each finite value turned by pi where that brings it within 90 degrees of the
+    previous finite one (NaN kept), in [0, 2 pi)."""
+    out = np.array(yaw, dtype=float)
+    prev = np.nan
+    for i, y in enumerate(out):
+        if not np.isfinite(y):
+            continue
+        if np.isfinite(prev) and abs(np.angle(np.exp(1j * (y - prev)))) > np.pi / 2:
+            y += np.pi
+        out[i] = prev = np.mod(y, 2 * np.pi)
+    return out
+
+
 def apply_front_answers(states: NDArray, votes: NDArray) -> NDArray[np.float64]:
-    """``states`` with yaw turned by pi where the answers say so (and, without answers, as the nearest
-    state with answers was turned)."""
+    """``states`` with a continuous yaw (:func:`continuous_yaw`), the whole track turned by pi when its
+    states' ``votes`` (:func:`front_votes`) sum below zero; unchanged without answers."""
     out = np.array(states, dtype=float)
-    answered = np.flatnonzero(votes != 0)
-    if not len(answered):
+    if not np.any(votes):
         return out
-    for i in range(len(out)):
-        j = i if votes[i] != 0 else answered[np.argmin(np.abs(answered - i))]
-        if votes[j] < 0:
-            out[i, 3] = np.mod(out[i, 3] + np.pi, 2 * np.pi)
+    yaw = continuous_yaw(out[:, 3])
+    # A state turned round to be continuous counts its votes the other way.
+    turned = np.abs(np.angle(np.exp(1j * (yaw - out[:, 3])))) > np.pi / 2
+    out[:, 3] = np.where(np.isfinite(yaw), yaw, out[:, 3])
+    if np.sum(np.where(turned, -votes, votes)) < 0:
+        out[:, 3] = np.mod(out[:, 3] + np.pi, 2 * np.pi)
     return out
