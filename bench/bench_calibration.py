@@ -174,7 +174,7 @@ def main() -> None:
         for k, row in coverage_rows(parts).items():
             print(f"  {k:4s} n={row['n']:4d}: " + " / ".join(f"{row[f'std{s}']:.1f} ({row[f'samples{s}']:.1f})"
                                                             for s in SIGMAS))
-        for label, turning in (("turning", True), ("straight", False)):
+        for turning in (True, False):
             yaw = [v for v, p in zip(parts["yaw"], points[split]) if (p["turn_deg_s"] > TURNING_DEG_S) == turning]
             if yaw:
                 v = np.concatenate(yaw)[:, 0]
