@@ -11,8 +11,9 @@ import pytest
 from popup.errors import InputError
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
-from popup.estimators.pf import PFConfig, estimate_target, line_weight
-from popup.study.clips import load_clip, simulate_clip
+from popup.estimators.pf import PFConfig, estimate_target, focal_prior_std, focal_std_over_pitch, line_weight
+from popup.estimators.reconstruct import reconstruct
+from popup.study.clips import VIEWPOINTS, load_clip, seen_from, simulate_clip
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import KNOWN_GROUND, _clip_seed, run_condition
 from popup.study.stats import Run, coverage
@@ -93,3 +94,34 @@ def test_f_uncertainty_widens_the_depth_alone():
     np.testing.assert_allclose(unsure.std[:, [0, 1, 3]], exact.std[:, [0, 1, 3]], rtol=1e-12)
     np.testing.assert_allclose(unsure.std[:, 2], np.hypot(exact.std[:, 2], 0.05 * exact.states[:, 2]), rtol=1e-9)
     assert np.all(unsure.std[:, 4] == 36.0)
+
+
+def test_a_searched_pitch_widens_f_along_the_pitch_f_trade():
+    """f tan(pitch) is what a car's lines pin, so d log f / d pitch = -2 / sin(2 pitch): 4 deg of pitch std at
+    30 deg moves f by 16%, at 15 deg by 28% (more than f's prior allows)."""
+    bounds = (500.0, 1000.0)
+    four = np.radians(4.0)
+    assert focal_std_over_pitch(720.0, 50.0, np.radians(30.0), four, bounds) == pytest.approx(
+        np.hypot(50.0, 720.0 * 2 / np.sin(np.radians(60.0)) * four))
+    assert focal_std_over_pitch(720.0, 50.0, np.radians(15.0), four, bounds) == pytest.approx(focal_prior_std(bounds))
+    # A given or level pitch adds nothing.
+    assert focal_std_over_pitch(720.0, 50.0, np.radians(30.0), 0.0, bounds) == 50.0
+    assert focal_std_over_pitch(720.0, 50.0, 0.0, four, bounds) == 50.0
+
+
+@pytest.mark.slow
+def test_a_pole_cameras_pitch_and_f_std_cover_their_errors():
+    """KITTI's vehicles re-seen by a camera 6 m up, pitched 30 deg, f and attitude unknown (10 000 particles).
+    Measured before the search's own pitch error was counted: pitch 30.0 +- 0.4 and 38.0 +- 0.5 deg (0012:
+    16 std off), f 573 +- 62 px (0000: 148 px off, 2.4 std); now 30.0 / 38.0 +- 4.0 deg, f 573 +- 110 and
+    586 +- 111 px."""
+    pole = next(v for v in VIEWPOINTS if v.name == "pole-30deg")
+    for seq in ("0000", "0012"):
+        clip = seen_from(load_clip(KITTI, seq), pole)
+        sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(0, clip.sequence))
+        assert clip.truth is not None and clip.attitude is not None
+        tracks = reconstruct(sim.annotations, "pf", particles=10_000, seed=0, progress=False).tracks
+        g, post = tracks.ground, tracks.posterior
+        assert g is not None and g.attitude == "estimated" and post is not None
+        assert abs(g.pitch - clip.attitude[0]) < 3 * g.pitch_std, (seq, np.degrees([g.pitch, g.pitch_std]))
+        assert abs(tracks.camera.f - clip.truth.camera.f) < 2 * post.f_std, (seq, tracks.camera.f, post.f_std)

@@ -65,7 +65,9 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     # perfect crowd's peaks at the truth); position 0.31 / 0.39 m, orientation 3.0 / 5.0 deg; at 25 deg
     # without the shared ground 0.54 m and 17.8 deg.
     assert abs(np.degrees(cam.pitch) - pitch_deg) < 3.5 and abs(np.degrees(cam.roll)) < 3.0, cam
-    assert 0 < cam.pitch_std < np.radians(3.0) and 0 < cam.roll_std < np.radians(3.0)
+    # The pitch's std is the parabola's with the search's own error (PFConfig.pitch_search_std_deg) added.
+    assert np.radians(FAST.pitch_search_std_deg) <= cam.pitch_std < np.radians(5.0), np.degrees(cam.pitch_std)
+    assert 0 < cam.roll_std < np.radians(3.0)
     assert cam.height == pytest.approx(6.0 if pitch_deg else 1.65, abs=1.2)
     pos, ori = _errors(video, truth)
     assert pos < 0.6 and ori < 6.0, (pos, ori)

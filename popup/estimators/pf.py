@@ -198,6 +198,12 @@ class PFConfig(NamedTuple):
     """The focal length's prior range [px] (log-uniform); None: the paper's 500-1000 px.
     :func:`popup.estimators.reconstruct.reconstruct` sets it from the frames' width
     (:func:`~popup.estimators.observations.focal_bounds`)."""
+    pitch_search_std_deg: float = 4.0
+    """The ground search's own error in the pitch [deg], added (in quadrature) to its Laplace std: the search
+    scores 5-degree steps and their half steps with filters whose evidence is noisy by tens of nats, and the
+    parabola's curvature knows of neither.  Fitted on the study's tuning clips 0000-0010 re-seen from its
+    pole viewpoints (RMS pitch error 3.4-5.9 deg, f given or not, riding or static; Laplace std 0.4-0.8
+    deg); held-out 2.1-7.2 deg."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -214,6 +220,8 @@ class PFConfig(NamedTuple):
         for name in ("line_correlation", "frame_correlation"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
+        if not 0.0 <= self.pitch_search_std_deg < 90.0:
+            raise InputError(None, "pitch_search_std_deg", f"expected [0, 90) deg, found {self.pitch_search_std_deg!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
         if self.f_bounds is not None:
@@ -951,7 +959,8 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     it; then roll on :attr:`PFConfig.roll_grid_deg` at the pitch found (``fine_particles`` per filter), by
     a least-squares parabola (the best point when it is not concave).  Finally the level camera, pitch =
     roll = 0, is kept when no attitude beats its evidence by ``level_prior_nats``.  The std is
-    the parabola's (a Laplace approximation, without the filters' own noise).  A known ``pitch`` or
+    the parabola's (a Laplace approximation, without the filters' own noise), the pitch's with the search's
+    own error in quadrature (:attr:`PFConfig.pitch_search_std_deg`).  A known ``pitch`` or
     ``roll`` is kept (std 0).  ``progress`` is told of each attitude's filters as they finish (one per
     target; :func:`filter_runs` counts them all).
     """
@@ -992,6 +1001,8 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         pitches = pitch + np.radians(np.asarray(config.local_pitch_deg, dtype=float))
         pitch_ll = scores([(a, r0) for a in pitches], fine)
         pitch, p_std = _parabola(pitches, pitch_ll, len(pitches))
+    if len(coarse_ll):
+        p_std = float(np.hypot(p_std, np.radians(config.pitch_search_std_deg)))
     rolls = np.radians(np.asarray(config.roll_grid_deg, dtype=float))
     roll_ll = np.array([])
     level = False
@@ -1032,6 +1043,22 @@ class VideoEstimate(NamedTuple):
     camera: CameraEstimate
     search: GroundSearch | None  # the ground search's scores, None when nothing was searched
     motion: CameraMotion | None = None  # the camera's known motion the targets were filtered under
+
+
+def focal_std_over_pitch(f: float, f_std: float, pitch: float, pitch_std: float,
+                         bounds: tuple[float, float]) -> float:
+    """f's std [px] once the searched pitch's own std [rad] is added to the std of f found at that pitch
+    (``f_std``): the law of total variance along the pitch-f trade, at most the prior's std over ``bounds``.
+
+    The lines of a car pin the horizon's place in the image, ``f tan(pitch)`` below the principal point, far
+    better than either (a depth scale c moves the pitch to about ``atan(tan(pitch) / c)``), so f moves with
+    the pitch as ``d log f / d pitch = -2 / sin(2 pitch)``.  That is the trade's upper bound: regressed over
+    the study's pole clips the slope was -1.5 at 30 deg (theory -2.3) and -1 at 15 deg (theory -4), so the
+    std it adds errs wide."""
+    if not (np.isfinite(pitch_std) and pitch_std > 0 and np.isfinite(f_std)) or pitch == 0.0:
+        return f_std
+    trade = f * 2.0 / abs(np.sin(2.0 * pitch)) * pitch_std
+    return min(float(np.hypot(f_std, trade)), max(f_std, focal_prior_std(bounds)))
 
 
 def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
@@ -1122,6 +1149,8 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     f_use, f_std = f, (0.0 if f is not None else float("nan"))
     if f is None and config.shared_focal and usable:
         f_use, f_std, _, _ = focal_search(usable, cx, cy, config, seed, kernels, ground, progress)
+        if search is not None and attitude == ESTIMATED:
+            f_std = focal_std_over_pitch(f_use, f_std, pitch_, p_std, config.focal_range())
 
     motion = None
     elasticity: dict[int, float] = {}  # the parked targets' d log z / d log f, once the parallax search ran
