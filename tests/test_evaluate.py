@@ -194,3 +194,24 @@ def test_calibration_across_focal_lengths_pools_the_prior_spread_viewpoints():
     assert cal["x"]["n"] == 6 and cal["x"]["within_1"] == pytest.approx(2 / 6)  # the pole is not pooled
     assert cal["x"]["within_2"] == pytest.approx(5 / 6) and cal["f"]["within_2"] == pytest.approx(2 / 3)
     assert calibration_across_f(runs, ["level", "wide-560px"], ("pf",), {"held-out": ("0011",)}) == {}
+
+
+def test_calibration_on_poles_reports_each_pitched_viewpoint():
+    from popup.study.clips import LEVEL, Viewpoint
+    from popup.study.evaluate import calibration_on_poles, calibration_on_poles_markdown, viewpoint_name
+    from popup.study.stats import Run
+
+    def run(view, ratio_x):
+        k = len(ratio_x)
+        std = np.column_stack([ratio_x, np.full(k, 0.5), np.full(k, 0.5)])
+        return Run("0011", viewpoint_name("pf", view), None, np.arange(k), np.ones(k), np.ones(k), np.ones(k),
+                   np.ones(k), 1.0, 0.1, std_ratio=std, f_std_ratio=1.5)
+
+    pole = Viewpoint("pole-30deg", 6.0, float(np.radians(30.0)))
+    runs = [run("level", [0.5, 0.5]), run("pole-30deg", [0.5, 2.5])]
+    cal = calibration_on_poles(runs, (LEVEL, pole), {"held-out": ("0011",)})
+    assert list(cal["held-out"]) == ["pf@pole-30deg"]  # the level camera is not a pole
+    assert cal["held-out"]["pf@pole-30deg"]["x"] == {"n": 2, "within_1": 0.5, "within_2": 0.5, "within_3": 1.0}
+    table = "\n".join(calibration_on_poles_markdown(cal))
+    assert "| held-out | pf@pole-30deg | (2) 50 / 50 / 100 |" in table
+    assert calibration_on_poles(runs, (LEVEL,), {"held-out": ("0011",)}) == {}

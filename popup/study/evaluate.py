@@ -47,7 +47,7 @@ from ..files import output_folder, write_json, write_text
 from ..filtering import filter_outliers
 from ..geometry import orientation_error, paper_angular_diff, wrap_angle
 from ..tracks import Tracks
-from .clips import LEVEL, PRIOR_SPREAD, VIEWPOINTS, KittiClip, load_clip, seen_from, simulate_clip
+from .clips import LEVEL, PRIOR_SPREAD, VIEWPOINTS, KittiClip, Viewpoint, load_clip, seen_from, simulate_clip
 from .crowd import CrowdModel
 from .stats import (
     CALIBRATED,
@@ -319,6 +319,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
     missing = {str(lvl): summary_tables(runs, missing_conds, {"all": splits["all"]}, lvl)["all"] for lvl in levels}
     viewpoint = viewpoint_tables(runs, cameras, [v.name for v in views], view_conds, seen, splits["all"])
     across_f = calibration_across_f(runs, [v.name for v in views], view_conds, splits)
+    on_poles = calibration_on_poles(runs, views, splits)
     params = {"particles": particles, "seed": seed, "quick": quick, "conditions": list(conds),
               "viewpoints": [v.name for v in views], "viewpoint_conditions": list(view_conds),
               "sequences": list(wanted), "workers": workers, "wall_seconds": round(wall, 1)}
@@ -330,7 +331,7 @@ def evaluate(kitti_root: str | Path, out: str | Path, *, sequences: list[str] | 
         "crowd": {"figures": stats.figures(), "counts": {k: getattr(stats, k) for k in
                   ("sets", "sets_dropped", "entries", "entries_self_filtered", "lines", "lines_dropped")}},
         "summary": summary, "missing_annotation": missing, "viewpoints": viewpoint,
-        "calibration_across_f": across_f,
+        "calibration_across_f": across_f, "calibration_on_poles": on_poles,
         "runs": [{"sequence": r.sequence, "condition": r.condition, "self_filter": r.self_filter,
                   "frames": r.frames.tolist(), "distance_m": _list(r.distance), "position_error_m": _list(r.position),
                   "orientation_error_rad": _list(r.orientation), "angular_diff_rad": _list(r.angular_diff),
@@ -360,6 +361,15 @@ def calibration_across_f(runs: list[Run], views: list[str], conditions: tuple[st
         return {}
     return {split: {c: coverage(runs, tuple(viewpoint_name(c, v) for v in PRIOR_SPREAD), seqs, None)
                     for c in conditions} for split, seqs in splits.items()}
+
+
+def calibration_on_poles(runs: list[Run], views: list[Viewpoint] | tuple[Viewpoint, ...],
+                         splits: dict[str, tuple[str, ...]]) -> dict[str, dict[str, Any]]:
+    """Per split, ``pf``'s coverage (:func:`~popup.study.stats.coverage`) on each pitched viewpoint, keyed by
+    its condition name (``pf@pole-15deg``, ...); empty without one."""
+    pitched = [viewpoint_name("pf", v.name) for v in views if v.pitch != 0.0]
+    return {split: {c: coverage(runs, c, seqs, None) for c in pitched} for split, seqs in splits.items()} \
+        if pitched else {}
 
 
 def _reference_ratios(pos: NDArray, ori: NDArray, ref_pos: NDArray, ref_ori: NDArray) -> dict[str, float]:
@@ -504,6 +514,18 @@ def calibration_across_f_markdown(across: dict[str, dict[str, Any]]) -> list[str
     return lines + _coverage_table(across) + [""]
 
 
+def calibration_on_poles_markdown(on_poles: dict[str, dict[str, Any]]) -> list[str]:
+    """REPORT.md's coverage table of ``pf`` on the pitched viewpoints."""
+    if not on_poles:
+        return []
+    lines = ["### On pitched cameras", "",
+             "The same coverage for `pf` on each pitched viewpoint (pitch and roll searched; f too unless the "
+             "viewpoint is `-calibrated`).  The pitch's std counts the ground search's own error "
+             "(`PFConfig.pitch_search_std_deg`) and f's std the pitch's (`popup.estimators.pf.focal_std_over_pitch`: "
+             "the pitch-f trade's upper bound, so f's and the depth's std err wide).", ""]
+    return lines + _coverage_table(on_poles) + [""]
+
+
 def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, figures: dict[str, str]) -> str:
     """The study's REPORT.md (also committed as docs/EVALUATION.md for the full study)."""
     prm = results["params"]
@@ -565,6 +587,7 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
 
     lines += calibration_markdown(results["summary"])
     lines += calibration_across_f_markdown(results.get("calibration_across_f") or {})
+    lines += calibration_on_poles_markdown(results.get("calibration_on_poles") or {})
     lines += ["## Missing-annotation study (all clips)", "",
               "The same clips and crowd (same drawn lines), with a forced fraction of entries self-filtered "
               "(hardest entries most likely; 'crowd' = the simulated crowd's own rate).", "",
