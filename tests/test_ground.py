@@ -57,9 +57,10 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     video = estimate_video(obs, CAM.f, CAM.cx, CAM.cy, FAST, 0, k, progress=done.append)
     cam = video.camera.ground
     assert cam is not None and cam.attitude == ("level" if pitch_deg == 0 else "estimated"), cam
-    # The progress bar reaches its total exactly: every attitude's filters, each target, and their height tie.
-    assert sum(done) == filter_runs(FAST, len(obs), len(obs), CAM.f) == 2 * (len(FAST.pitch_grid_deg) + 2
-                                                                               + len(FAST.roll_grid_deg)) + 2 + 2
+    # The progress bar reaches its total exactly: every attitude's filters (with level's and the attitude
+    # found's fresh ones), each target, and their height tie.
+    assert sum(done) == filter_runs(FAST, len(obs), len(obs), CAM.f) == 2 * (
+        len(FAST.pitch_grid_deg) + 2 + len(FAST.roll_grid_deg) + 2 * FAST.level_confirmations) + 2 + 2
     # Measured (level / 25 deg): pitch 1.1 / 2.5 deg off, roll 0.7 / 2.6 deg, height 0.4 / 0.9 m off (two
     # cars, 8 frames of the paper's crowd: the pitch's log-likelihood is flat to a few nats over +-2 deg; a
     # perfect crowd's peaks at the truth); position 0.31 / 0.39 m, orientation 3.0 / 5.0 deg; at 25 deg

@@ -147,13 +147,21 @@ class PFConfig(NamedTuple):
     level_prior_nats: float = 25.0
     """Log prior odds plus Occam factor of a level camera (pitch = roll = 0) against a tilted one [nats]:
     a ground search keeps the level camera, and otherwise roll = 0, unless an attitude's evidence beats
-    it by more (0: never).  Above the filters' evidence noise between nearby attitudes: measured on KITTI's
-    level clips 0000/0004/0011/0015 the best tilt beat level by 0-9 nats on the coarse grid, and more on the
-    roll rows' separate filters (so 5 nats kept level in none of them); 15-degree poles beat it by 218-433."""
+    it by more (0: never); the level camera is judged on fresh filters with the correlated lines
+    (:attr:`level_confirmations`).  Measured on that likelihood (seeds 0-2, KITTI's level clips
+    0002/0004/0011/0015 seen by KITTI's camera and through :data:`~popup.study.clips.BARREL_LENS`): the best
+    of a search's 15 attitudes beat level by 0-79 nats, the same attitude on fresh filters by -84 to +20;
+    15-degree poles (riding and static, f unknown) beat it on fresh filters by 99-409, except a static pole
+    over 0004 (0-14: its lines do not tell its pitch)."""
     frame_cap: float = 50.0
     """[nats] a frame's evidence counts at most this far below the best attitude's (:func:`robust_log_evidence`)."""
     fine_particles: int = 5_000
     """Particles of each fine pitch's and roll's filter in the ground search."""
+    level_confirmations: int = 2
+    """Fresh sets of filters (``fine_particles``, their own random numbers) on which the ground search
+    scores the level camera against the attitude it found, for :attr:`level_prior_nats`: the best of many
+    noisy scores beats level by the noise alone (the winner's curse), a fresh score of that one attitude
+    does not (0: judge on the search's own scores)."""
     height_sigma: float = 0.15
     """Spread of a bottom centre's depth below a camera of known height [m]."""
     shared_height: bool = True
@@ -212,7 +220,8 @@ class PFConfig(NamedTuple):
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first field out of its range."""
         check_config(self, {"particles": 1, "search_particles": 1, "focal_draws": 1, "temper": 1,
-                            "ground_particles": 1, "fine_particles": 1, "parallax_grid": 2, "parallax_targets": 1},
+                            "ground_particles": 1, "fine_particles": 1, "parallax_grid": 2, "parallax_targets": 1,
+                            "level_confirmations": 0},
                      positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma",
                                "parked_accel_sigma", "parked_speed_prior", "parked_yaw_sigma"))
         if self.motion not in ("cv", "random-walk"):
@@ -897,17 +906,17 @@ def attitude_log_evidence(observations: list[tuple[list[FrameLines], Dimensions]
 
 def attitude_log_evidence_terms(observations: list[tuple[list[FrameLines], Dimensions]], pitch: float, roll: float,
                                 f: float | None, cx: float, cy: float, config: PFConfig, seed: int,
-                                kernels: Kernels) -> NDArray[np.float64]:
+                                kernels: Kernels, stream: int = 0) -> NDArray[np.float64]:
     """:func:`attitude_log_evidence` in terms that sum to it: one per frame with lines of every target (its
     predictive log-likelihood, at the best focal length of the grid when f is unknown), then one for the
-    focal length's prior and the rest of its posterior."""
+    focal length's prior and the rest of its posterior.  ``stream`` picks another set of random numbers."""
     ground = camera_from_ground_rotation(pitch, roll)
     lo, hi = config.focal_range()
     f0 = float(np.sqrt(lo * hi)) if f is None else float(f)
     grid = np.geomspace(lo, hi, 11)
     frames, bfs = [], []
     for i, (obs, dims) in enumerate(observations):
-        rng = np.random.default_rng([seed, i, 2])
+        rng = np.random.default_rng([seed, i, 2] if stream == 0 else [seed, i, 2, stream])
         fp = forward(obs, dims, f0, cx, cy, config.ground_particles, config, rng, kernels,
                      keep=config.focal_draws if f is None else 0, ground=ground)
         assert fp.frame_log_evidence is not None
@@ -958,14 +967,17 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     than ``frame_cap`` against an attitude).  Optionally (``local_pitch_deg``) a further pitch grid around
     it; then roll on :attr:`PFConfig.roll_grid_deg` at the pitch found (``fine_particles`` per filter), by
     a least-squares parabola (the best point when it is not concave).  Finally the level camera, pitch =
-    roll = 0, is kept when no attitude beats its evidence by ``level_prior_nats``.  The std is
+    roll = 0, is kept unless the attitude found beats its evidence by ``level_prior_nats`` on average over
+    ``level_confirmations`` fresh sets of filters.  The std is
     the parabola's (a Laplace approximation, without the filters' own noise), the pitch's with the search's
     own error in quadrature (:attr:`PFConfig.pitch_search_std_deg`).  A known ``pitch`` or
     ``roll`` is kept (std 0).  ``progress`` is told of each attitude's filters as they finish (one per
     target; :func:`filter_runs` counts them all).
     """
-    # The attitudes are compared on the independent-lines scale their thresholds (level_prior_nats,
-    # frame_cap) were measured on.
+    # The attitude is located on the independent-lines likelihood (the frames' evidence with correlated
+    # lines peaks up to 5 deg short of a 25-deg pole's pitch, tests/test_ground.py's cars); the level camera
+    # is judged on the filters' own, where the noise between seeds is tens of nats, not hundreds.
+    judge = config._replace(ground_particles=config.fine_particles)
     config = config._replace(line_correlation=0.0)
     fine = config._replace(ground_particles=config.fine_particles)
     r0 = 0.0 if roll is None else float(roll)
@@ -973,15 +985,15 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     coarse_ll = np.array([])
     p_std = r_std = 0.0
 
-    def terms(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
+    def terms(att: list[tuple[float, float]], cfg: PFConfig, stream: int = 0) -> NDArray:
         out = []
         for a, b in att:
-            out.append(attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels))
+            out.append(attitude_log_evidence_terms(observations, a, b, f, cx, cy, cfg, seed, kernels, stream))
             progress(len(observations))
         return np.array(out)
 
-    def scores(att: list[tuple[float, float]], cfg: PFConfig) -> NDArray:
-        return robust_log_evidence(terms(att, cfg), config.frame_cap)
+    def scores(att: list[tuple[float, float]], cfg: PFConfig, stream: int = 0) -> NDArray:
+        return robust_log_evidence(terms(att, cfg, stream), config.frame_cap)
 
     if pitch is None:
         coarse_terms = terms([(a, r0) for a in coarse], config)
@@ -1016,8 +1028,16 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         if len(coarse_ll) and np.any(coarse == 0.0) and config.level_prior_nats > 0:
             # A level camera (a dash-cam, a tripod) is a hypothesis of its own: kept unless some attitude
             # explains the lines better by more than its prior odds and Occam factor.
-            both = robust_log_evidence(np.vstack([coarse_terms, roll_terms]), config.frame_cap)
-            level = bool(both[int(np.flatnonzero(coarse == 0.0)[0])] >= both.max() - config.level_prior_nats)
+            if config.level_confirmations:
+                # The attitude found against level on fresh filters: the search's best of its attitudes
+                # beats level by its noise alone, a fresh score of one attitude is not selected for it.
+                tilted = (float(pitch), float(roll))
+                margins = [np.diff(scores([(0.0, 0.0), tilted], judge, stream=k + 1))[0]
+                           for k in range(config.level_confirmations)]
+                level = bool(np.mean(margins) <= config.level_prior_nats)
+            else:
+                both = robust_log_evidence(np.vstack([coarse_terms, roll_terms]), config.frame_cap)
+                level = bool(both[int(np.flatnonzero(coarse == 0.0)[0])] >= both.max() - config.level_prior_nats)
     if level:
         pitch = roll = 0.0
     return GroundSearch(float(pitch), float(p_std), float(roll), float(r_std), coarse, coarse_ll, pitches, pitch_ll,
@@ -1095,6 +1115,8 @@ def filter_runs(config: PFConfig, targets: int, usable: int, f: float | None, pi
             attitudes += coarse + (2 if coarse > 1 else 0) + len(config.local_pitch_deg)
         if roll is None:
             attitudes += len(config.roll_grid_deg)
+            if pitch is None and 0.0 in config.pitch_grid_deg and config.level_prior_nats > 0:
+                attitudes += 2 * config.level_confirmations
         runs += attitudes * usable
     if f is None and config.shared_focal and usable:
         runs += usable
