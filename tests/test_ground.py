@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from popup.errors import InputError
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
 from popup.estimators.pf import PFConfig, estimate_video, filter_runs, robust_log_evidence
@@ -105,3 +106,18 @@ def test_one_lost_frame_cannot_decide_the_attitude():
     scores = robust_log_evidence(terms, cap=50.0)
     np.testing.assert_allclose(scores, [-60.0 - 70.0, -140.0])
     assert np.argmax(scores) == 0 and np.argmax(terms.sum(axis=1)) == 1
+
+
+def test_the_level_cameras_fresh_filters_are_counted_only_where_level_is_judged():
+    # Two targets, two fresh sets of filters for level and the attitude found: 8 more single-target runs.
+    without = FAST._replace(level_confirmations=0)
+    assert filter_runs(FAST, 2, 2, CAM.f) - filter_runs(without, 2, 2, CAM.f) == 2 * 2 * FAST.level_confirmations
+    # A known roll (or pitch) leaves no level hypothesis to judge.
+    assert filter_runs(FAST, 2, 2, CAM.f, roll=0.0) == filter_runs(without, 2, 2, CAM.f, roll=0.0)
+    assert filter_runs(FAST, 2, 2, CAM.f, pitch=0.2) == filter_runs(without, 2, 2, CAM.f, pitch=0.2)
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_level_confirmations_must_be_a_count(value):
+    with pytest.raises(InputError, match="level_confirmations"):
+        PFConfig(level_confirmations=value).validate()
