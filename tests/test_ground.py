@@ -8,7 +8,7 @@ import pytest
 from popup.errors import InputError
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
-from popup.estimators.pf import PFConfig, estimate_video, filter_runs, robust_log_evidence
+from popup.estimators.pf import PFConfig, estimate_video, filter_runs, ground_search, robust_log_evidence
 from popup.filtering import filter_outliers
 from popup.geometry import Camera, Dimensions, camera_from_ground_rotation, orientation_error
 from popup.study.crowd import CrowdModel, simulate_crowd
@@ -121,3 +121,14 @@ def test_the_level_cameras_fresh_filters_are_counted_only_where_level_is_judged(
 def test_level_confirmations_must_be_a_count(value):
     with pytest.raises(InputError, match="level_confirmations"):
         PFConfig(level_confirmations=value).validate()
+
+
+@pytest.mark.slow
+def test_a_level_camera_is_not_tilted_by_the_best_of_noisy_scores():
+    # The level cars under the paper's crowd (seed 3), f unknown: the best of the search's 15 noisy scores
+    # beats level by more than level_prior_nats and tilts the camera 2.5 deg; fresh filters keep it level.
+    obs = _observations(_cars(0.0, 1.65), 0.0, seed=3)
+    on_own_scores = ground_search(obs, CAM.cx, CAM.cy, FAST._replace(level_confirmations=0), 0, kernels())
+    assert not on_own_scores.level and abs(np.degrees(on_own_scores.pitch)) > 1.0, on_own_scores.pitch
+    judged = ground_search(obs, CAM.cx, CAM.cy, FAST, 0, kernels())
+    assert judged.level and judged.pitch == judged.roll == 0.0

@@ -916,6 +916,7 @@ def attitude_log_evidence_terms(observations: list[tuple[list[FrameLines], Dimen
     grid = np.geomspace(lo, hi, 11)
     frames, bfs = [], []
     for i, (obs, dims) in enumerate(observations):
+        # Stream 0 keeps the random numbers the search has always drawn, so its results stand.
         rng = np.random.default_rng([seed, i, 2] if stream == 0 else [seed, i, 2, stream])
         fp = forward(obs, dims, f0, cx, cy, config.ground_particles, config, rng, kernels,
                      keep=config.focal_draws if f is None else 0, ground=ground)
