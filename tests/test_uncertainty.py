@@ -18,7 +18,7 @@ from popup.errors import InputError
 from popup.estimators.pf import PFConfig
 from popup.estimators.reconstruct import reconstruct
 from popup.samples import synthetic_crash as synthetic
-from popup.scene import load_scene, save_scene
+from popup.scene import EGO, load_scene, save_scene
 from popup.scene_builder import build_scene
 from popup.scene_builder.builder import COLLISION_SAMPLES, variant
 from popup.scene_builder.placement import read_ego_poses
@@ -285,6 +285,24 @@ def test_birdseye_shows_the_fan_and_the_contact_probability(crash_scene, tmp_pat
     # The 2-sigma ellipse of a covariance: its semi-axes are twice the principal std.
     ring = ellipse(np.array([[4.0, 0.0], [0.0, 1.0]]))
     np.testing.assert_allclose(np.abs(ring).max(axis=1), [4.0, 2.0], atol=0.01)
+
+
+def test_the_view_wedge_reaches_every_car_the_first_frame_saw(kitti_scene):
+    from matplotlib.path import Path as Outline
+
+    from popup.render.birdseye import WEDGE_MIN_M, view_wedge
+
+    scene = load_scene(kitti_scene)
+    cam = scene.camera.position[0, :2]
+    cars = [a for a in scene.actors if a.kind != EGO]
+    first = np.array([a.pose[0, :2] for a in cars if a.present[0]])
+    assert len(first) >= 3  # kitti-0001's parked cars 43-52 m away among them
+    wedge = view_wedge(scene)
+    assert Outline(wedge).contains_points(first).all()
+    # And no deeper than the farthest car it shows: the far side's depth is that car's distance.
+    far_side = np.linalg.norm(0.5 * (wedge[1] + wedge[2]) - cam)
+    farthest = max(np.linalg.norm(a.pose[a.present, :2] - cam, axis=1).max() for a in cars)
+    assert far_side == pytest.approx(max(farthest, WEDGE_MIN_M), abs=0.01)
 
 
 def test_usd_carries_the_per_state_covariance(crash_scene, tmp_path):

@@ -31,6 +31,8 @@ FAN = 30
 """Most sample paths drawn per actor."""
 SIGMAS = 2.0
 """The uncertainty ellipses' size: this many standard deviations."""
+WEDGE_MIN_M = 20.0
+"""The view wedge's least depth [m], for scenes whose actors are all near the camera."""
 
 
 def ellipse(cov: NDArray, sigmas: float = SIGMAS, points: int = 48) -> NDArray[np.float64]:
@@ -38,6 +40,22 @@ def ellipse(cov: NDArray, sigmas: float = SIGMAS, points: int = 48) -> NDArray[n
     w, v = np.linalg.eigh(0.5 * (cov + cov.T))
     a = np.linspace(0, 2 * np.pi, points)
     return (v * (sigmas * np.sqrt(np.maximum(w, 0.0)))) @ np.stack([np.cos(a), np.sin(a)])  # (2, points)
+
+
+def view_wedge(scene: Scene) -> NDArray[np.float64]:
+    """The camera's horizontal field of view at the first time as a triangle ``(3, 2)`` [m] (world x, y):
+    from the camera, as deep as the farthest actor it saw (so the wedge reaches every car drawn), at least
+    :data:`WEDGE_MIN_M`."""
+    cam = scene.camera.position[0, :2]
+    fwd = scene.camera.rotation[0][:2, 2]
+    half_fov = np.arctan2(0.5 * scene.camera.camera.width, scene.camera.camera.f)
+    heading = np.arctan2(fwd[1], fwd[0])
+    seen = [a.pose[a.present, :2] for a in scene.actors if a.kind != EGO and a.present.any()]
+    far = max((float(np.max(np.linalg.norm(xy - cam, axis=1))) for xy in seen), default=0.0)
+    # The triangle's far side is reach cos(half_fov) deep: this keeps an actor ``far`` away inside it.
+    reach = max(far, WEDGE_MIN_M) / np.cos(half_fov)
+    return np.array([cam] + [cam + reach * np.array([np.cos(a), np.sin(a)])
+                             for a in (heading + half_fov, heading - half_fov)])
 
 
 def _offset(line: NDArray, d: float) -> NDArray[np.float64]:
@@ -92,13 +110,7 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
 
     cam = scene.camera.position[:, :2]
     ax.plot(cam[:, 0], cam[:, 1], color="black", lw=1, ls=":", zorder=2)
-    fwd = scene.camera.rotation[0][:2, 2]
-    half_fov = np.arctan2(0.5 * scene.camera.camera.width, scene.camera.camera.f)
-    heading = np.arctan2(fwd[1], fwd[0])
-    reach = 0.25 * float(np.ptp(np.concatenate([road.centerline[:, 0], cam[:, 0]])) or 20.0)
-    wedge = [cam[0]] + [cam[0] + reach * np.array([np.cos(a), np.sin(a)])
-                        for a in (heading + half_fov, heading - half_fov)]
-    ax.add_patch(Polygon(np.array(wedge), closed=True, color="black", alpha=0.12, zorder=2))
+    ax.add_patch(Polygon(view_wedge(scene), closed=True, color="black", alpha=0.12, zorder=2))
     ax.plot(*cam[0], marker="^", color="black", ms=8, zorder=5, ls="none", label="camera")
     for c in scene.collisions:
         colour = "red" if c.likely else "dimgray"  # an unlikely contact is listed, not alarmed
@@ -116,6 +128,10 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
                 ax.plot(ring[:, 0], ring[:, 1], color=colour, lw=1.0, ls=":", zorder=7)
         ax.annotate(label, tuple(c.position), textcoords="offset points", xytext=(8, -18), color=colour,
                     fontsize=8, zorder=7)
+    # The road, the camera and the actors set the view; the wedge and the labels are clipped to it.
+    lo, hi = extent.min(axis=0) - 5.0, extent.max(axis=0) + 5.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (camera forward at the first frame)")
     ax.set_ylabel("y [m] (left)")
