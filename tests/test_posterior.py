@@ -8,10 +8,21 @@ import numpy as np
 import pytest
 
 from popup.errors import InputError
-from popup.estimators.pf import PFConfig, transition
-from popup.estimators.posterior import joint_samples, sample_trajectories, smoothed
+from popup.estimators.pf import PFConfig, focal_std_over_pitch, pitch_focal_slope, transition
+from popup.estimators.posterior import camera_draws, joint_samples, sample_trajectories, smoothed
 from popup.geometry import Camera, Dimensions
-from popup.tracks import FilterSummary, Track, Tracks, TracksPosterior, parse_tracks, tracks_to_json
+from popup.tracks import (
+    ESTIMATED,
+    GIVEN,
+    LEVEL,
+    CameraGround,
+    FilterSummary,
+    Track,
+    Tracks,
+    TracksPosterior,
+    parse_tracks,
+    tracks_to_json,
+)
 
 CONFIG = PFConfig()
 N = 2000
@@ -102,6 +113,45 @@ def test_seeded_and_sharing_the_camera():
     assert np.corrcoef(z1, z2)[0, 1] > 0.5
     # No pose, no sample.
     assert np.isnan(a.states["car-1"][:, 0]).all()
+
+
+def test_a_searched_pitch_is_drawn_with_f_along_the_horizon_trade():
+    pitch, pitch_std = np.radians(30.0), np.radians(3.0)
+    f_std = focal_std_over_pitch(800.0, 30.0, pitch, pitch_std, (500.0, 1000.0))  # 101 px: 97 of them the trade's
+    ground = CameraGround(pitch, pitch_std, 0.0, np.radians(1.0), 6.0, 0.2, ESTIMATED)
+    tracks = _tracks(f_std)._replace(ground=ground)
+    n = 4000
+    f, p, r = camera_draws(tracks, n, 3)
+    assert p is not None and r is not None
+    # The reported marginals: means within 3 standard errors, stds within 4 of theirs (sqrt(1 / 2n) relative).
+    for draws, mean, std in ((f, 800.0, f_std), (p, pitch, pitch_std), (r, 0.0, np.radians(1.0))):
+        assert abs(draws.mean() - mean) < 3 * std / np.sqrt(n)
+        assert abs(draws.std() / std - 1) < 4 * np.sqrt(0.5 / n)
+    # f follows the pitch as the horizon's row f tan(pitch) says (correlation -0.955 here, its sampling std
+    # (1 - rho^2) / sqrt(n) 0.0014); the roll is drawn on its own.
+    rho = pitch_focal_slope(800.0, pitch) * pitch_std / f_std
+    assert rho < -0.9
+    assert np.corrcoef(f, p)[0, 1] == pytest.approx(rho, abs=0.01)
+    assert abs(np.corrcoef(f, r)[0, 1]) < 4 / np.sqrt(n)
+    # So the samples keep the horizon where the lines put it (462 px below the centre at the estimate): it
+    # moves by f's own 30 px at a fixed pitch (17 px to first order, 19 px measured), where drawing f and the
+    # pitch apart would spread it over 80 px.
+    assert (f * np.tan(p)).std() < 22.0
+    assert (np.random.default_rng(0).permutation(f) * np.tan(p)).std() > 70.0
+    # Every vehicle of sample k sees through that camera.
+    js = joint_samples(tracks, 50, 3)
+    np.testing.assert_array_equal(js.f, f[:50])
+    np.testing.assert_array_equal(js.pitch, p[:50])
+    np.testing.assert_array_equal(js.states["car-2"][:, 1:, 4], np.repeat(f[:50, None], 11, axis=1))
+
+
+def test_a_level_or_given_ground_draws_no_attitude():
+    for attitude in (LEVEL, GIVEN):
+        tracks = _tracks(40.0)._replace(ground=CameraGround(0.0, 0.0, 0.0, 0.0, 1.65, 0.1, attitude))
+        f, p, r = camera_draws(tracks, 100, 5)
+        assert p is None and r is None
+        # f alone, with the random numbers it had without a ground.
+        np.testing.assert_array_equal(f, camera_draws(_tracks(40.0), 100, 5)[0])
 
 
 def test_posterior_round_trips_through_tracks_json():

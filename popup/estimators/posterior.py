@@ -15,10 +15,12 @@ far at one frame stays too far at the next (a per-state std cannot say that).
 
 Every target of a video shares the camera: sample ``k`` of every vehicle is drawn under one focal
 length ``f_k ~ N(f, f_std)`` (a box of known size seen in a fixed image is as deep as ``f`` is long and
-no further right or down, so its camera-frame depth is multiplied by ``f_k / f``).  The summaries are in
+no further right or down, so its camera-frame depth is multiplied by ``f_k / f``) and, where the
+ground's attitude was estimated, one pitch and roll, f correlated with the pitch along the trade the
+lines leave between them (:func:`camera_draws`).  The summaries are in
 the ground frame of the tracks' :class:`~popup.tracks.CameraGround` (the samples are drawn under its
-attitude and turned into the camera frame); the scene builder draws each sample's static camera
-attitude from that estimate (:mod:`popup.scene_builder.builder`), or, for tracks without a ground,
+attitude and turned into the camera frame); the scene builder places each sample's static camera
+at the sample's attitude (:mod:`popup.scene_builder.builder`), or, for tracks without a ground,
 fits it to the sample's boxes.  When the camera's motion was known (:attr:`TracksPosterior.camera_motion
 <popup.tracks.TracksPosterior>`), the summaries are in the filter's world and each sampled frame is moved
 into that frame's ground frame; a parked track is sampled under the parked transition, and its depth
@@ -34,9 +36,9 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..tracks import PARKED, FilterSummary, Tracks
+from ..tracks import ESTIMATED, PARKED, FilterSummary, Tracks
 from .moving_camera import states_in_frames
-from .pf import LINEAR, ForwardPass, PFConfig, rts_smooth, transition
+from .pf import LINEAR, ForwardPass, PFConfig, pitch_focal_slope, rts_smooth, transition
 
 TRANSITION_FIELDS = ("motion", "accel_sigma", "vertical_accel_sigma", "walk_sigma", "y_sigma", "yaw_sigma",
                      "parked_accel_sigma", "parked_yaw_sigma")
@@ -97,12 +99,40 @@ def sample_trajectories(summary: FilterSummary, config: PFConfig, n: int,
 
 class JointSamples(NamedTuple):
     """``n`` joint samples of every track of a video: per target, states ``(n, K, 5)`` in
-    :data:`popup.tracks.STATE_FIELDS` order (camera frame, NaN where the track has no pose), and the
-    focal length ``f (n,)`` [px] each sample was drawn under."""
+    :data:`popup.tracks.STATE_FIELDS` order (camera frame, NaN where the track has no pose), the
+    focal length ``f (n,)`` [px] each sample was drawn under, and its ground's pitch and roll ``(n,)``
+    [rad] where the attitude was estimated (None where it was given, level or not modelled)."""
 
     states: dict[str, NDArray[np.float64]]
     f: NDArray[np.float64]
     seed: int
+    pitch: NDArray[np.float64] | None = None
+    roll: NDArray[np.float64] | None = None
+
+
+def camera_draws(tracks: Tracks, n: int, seed: int, batch: int = 0) -> tuple[NDArray, NDArray | None, NDArray | None]:
+    """``n`` draws of the camera the tracks share: focal length [px], and pitch and roll [rad] when the
+    ground's attitude was estimated (else None).
+
+    The lines pin the horizon's row ``f tan(pitch)`` far better than either, and f's std counts the
+    pitch's along that trade (:func:`~popup.estimators.pf.focal_std_over_pitch`), so f is drawn with the
+    pitch, correlated as the trade's slope says (:func:`~popup.estimators.pf.pitch_focal_slope`): a sample
+    that looks down more sees through a shorter lens, as the posterior does.  Each draw keeps the
+    reported marginal mean and std."""
+    post = tracks.posterior
+    f = float(post.f) if post is not None and post.f is not None else float(tracks.camera.f)
+    f_std = float(post.f_std) if post is not None and np.isfinite(post.f_std) else 0.0
+    z_f = np.random.default_rng([seed, batch, 0]).standard_normal(n)
+    g = tracks.ground
+    if g is None or g.attitude != ESTIMATED:
+        return np.maximum(f + f_std * z_f, 1.0), None, None
+    z_att = np.random.default_rng([seed, batch, 2]).standard_normal((n, 2))
+    pitch_std, roll_std = float(np.nan_to_num(g.pitch_std)), float(np.nan_to_num(g.roll_std))
+    rho = 0.0
+    if f_std > 0 and pitch_std > 0:
+        rho = float(np.clip(pitch_focal_slope(f, g.pitch) * pitch_std / f_std, -1.0, 1.0))
+    f_k = f + f_std * (rho * z_att[:, 0] + np.sqrt(1.0 - rho**2) * z_f)
+    return np.maximum(f_k, 1.0), g.pitch + pitch_std * z_att[:, 0], g.roll + roll_std * z_att[:, 1]
 
 
 def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSamples:
@@ -118,9 +148,7 @@ def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSam
     if post is None:
         return JointSamples({}, np.full(n, tracks.camera.f), seed)
     f = float(post.f) if post.f is not None else float(tracks.camera.f)
-    f_std = float(post.f_std) if np.isfinite(post.f_std) else 0.0
-    f_k = f + f_std * np.random.default_rng([seed, batch, 0]).standard_normal(n)
-    f_k = np.maximum(f_k, 1.0)
+    f_k, pitch_k, roll_k = camera_draws(tracks, n, seed, batch)
     out = {}
     for i, tr in enumerate(tracks.tracks):
         if tr.posterior is None:
@@ -146,4 +174,4 @@ def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSam
         states[:, :, 4] = f_k[:, None]
         states[:, ~pose] = np.nan
         out[tr.target] = states
-    return JointSamples(out, f_k, seed)
+    return JointSamples(out, f_k, seed, pitch_k, roll_k)

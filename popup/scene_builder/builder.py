@@ -35,7 +35,7 @@
 5. where the tracks carry the filter's posterior (``pf``), draws joint
    posterior samples of every track (:func:`popup.estimators.posterior.joint_samples`)
    and moves each to the world exactly as the mean (a static camera's attitude
-   drawn from the tracks' estimated ground, or for tracks without one fitted
+   drawn from the tracks' estimated ground with the sample's focal length, or for tracks without one fitted
    afresh to each sample's boxes, so sample ``k`` of every actor shares one
    camera); the collisions are then the pairs' contacts over at least
    :data:`COLLISION_SAMPLES` samples, with probabilities
@@ -306,8 +306,9 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
                    static: tuple[float | None, float | None, float | None] | None,
                    ) -> tuple[dict[str, NDArray[np.float64]], SampleCameras, dict[str, Any]]:
     """World poses ``(m, times, 4)`` of ``m <= n`` joint samples of every sampled track, each moved to the
-    world as the mean is (a static camera's unknown attitude drawn from the tracks' estimated ground, or
-    fitted to the sample's own boxes for tracks without one), and what the drawing did.
+    world as the mean is (a static camera's unknown attitude the one :func:`~popup.estimators.posterior.joint_samples`
+    drew with the sample's f from the tracks' estimated ground, or fitted to the sample's own boxes for tracks
+    without one), and what the drawing did.
 
     Vehicles are solid: a sample in which two boxes overlap at the first time both are present (a contact
     that began before the clip) is impossible under the prior and is rejected, so the samples are the
@@ -328,7 +329,6 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
     drawn, batch, first_batch = 0, 0, None
     while len(f) < n and drawn < MAX_DRAWS * n:
         js = joint_samples(tracks, n, seed, batch)
-        attitude_draws = np.random.default_rng([seed, batch, 2]).standard_normal((n, 2))
         batch += 1
         for k in range(n):
             tk = tracks._replace(tracks=tuple(tr._replace(states=js.states[tr.target][k]) if tr.target in js.states
@@ -337,12 +337,11 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
             if refit and static is not None:
                 assert static[0] is not None
                 pk = static_placement(tk, clock, static[0], static[1], static[2])
-            elif drawn_attitude and static is not None and tracks.ground is not None:
+            elif drawn_attitude and static is not None and js.pitch is not None and js.roll is not None:
                 assert static[0] is not None
-                g, z = tracks.ground, attitude_draws[k]
                 pk = static_placement(tk, clock, static[0],
-                                      g.pitch + np.nan_to_num(g.pitch_std) * z[0] if static[1] is None else static[1],
-                                      g.roll + np.nan_to_num(g.roll_std) * z[1] if static[2] is None else static[2])
+                                      float(js.pitch[k]) if static[1] is None else static[1],
+                                      float(js.roll[k]) if static[2] is None else static[2])
             by_id = tk.by_target()
             actors = {}
             for tr, t_key, _, _ in usable:
