@@ -13,7 +13,7 @@ from popup.errors import InputError
 from popup.study.clips import VIEWPOINTS, load_clip, seen_from, simulate_clip, simulate_kitti_sequence
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import evaluate, parse_conditions, parse_viewpoints
-from popup.study.stats import compare, iqr_keep
+from popup.study.stats import compare, distance_matched_median, iqr_keep
 from popup.tracks import load_tracks
 
 KITTI = Path(__file__).parent / "data" / "kitti"
@@ -56,6 +56,19 @@ def test_iqr_drop_and_rank_sum():
     assert r["p"] < 1e-6 and r["mean_reduction_pct"] == pytest.approx(100 * (1 - 1.05 / 2.05), abs=0.1)
 
 
+def test_a_farther_camera_is_compared_with_its_reference_at_its_own_distances():
+    rng = np.random.default_rng(4)
+    # One error law for both, 3 cm per metre of distance: the viewpoint only sees the vehicles farther away.
+    ref_d, d = rng.uniform(5.0, 60.0, 400), rng.uniform(20.0, 90.0, 300)
+    ref_e, e = 0.03 * ref_d * rng.lognormal(0, 0.3, 400), 0.03 * d * rng.lognormal(0, 0.3, 300)
+    assert np.median(e) / np.median(ref_e) > 1.4
+    matched = distance_matched_median(d, ref_e, ref_d)
+    assert np.median(e) / matched == pytest.approx(1.0, abs=0.1)
+    # NaN states are left out; a distance with no reference state near it cannot be matched.
+    assert distance_matched_median(np.r_[d, np.nan], np.r_[ref_e, np.nan], np.r_[ref_d, 30.0]) == matched
+    assert np.isnan(distance_matched_median(d, ref_e[ref_d < 30], ref_d[ref_d < 30]))
+
+
 @pytest.mark.slow
 def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
     out = tmp_path / "report"
@@ -72,6 +85,7 @@ def test_quick_evaluation_writes_report_results_and_figures(tmp_path):
     # clips); the 5-degree coarse grid and the filters' evidence noise set that (18 clips at 10,000: 0-8 deg).
     assert views["pole-30deg"]["pf"]["pitch_error_median_rad"] < np.radians(6.0)
     assert views["pole-30deg"]["pf:no-shared-ground"]["pitch_error_median_rad"] == pytest.approx(np.radians(30.0))
+    assert "position_ratio_to_reference_at_distance" in views["pole-30deg"]["pf"]
     assert {r["self_filter"] for r in runs} == {None, 0.5}
     for r in runs:
         assert len(r["position_error_m"]) == 10

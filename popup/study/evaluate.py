@@ -51,12 +51,14 @@ from .clips import LEVEL, PRIOR_SPREAD, VIEWPOINTS, KittiClip, Viewpoint, load_c
 from .crowd import CrowdModel
 from .stats import (
     CALIBRATED,
+    DISTANCE_BINS_M,
     GAUSSIAN_COVERAGE,
     SIGMAS,
     Run,
     compare,
     coverage,
     crowd_statistics,
+    distance_matched_median,
     pooled,
     statistics_table,
     summarise,
@@ -380,12 +382,21 @@ def _reference_ratios(pos: NDArray, ori: NDArray, ref_pos: NDArray, ref_ori: NDA
             "orientation_ratio_to_reference": float(np.nanmedian(ori) / np.nanmedian(ref_ori))}
 
 
+def _at_distance(pos: NDArray, distance: NDArray, ref_pos: NDArray, ref_distance: NDArray) -> float:
+    """The median position error's ratio to the reference's at the viewpoint's own true distances
+    (:func:`popup.study.stats.distance_matched_median`; NaN where they cannot be matched)."""
+    seen = np.isfinite(pos)
+    ref = distance_matched_median(distance[seen], ref_pos, ref_distance) if len(ref_pos) else float("nan")
+    return float(np.nanmedian(pos) / ref) if np.isfinite(ref) and ref > 0 else float("nan")
+
+
 def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: list[str],
                      conditions: tuple[str, ...], seen: dict[tuple[str, str], KittiClip],
                      sequences: tuple[str, ...]) -> dict[str, Any]:
     """Per viewpoint and condition: pooled median position [m] and orientation [rad] errors, their ratio to
     ``pf`` on KITTI's level camera and to the same condition on the viewpoint's reference (a lens: the same
-    camera without it), and the estimated attitude's median error [rad] against the truth."""
+    camera without it), the position's also at the viewpoint's distances (:func:`_at_distance`), and the
+    estimated attitude's median error [rad] against the truth."""
     def pool(name: str, field: str) -> NDArray:
         return pooled(runs, name, sequences, None, field)
 
@@ -414,6 +425,9 @@ def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: li
                          "reference": ref_view,
                          **_reference_ratios(pos, ori, pool(viewpoint_name(cond, ref_view), "position"),
                                              pool(viewpoint_name(cond, ref_view), "orientation")),
+                         "position_ratio_to_reference_at_distance": _at_distance(
+                             pos, pool(name, "distance"), pool(viewpoint_name(cond, ref_view), "position"),
+                             pool(viewpoint_name(cond, ref_view), "distance")),
                          "pitch_error_median_rad": float(np.nanmedian(np.abs(pitch_err))) if pitch_err else np.nan,
                          "roll_error_median_rad": float(np.nanmedian(np.abs(roll_err))) if roll_err else np.nan}
         out[view] = per
@@ -624,15 +638,21 @@ def report_markdown(results: dict[str, Any], runs: list[Run], crowd_table: str, 
                   "`tele-930px` and `1080p` are KITTI's level camera with another lens, at KITTI's place "
                   "(`popup.study.clips.FOCAL_VIEWPOINTS`; 1080p: 1920 x 1080 px with KITTI's field of view, "
                   "f 1115 px, searched over the paper's range scaled to the width).",
-                  "", "| viewpoint | condition | position median [m] | x level | x ref. | orientation median [deg] | "
-                  "x level | x ref. | pitch error [deg] | roll error [deg] |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "", "`x ref. at its distances` is the position's ratio to the same condition on the reference "
+                  "(`level` where no other is named) with the reference's states reweighted to the viewpoint's "
+                  "distribution of true distances (`popup.study.stats.distance_matched_median`, bins "
+                  f"{', '.join(f'{e:g}' for e in DISTANCE_BINS_M[1:-1])} m): a depth error grows with the "
+                  "distance, and a static pole sees the vehicles farther away than KITTI's camera does.",
+                  "", "| viewpoint | condition | position median [m] | x level | x ref. | x ref. at its distances | "
+                  "orientation median [deg] | x level | x ref. | pitch error [deg] | roll error [deg] |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for view, per in results["viewpoints"].items():
             for cond, st in per.items():
                 ref = view != st.get("reference", LEVEL.name)
                 lines.append(
                     f"| {view} | {cond} | {_f(st['position_median_m'])} | {_f(st['position_ratio_to_level_pf'])} | "
                     f"{_f(st['position_ratio_to_reference']) if ref else ''} | "
+                    f"{_f(st.get('position_ratio_to_reference_at_distance')) if view != LEVEL.name else ''} | "
                     f"{_f(np.degrees(st['orientation_median_rad']), 1)} | {_f(st['orientation_ratio_to_level_pf'])} | "
                     f"{_f(st['orientation_ratio_to_reference']) if ref else ''} | "
                     f"{_f(_deg(st['pitch_error_median_rad']), 1)} | {_f(_deg(st['roll_error_median_rad']), 1)} |")

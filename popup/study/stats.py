@@ -141,6 +141,35 @@ def pooled(runs: list[Run], condition: str, sequences: tuple[str, ...], self_fil
     return np.concatenate(parts) if parts else np.array([])
 
 
+DISTANCE_BINS_M = (0.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0, float("inf"))
+"""Edges [m] of the true-distance bins over which :func:`distance_matched_median` matches two sets of states."""
+
+
+def distance_matched_median(distance: NDArray, ref_values: NDArray, ref_distance: NDArray,
+                            edges: tuple[float, ...] = DISTANCE_BINS_M) -> float:
+    """The median of ``ref_values`` had the reference's states been at the distances [m] of ``distance``: its
+    states reweighted so that their share in each bin of ``edges`` is that of ``distance`` (a weighted
+    median).  A camera that sees the vehicles farther away is then compared with its reference at the same
+    distances, not with the reference's nearer ones.  NaN when a bin holding some of ``distance`` has no
+    reference state (non-finite values and distances are left out)."""
+    d = np.asarray(distance, float)
+    d = d[np.isfinite(d)]
+    ok = np.isfinite(ref_values) & np.isfinite(ref_distance)
+    v, rd = np.asarray(ref_values, float)[ok], np.asarray(ref_distance, float)[ok]
+    if not len(d) or not len(v):
+        return float("nan")
+    bins = len(edges) - 1
+    want = np.bincount(np.clip(np.digitize(d, edges) - 1, 0, bins - 1), minlength=bins) / len(d)
+    ref_bin = np.clip(np.digitize(rd, edges) - 1, 0, bins - 1)
+    have = np.bincount(ref_bin, minlength=bins) / len(rd)
+    if np.any((want > 0) & (have == 0)):
+        return float("nan")
+    w = np.where(have[ref_bin] > 0, want[ref_bin] / np.maximum(have[ref_bin], 1e-12), 0.0)
+    order = np.argsort(v)
+    cum = np.cumsum(w[order])
+    return float(v[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
 CALIBRATED = ("x", "z", "yaw", "f")
 SIGMAS = (1, 2, 3)
 GAUSSIAN_COVERAGE = (0.6827, 0.9545, 0.9973)
