@@ -133,7 +133,7 @@ def test_a_searched_pitch_is_drawn_with_f_along_the_horizon_trade():
     assert rho < -0.9
     assert np.corrcoef(f, p)[0, 1] == pytest.approx(rho, abs=0.01)
     assert abs(np.corrcoef(f, r)[0, 1]) < 4 / np.sqrt(n)
-    # So the samples keep the horizon where the lines put it (462 px below the centre at the estimate): it
+    # So the samples keep the horizon where the lines put it (462 px above the centre at the estimate): it
     # moves by f's own 30 px at a fixed pitch (17 px to first order, 19 px measured), where drawing f and the
     # pitch apart would spread it over 80 px.
     assert (f * np.tan(p)).std() < 22.0

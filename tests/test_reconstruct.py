@@ -23,7 +23,7 @@ from popup.estimators.pf import PFConfig
 from popup.estimators.reconstruct import Reconstruction, reconstruct
 from popup.filtering import FilterReport
 from popup.geometry import Camera, orientation_error
-from popup.tracks import Tracks, TracksPosterior
+from popup.tracks import ESTIMATED, GIVEN, CameraGround, Tracks, TracksPosterior
 
 FAST_PF = PFConfig(particles=4000, search_particles=3000, ground_particles=1000, fine_particles=1000)
 
@@ -228,3 +228,17 @@ def test_the_summary_says_when_the_lines_barely_pin_the_focal_length(f_std, hint
     lines = Reconstruction(tracks, report).summary()
     assert f"focal length: 700.8 +- {f_std:.1f} px" in lines
     assert any("barely pin it" in line and "--f or --camera" in line for line in lines) == hint
+
+
+@pytest.mark.parametrize(("attitude", "f_std", "hint"), [(ESTIMATED, 96.0, True), (GIVEN, 96.0, False),
+                                                         (ESTIMATED, 0.0, False)])
+def test_the_summary_says_when_f_and_the_pitch_trade_along_the_horizon(attitude, f_std, hint):
+    # A pole's lines, f unknown: f and the pitch were searched together, and only their horizon is pinned.
+    camera = Camera(640.0, 621.0, 500.0, 1242, 1000)
+    ground = CameraGround(np.radians(35.0), np.radians(4.1), 0.0, np.radians(1.0), 6.2, 0.3, attitude)
+    tracks = Tracks("pf", {}, camera, (), posterior=TracksPosterior(640.0, f_std, {}), ground=ground)
+    lines = Reconstruction(tracks, FilterReport(0, 0, 0, 0, 0, (), ())).summary()
+    said = [line for line in lines if "horizon's row" in line]
+    assert bool(said) == hint
+    if hint:
+        assert "(448 px above the principal point's)" in said[0] and "--f or --camera" in said[0]

@@ -1068,7 +1068,7 @@ class VideoEstimate(NamedTuple):
 
 def pitch_focal_slope(f: float, pitch: float) -> float:
     """``d f / d pitch`` [px/rad] along the pitch-f trade that keeps the horizon's row, ``f tan(pitch)``
-    below the principal point, where it is (:func:`focal_std_over_pitch`): ``-2 f / sin(2 pitch)``; 0 at
+    above the principal point, where it is (:func:`focal_std_over_pitch`): ``-2 f / sin(2 pitch)``; 0 at
     pitch 0, where the trade is not defined."""
     return 0.0 if pitch == 0.0 else float(-2.0 * f / np.sin(2.0 * pitch))
 
@@ -1078,7 +1078,7 @@ def focal_std_over_pitch(f: float, f_std: float, pitch: float, pitch_std: float,
     """f's std [px] once the searched pitch's own std [rad] is added to the std of f found at that pitch
     (``f_std``): the law of total variance along the pitch-f trade, at most the prior's std over ``bounds``.
 
-    The lines of a car pin the horizon's place in the image, ``f tan(pitch)`` below the principal point, far
+    The lines of a car pin the horizon's place in the image, ``f tan(pitch)`` above the principal point, far
     better than either (a depth scale c moves the pitch to about ``atan(tan(pitch) / c)``), so f moves with
     the pitch as ``d log f / d pitch = -2 / sin(2 pitch)``.  That is the trade's upper bound: regressed over
     the study's pole clips the slope was -1.5 at 30 deg (theory -2.3) and -1 at 15 deg (theory -4), so the

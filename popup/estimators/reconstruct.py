@@ -24,6 +24,7 @@ from ..filtering import FilterReport, filter_outliers
 from ..geometry import Camera
 from ..poses import EgoPoses, interpolate_poses, write_pose_csv
 from ..tracks import (
+    ESTIMATED,
     FRONT_ANSWERS,
     OK,
     PREDICTED,
@@ -87,6 +88,14 @@ class Reconstruction(NamedTuple):
             out.append(f"ground ({g.attitude}): pitch {pm(g.pitch, g.pitch_std, 180 / np.pi, ' deg')}, "
                        f"roll {pm(g.roll, g.roll_std, 180 / np.pi, ' deg')}, "
                        f"camera {pm(g.height, g.height_std, 1.0, ' m')} above it")
+            if g.attitude == ESTIMATED and f_std and post is not None and g.pitch != 0.0:
+                # Measured on the study's 30-deg poles: the evidence moves 0-6 nats along that row over
+                # +-4 deg (f -+18%), as little as between two seeds of the filters.
+                horizon = self.tracks.camera.f * np.tan(g.pitch)
+                out.append(f"  the lines pin the horizon's row ({horizon:.0f} px above the principal point's), "
+                           "not f and the pitch apart: a steeper pitch with a shorter lens fits them as well, "
+                           "and every depth follows; give --f or --camera (popup calibrate) when the camera is "
+                           "known")
         return out
 
 
