@@ -69,7 +69,7 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     assert abs(np.degrees(cam.pitch) - pitch_deg) < 3.5 and abs(np.degrees(cam.roll)) < 3.0, cam
     # The pitch's std is the parabola's with the search's own error (PFConfig.pitch_search_std_deg) added.
     assert np.radians(FAST.pitch_search_std_deg) <= cam.pitch_std < np.radians(5.0), np.degrees(cam.pitch_std)
-    assert 0 < cam.roll_std < np.radians(3.0)
+    assert np.radians(FAST.roll_search_std_deg) <= cam.roll_std < np.radians(3.0), np.degrees(cam.roll_std)
     assert cam.height == pytest.approx(6.0 if pitch_deg else 1.65, abs=1.2)
     pos, ori = _errors(video, truth)
     assert pos < 0.6 and ori < 6.0, (pos, ori)
@@ -121,6 +121,13 @@ def test_the_level_cameras_fresh_filters_are_counted_only_where_level_is_judged(
 def test_level_confirmations_must_be_a_count(value):
     with pytest.raises(InputError, match="level_confirmations"):
         PFConfig(level_confirmations=value).validate()
+
+
+@pytest.mark.parametrize("name", ["pitch_search_std_deg", "roll_search_std_deg"])
+@pytest.mark.parametrize("value", [-1.0, 90.0])
+def test_the_searchs_own_errors_are_angles(name, value):
+    with pytest.raises(InputError, match=name):
+        PFConfig(**{name: value}).validate()
 
 
 @pytest.mark.slow

@@ -212,6 +212,12 @@ class PFConfig(NamedTuple):
     parabola's curvature knows of neither.  Fitted on the study's tuning clips 0000-0010 re-seen from its
     pole viewpoints (RMS pitch error 3.4-5.9 deg, f given or not, riding or static; Laplace std 0.4-0.8
     deg); held-out 2.1-7.2 deg."""
+    roll_search_std_deg: float = 1.4
+    """The ground search's own error in the roll [deg], added (in quadrature) to its Laplace std as
+    :attr:`pitch_search_std_deg` is to the pitch's: the roll grid's 3-degree steps, and a camera kept square
+    or not on evidence noisy by tens of nats.  Fitted on the study's tuning clips 0000-0010 re-seen from
+    its pole viewpoints (true roll 0; kept square in 78 of 88 runs, the rest 0.3-6 deg off: RMS 1.42 deg,
+    against a parabola's std of tenths of a degree); held-out RMS 0.81 deg."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -229,8 +235,9 @@ class PFConfig(NamedTuple):
         for name in ("line_correlation", "frame_correlation"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
-        if not 0.0 <= self.pitch_search_std_deg < 90.0:
-            raise InputError(None, "pitch_search_std_deg", f"expected [0, 90) deg, found {self.pitch_search_std_deg!r}")
+        for name in ("pitch_search_std_deg", "roll_search_std_deg"):
+            if not 0.0 <= getattr(self, name) < 90.0:
+                raise InputError(None, name, f"expected [0, 90) deg, found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
             raise InputError(None, "outlier_prob", "expected probabilities in [0, 1)")
         if self.f_bounds is not None:
@@ -970,10 +977,10 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
     a least-squares parabola (the best point when it is not concave).  Finally the level camera, pitch =
     roll = 0, is kept unless the attitude found beats its evidence by ``level_prior_nats`` on average over
     ``level_confirmations`` fresh sets of filters.  The std is
-    the parabola's (a Laplace approximation, without the filters' own noise), the pitch's with the search's
-    own error in quadrature (:attr:`PFConfig.pitch_search_std_deg`).  A known ``pitch`` or
-    ``roll`` is kept (std 0).  ``progress`` is told of each attitude's filters as they finish (one per
-    target; :func:`filter_runs` counts them all).
+    the parabola's (a Laplace approximation, without the filters' own noise), each with the search's
+    own error in quadrature (:attr:`PFConfig.pitch_search_std_deg`, :attr:`PFConfig.roll_search_std_deg`).
+    A known ``pitch`` or ``roll`` is kept (std 0).  ``progress`` is told of each attitude's filters as they
+    finish (one per target; :func:`filter_runs` counts them all).
     """
     # The attitude is located on the independent-lines likelihood (the frames' evidence with correlated
     # lines peaks up to 5 deg short of a 25-deg pole's pitch, tests/test_ground.py's cars); the level camera
@@ -1023,6 +1030,7 @@ def ground_search(observations: list[tuple[list[FrameLines], Dimensions]], cx: f
         roll_terms = terms([(float(pitch), a) for a in rolls], fine)
         roll_ll = robust_log_evidence(roll_terms, config.frame_cap)
         roll, r_std = _parabola(rolls, roll_ll, len(rolls))
+        r_std = float(np.hypot(r_std, np.radians(config.roll_search_std_deg)))
         square = np.flatnonzero(rolls == 0.0)
         if len(square) and roll_ll[square[0]] >= roll_ll.max() - config.level_prior_nats:
             roll = 0.0  # a camera mounted square to the road is kept unless the lines say otherwise
