@@ -238,7 +238,7 @@ def test_the_summary_says_when_f_and_the_pitch_trade_along_the_horizon(attitude,
     ground = CameraGround(np.radians(35.0), np.radians(4.1), 0.0, np.radians(1.0), 6.2, 0.3, attitude)
     tracks = Tracks("pf", {}, camera, (), posterior=TracksPosterior(640.0, f_std, {}), ground=ground)
     lines = Reconstruction(tracks, FilterReport(0, 0, 0, 0, 0, (), ())).summary()
-    said = [line for line in lines if "horizon's row" in line]
+    said = [line for line in lines if "hardly tell them apart" in line]
     assert bool(said) == hint
     if hint:
-        assert "(448 px above the principal point's)" in said[0] and "--f or --camera" in said[0]
+        assert "(here 448 px above the principal point's)" in said[0] and "--f or --camera" in said[0]

@@ -92,10 +92,10 @@ class Reconstruction(NamedTuple):
                 # Measured on the study's 30-deg poles: the evidence moves 0-6 nats along that row over
                 # +-4 deg (f -+18%), as little as between two seeds of the filters.
                 horizon = self.tracks.camera.f * np.tan(g.pitch)
-                out.append(f"  the lines pin the horizon's row ({horizon:.0f} px above the principal point's), "
-                           "not f and the pitch apart: a steeper pitch with a shorter lens fits them as well, "
-                           "and every depth follows; give --f or --camera (popup calibrate) when the camera is "
-                           "known")
+                out.append("  f and the pitch were estimated together, and the lines hardly tell them apart: a "
+                           "steeper pitch with a shorter lens that keeps the horizon's row (here "
+                           f"{horizon:.0f} px above the principal point's) fits them about as well, and every "
+                           "depth follows; give --f or --camera (popup calibrate) when the camera is known")
         return out
 
 
