@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from popup.errors import InputError
-from popup.estimators.pf import PFConfig, focal_std_over_pitch, pitch_focal_slope, transition
+from popup.estimators.pf import PFConfig, focal_std_over_pitch, transition
 from popup.estimators.posterior import camera_draws, joint_samples, sample_trajectories, smoothed
 from popup.geometry import Camera, Dimensions
 from popup.tracks import (
@@ -115,7 +115,7 @@ def test_seeded_and_sharing_the_camera():
     assert np.isnan(a.states["car-1"][:, 0]).all()
 
 
-def test_a_searched_pitch_is_drawn_with_f_along_the_horizon_trade():
+def test_a_searched_attitude_is_drawn_with_each_samples_camera():
     pitch, pitch_std = np.radians(30.0), np.radians(3.0)
     f_std = focal_std_over_pitch(800.0, 30.0, pitch, pitch_std, (500.0, 1000.0))  # 101 px: 97 of them the trade's
     ground = CameraGround(pitch, pitch_std, 0.0, np.radians(1.0), 6.0, 0.2, ESTIMATED)
@@ -127,17 +127,9 @@ def test_a_searched_pitch_is_drawn_with_f_along_the_horizon_trade():
     for draws, mean, std in ((f, 800.0, f_std), (p, pitch, pitch_std), (r, 0.0, np.radians(1.0))):
         assert abs(draws.mean() - mean) < 3 * std / np.sqrt(n)
         assert abs(draws.std() / std - 1) < 4 * np.sqrt(0.5 / n)
-    # f follows the pitch as the horizon's row f tan(pitch) says (correlation -0.955 here, its sampling std
-    # (1 - rho^2) / sqrt(n) 0.0014); the roll is drawn on its own.
-    rho = pitch_focal_slope(800.0, pitch) * pitch_std / f_std
-    assert rho < -0.9
-    assert np.corrcoef(f, p)[0, 1] == pytest.approx(rho, abs=0.01)
-    assert abs(np.corrcoef(f, r)[0, 1]) < 4 / np.sqrt(n)
-    # So the samples keep the horizon where the lines put it (462 px above the centre at the estimate): it
-    # moves by f's own 30 px at a fixed pitch (17 px to first order, 19 px measured), where drawing f and the
-    # pitch apart would spread it over 80 px.
-    assert (f * np.tan(p)).std() < 22.0
-    assert (np.random.default_rng(0).permutation(f) * np.tan(p)).std() > 70.0
+    # Drawn apart (the study's poles do not follow the horizon's trade, see camera_draws): their sample
+    # correlations are within 4 of their standard error, 1 / sqrt(n).
+    assert abs(np.corrcoef(f, p)[0, 1]) < 4 / np.sqrt(n) and abs(np.corrcoef(f, r)[0, 1]) < 4 / np.sqrt(n)
     # Every vehicle of sample k sees through that camera.
     js = joint_samples(tracks, 50, 3)
     np.testing.assert_array_equal(js.f, f[:50])

@@ -16,8 +16,7 @@ far at one frame stays too far at the next (a per-state std cannot say that).
 Every target of a video shares the camera: sample ``k`` of every vehicle is drawn under one focal
 length ``f_k ~ N(f, f_std)`` (a box of known size seen in a fixed image is as deep as ``f`` is long and
 no further right or down, so its camera-frame depth is multiplied by ``f_k / f``) and, where the
-ground's attitude was estimated, one pitch and roll, f correlated with the pitch along the trade the
-lines leave between them (:func:`camera_draws`).  The summaries are in
+ground's attitude was estimated, one pitch and roll (:func:`camera_draws`).  The summaries are in
 the ground frame of the tracks' :class:`~popup.tracks.CameraGround` (the samples are drawn under its
 attitude and turned into the camera frame); the scene builder places each sample's static camera
 at the sample's attitude (:mod:`popup.scene_builder.builder`), or, for tracks without a ground,
@@ -38,7 +37,7 @@ from numpy.typing import NDArray
 
 from ..tracks import ESTIMATED, PARKED, FilterSummary, Tracks
 from .moving_camera import states_in_frames
-from .pf import LINEAR, ForwardPass, PFConfig, pitch_focal_slope, rts_smooth, transition
+from .pf import LINEAR, ForwardPass, PFConfig, rts_smooth, transition
 
 TRANSITION_FIELDS = ("motion", "accel_sigma", "vertical_accel_sigma", "walk_sigma", "y_sigma", "yaw_sigma",
                      "parked_accel_sigma", "parked_yaw_sigma")
@@ -112,27 +111,25 @@ class JointSamples(NamedTuple):
 
 def camera_draws(tracks: Tracks, n: int, seed: int, batch: int = 0) -> tuple[NDArray, NDArray | None, NDArray | None]:
     """``n`` draws of the camera the tracks share: focal length [px], and pitch and roll [rad] when the
-    ground's attitude was estimated (else None).
+    ground's attitude was estimated (else None), each with its reported mean and std, drawn apart.
 
-    The lines pin the horizon's row ``f tan(pitch)`` far better than either, and f's std counts the
-    pitch's along that trade (:func:`~popup.estimators.pf.focal_std_over_pitch`), so f is drawn with the
-    pitch, correlated as the trade's slope says (:func:`~popup.estimators.pf.pitch_focal_slope`): a sample
-    that looks down more sees through a shorter lens, as the posterior does.  Each draw keeps the
-    reported marginal mean and std."""
+    Apart, not along the horizon's trade (:func:`~popup.estimators.pf.pitch_focal_slope`, a correlation of
+    about -1 at the reported stds): on the study's pole viewpoints with f unknown (``docs/EVALUATION.md``)
+    the errors of f and the pitch correlate -0.76 / -0.88 at 30 deg (riding / static) and +0.37 / -0.37 at
+    15 deg, where f's prior bounds cut the trade short, and the horizon row ``f tan(pitch)`` is off by an
+    RMS 47 / 56 and 72 / 57 px.  Drawn apart at the reported stds (f about 140 px, the pitch 4 deg) its
+    spread is about 104 px at 30 deg and 67 at 15 (wide, and about right); along the trade, under 20 px
+    (far too narrow)."""
     post = tracks.posterior
     f = float(post.f) if post is not None and post.f is not None else float(tracks.camera.f)
     f_std = float(post.f_std) if post is not None and np.isfinite(post.f_std) else 0.0
-    z_f = np.random.default_rng([seed, batch, 0]).standard_normal(n)
+    f_k = np.maximum(f + f_std * np.random.default_rng([seed, batch, 0]).standard_normal(n), 1.0)
     g = tracks.ground
     if g is None or g.attitude != ESTIMATED:
-        return np.maximum(f + f_std * z_f, 1.0), None, None
-    z_att = np.random.default_rng([seed, batch, 2]).standard_normal((n, 2))
+        return f_k, None, None
+    z = np.random.default_rng([seed, batch, 2]).standard_normal((n, 2))
     pitch_std, roll_std = float(np.nan_to_num(g.pitch_std)), float(np.nan_to_num(g.roll_std))
-    rho = 0.0
-    if f_std > 0 and pitch_std > 0:
-        rho = float(np.clip(pitch_focal_slope(f, g.pitch) * pitch_std / f_std, -1.0, 1.0))
-    f_k = f + f_std * (rho * z_att[:, 0] + np.sqrt(1.0 - rho**2) * z_f)
-    return np.maximum(f_k, 1.0), g.pitch + pitch_std * z_att[:, 0], g.roll + roll_std * z_att[:, 1]
+    return f_k, g.pitch + pitch_std * z[:, 0], g.roll + roll_std * z[:, 1]
 
 
 def joint_samples(tracks: Tracks, n: int, seed: int, batch: int = 0) -> JointSamples:
