@@ -1086,9 +1086,10 @@ def focal_std_over_pitch(f: float, f_std: float, pitch: float, pitch_std: float,
     """f's std [px] once the searched pitch's own std [rad] is added to the std of f found at that pitch
     (``f_std``): the law of total variance along the pitch-f trade, at most the prior's std over ``bounds``.
 
-    The lines of a car pin the horizon's place in the image, ``f tan(pitch)`` above the principal point, far
-    better than either (a depth scale c moves the pitch to about ``atan(tan(pitch) / c)``), so f moves with
-    the pitch as ``d log f / d pitch = -2 / sin(2 pitch)``.  That is the trade's upper bound: regressed over
+    The lines of a car tell the horizon's place in the image, ``f tan(pitch)`` above the principal point,
+    better than either (a depth scale c moves the pitch to about ``atan(tan(pitch) / c)``; on the study's
+    30-deg poles the horizon is off by an RMS 47-56 px, the pitch's error alone is 66-110 px of it), so f
+    moves with the pitch as ``d log f / d pitch = -2 / sin(2 pitch)``.  That is the trade's upper bound: regressed over
     the study's pole clips the slope was -1.5 at 30 deg (theory -2.3) and -1 at 15 deg (theory -4), so the
     std it adds errs wide."""
     if not (np.isfinite(pitch_std) and pitch_std > 0 and np.isfinite(f_std)) or pitch == 0.0:
