@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from popup.errors import InputError
 from popup.estimators.engine import kernels
 from popup.estimators.observations import frame_lines
-from popup.estimators.pf import PFConfig, estimate_video, filter_runs, ground_search, robust_log_evidence
+from popup.estimators.pf import (
+    PFConfig,
+    estimate_video,
+    filter_runs,
+    ground_search,
+    height_std_over_attitude,
+    robust_log_evidence,
+)
 from popup.filtering import filter_outliers
 from popup.geometry import Camera, Dimensions, camera_from_ground_rotation, orientation_error
 from popup.study.crowd import CrowdModel, simulate_crowd
@@ -71,6 +80,10 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     assert np.radians(FAST.pitch_search_std_deg) <= cam.pitch_std < np.radians(5.0), np.degrees(cam.pitch_std)
     assert np.radians(FAST.roll_search_std_deg) <= cam.roll_std < np.radians(3.0), np.degrees(cam.roll_std)
     assert cam.height == pytest.approx(6.0 if pitch_deg else 1.65, abs=1.2)
+    if pitch_deg:
+        # The pole's height counts its pitch's 4-deg std: about the cars' 15-25 m times 0.07 rad.
+        assert np.radians(FAST.pitch_search_std_deg) * 10.0 < cam.height_std < 3.0, cam.height_std
+        assert abs(cam.height - 6.0) < 2.0 * cam.height_std
     pos, ori = _errors(video, truth)
     assert pos < 0.6 and ori < 6.0, (pos, ori)
     if pitch_deg:
@@ -121,6 +134,22 @@ def test_the_level_cameras_fresh_filters_are_counted_only_where_level_is_judged(
 def test_level_confirmations_must_be_a_count(value):
     with pytest.raises(InputError, match="level_confirmations"):
         PFConfig(level_confirmations=value).validate()
+
+
+def test_the_reported_height_counts_the_attitudes_std():
+    # Bottom centres on a ground 6 m below a 25-deg pole, 15-45 m ahead along it: a ground tilted by d
+    # [rad] puts each d * its distance higher or lower, so the height's median moves by 30 m * d.
+    pitch, roll = np.radians(25.0), 0.0
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-5, 5, 60), np.full(60, 6.0), np.linspace(15, 45, 60)])
+    cam = ground @ camera_from_ground_rotation(pitch, roll).T
+    cars = [SimpleNamespace(states=np.column_stack([part, np.zeros((20, 2))]), ok=np.ones(20, bool))
+            for part in np.split(cam, 3)]
+    four, one = np.radians(4.0), np.radians(1.0)
+    std = height_std_over_attitude(cars, pitch, four, roll, one, 0.3)
+    assert std == pytest.approx(np.sqrt(0.3**2 + (30 * four) ** 2 + (0 * one) ** 2), rel=0.03)  # 2.1 m
+    # Nothing to add where the attitude is exact.
+    assert height_std_over_attitude(cars, pitch, 0.0, roll, 0.0, 0.3) == pytest.approx(0.3)
 
 
 @pytest.mark.parametrize("name", ["pitch_search_std_deg", "roll_search_std_deg"])

@@ -1112,6 +1112,28 @@ def camera_height(estimates: list[TargetEstimate]) -> tuple[float, float]:
     return float(np.median(allv)), float(np.hypot(spread / np.sqrt(len(per_target)), np.nanmedian(own)))
 
 
+def height_std_over_attitude(estimates: list[TargetEstimate], pitch: float, pitch_std: float, roll: float,
+                             roll_std: float, h_std: float) -> float:
+    """The camera height's std [m] (``h_std``, found at the attitude ``pitch``, ``roll`` [rad]) once the
+    attitude's own stds [rad] are counted: tilt the ground and every estimated bottom centre (camera frame)
+    implies another height, by about its depth times the tilt (the delta method on :func:`camera_height`'s
+    median, by central differences).  f's share is in each state's ``ground_y_std`` already."""
+    ok = [e.states[e.ok, :3] for e in estimates if e.ok.any()]
+    if not ok:
+        return h_std
+    bottoms = np.concatenate(ok)
+
+    def height(p: float, r: float) -> float:
+        return float(np.median((bottoms @ camera_from_ground_rotation(p, r))[:, 1]))
+
+    step = 1e-3  # [rad]
+    terms = [h_std]
+    for std, dp, dr in ((pitch_std, step, 0.0), (roll_std, 0.0, step)):
+        if np.isfinite(std) and std > 0:
+            terms.append((height(pitch + dp, roll + dr) - height(pitch - dp, roll - dr)) / (2 * step) * std)
+    return float(np.sqrt(np.sum(np.square(terms))))
+
+
 def _searches_ground(config: PFConfig, usable: int, pitch: float | None, roll: float | None) -> bool:
     return bool(usable) and (pitch is None or roll is None) and config.shared_ground
 
@@ -1225,5 +1247,8 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         tied = config._replace(height_sigma=float(np.hypot(config.height_sigma, h_std)))
         targets = each_target(tied, h)
     modelled = ground is not None and (search is not None or pitch is not None or roll is not None)
+    if height is None and attitude == ESTIMATED:
+        # The tie above holds at the attitude found; what is reported also counts that attitude's own std.
+        h_std = height_std_over_attitude(targets, pitch_, p_std, roll_, r_std, h_std)
     plane = CameraGround(pitch_, p_std, roll_, r_std, h, h_std, attitude) if modelled else None
     return VideoEstimate(targets, CameraEstimate(f_use, f_std, plane), search, motion)
