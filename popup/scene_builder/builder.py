@@ -35,7 +35,7 @@
 5. where the tracks carry the filter's posterior (``pf``), draws joint
    posterior samples of every track (:func:`popup.estimators.posterior.joint_samples`)
    and moves each to the world exactly as the mean (a static camera's attitude
-   drawn from the tracks' estimated ground with the sample's own f, or for tracks without one fitted
+   the sample's own, drawn from the tracks' estimated ground, or for tracks without one fitted
    afresh to each sample's boxes, so sample ``k`` of every actor shares one
    camera); the collisions are then the pairs' contacts over at least
    :data:`COLLISION_SAMPLES` samples, with probabilities
@@ -306,9 +306,9 @@ def _sampled_poses(tracks: Tracks, usable: list[tuple[Track, NDArray, NDArray, N
                    static: tuple[float | None, float | None, float | None] | None,
                    ) -> tuple[dict[str, NDArray[np.float64]], SampleCameras, dict[str, Any]]:
     """World poses ``(m, times, 4)`` of ``m <= n`` joint samples of every sampled track, each moved to the
-    world as the mean is (a static camera's unknown attitude the one :func:`~popup.estimators.posterior.joint_samples`
-    drew for the sample from the tracks' estimated ground, or fitted to the sample's own boxes for tracks
-    without one), and what the drawing did.
+    world as the mean is (a static camera's unknown attitude the sample's own, which
+    :func:`~popup.estimators.posterior.joint_samples` drew from the tracks' estimated ground, or fitted to the
+    sample's own boxes for tracks without one), and what the drawing did.
 
     Vehicles are solid: a sample in which two boxes overlap at the first time both are present (a contact
     that began before the clip) is impossible under the prior and is rejected, so the samples are the
