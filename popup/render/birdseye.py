@@ -4,7 +4,7 @@ World frame of :mod:`popup.geometry` seen from above, metres, equal axes:
 the road's carriageway (grey, lane lines dashed), each actor's path in its
 track colour with its box outline every second (its position at the first
 time filled), the camera's path with a view wedge at the first time, and
-each collision as a red cross labelled with its time and actors.
+each collision as a red cross, labelled with its time and actors in the lower left corner.
 
 A scene with joint posterior samples also shows, per actor, a fan of up to
 :data:`FAN` sample paths (thin, translucent) and the 2-sigma ellipse of its
@@ -112,7 +112,7 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
     ax.plot(cam[:, 0], cam[:, 1], color="black", lw=1, ls=":", zorder=2)
     ax.add_patch(Polygon(view_wedge(scene), closed=True, color="black", alpha=0.12, zorder=2))
     ax.plot(*cam[0], marker="^", color="black", ms=8, zorder=5, ls="none", label="camera")
-    for c in scene.collisions:
+    for i, c in enumerate(scene.collisions):
         colour = "red" if c.likely else "dimgray"  # an unlikely contact is listed, not alarmed
         ax.plot(*c.position, marker="x", color=colour, ms=12 if c.likely else 7, mew=3 if c.likely else 1.5,
                 zorder=7, ls="none")
@@ -126,8 +126,11 @@ def plot_birdseye(scene: Scene, path: Path, title: str | None = None) -> Path:
             if c.position_std is not None:
                 ring = ellipse(np.diag(np.asarray(c.position_std) ** 2)).T + c.position
                 ax.plot(ring[:, 0], ring[:, 1], color=colour, lw=1.0, ls=":", zorder=7)
-        ax.annotate(label, tuple(c.position), textcoords="offset points", xytext=(8, -18), color=colour,
-                    fontsize=8, zorder=7)
+        # In the lower left corner, a thin line to the contact: beside it, the label hid the cars in contact.
+        ax.annotate(label, tuple(c.position), xytext=(0.01, 0.02 + 0.11 * i), textcoords="axes fraction",
+                    color=colour, fontsize=8, zorder=7, va="bottom",
+                    arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.6, "shrinkB": 6},
+                    bbox={"boxstyle": "round,pad=0.2", "facecolor": "white", "alpha": 0.85, "edgecolor": colour})
     # The road, the camera and the actors set the view; the wedge and the labels are clipped to it.
     lo, hi = extent.min(axis=0) - 5.0, extent.max(axis=0) + 5.0
     ax.set_xlim(lo[0], hi[0])
