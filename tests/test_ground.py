@@ -147,7 +147,8 @@ def test_the_reported_height_counts_the_attitudes_std():
             for part in np.split(cam, 3)]
     four, one = np.radians(4.0), np.radians(1.0)
     std = height_std_over_attitude(cars, pitch, four, roll, one, 0.3)
-    assert std == pytest.approx(np.sqrt(0.3**2 + (30 * four) ** 2 + (0 * one) ** 2), rel=0.03)  # 2.1 m
+    # The roll tilts them by their lateral offset, centred on 0, so the median hardly moves with it.
+    assert std == pytest.approx(np.hypot(0.3, 30 * four), rel=0.03)  # 2.1 m
     # Nothing to add where the attitude is exact.
     assert height_std_over_attitude(cars, pitch, 0.0, roll, 0.0, 0.3) == pytest.approx(0.3)
 

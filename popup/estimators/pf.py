@@ -1074,13 +1074,6 @@ class VideoEstimate(NamedTuple):
     motion: CameraMotion | None = None  # the camera's known motion the targets were filtered under
 
 
-def pitch_focal_slope(f: float, pitch: float) -> float:
-    """``d f / d pitch`` [px/rad] along the pitch-f trade that keeps the horizon's row, ``f tan(pitch)``
-    above the principal point, where it is (:func:`focal_std_over_pitch`): ``-2 f / sin(2 pitch)``; 0 at
-    pitch 0, where the trade is not defined."""
-    return 0.0 if pitch == 0.0 else float(-2.0 * f / np.sin(2.0 * pitch))
-
-
 def focal_std_over_pitch(f: float, f_std: float, pitch: float, pitch_std: float,
                          bounds: tuple[float, float]) -> float:
     """f's std [px] once the searched pitch's own std [rad] is added to the std of f found at that pitch
@@ -1094,7 +1087,7 @@ def focal_std_over_pitch(f: float, f_std: float, pitch: float, pitch_std: float,
     std it adds errs wide."""
     if not (np.isfinite(pitch_std) and pitch_std > 0 and np.isfinite(f_std)) or pitch == 0.0:
         return f_std
-    trade = abs(pitch_focal_slope(f, pitch)) * pitch_std
+    trade = f * 2.0 / abs(np.sin(2.0 * pitch)) * pitch_std
     return min(float(np.hypot(f_std, trade)), max(f_std, focal_prior_std(bounds)))
 
 

@@ -113,13 +113,13 @@ def camera_draws(tracks: Tracks, n: int, seed: int, batch: int = 0) -> tuple[NDA
     """``n`` draws of the camera the tracks share: focal length [px], and pitch and roll [rad] when the
     ground's attitude was estimated (else None), each with its reported mean and std, drawn apart.
 
-    Apart, not along the horizon's trade (:func:`~popup.estimators.pf.pitch_focal_slope`, a correlation of
-    about -1 at the reported stds): on the study's pole viewpoints with f unknown (``docs/EVALUATION.md``)
-    the errors of f and the pitch correlate -0.76 / -0.88 at 30 deg (riding / static) and +0.37 / -0.37 at
-    15 deg, where f's prior bounds cut the trade short, and the horizon row ``f tan(pitch)`` is off by an
-    RMS 47 / 56 and 72 / 57 px.  Drawn apart at the reported stds (f about 140 px, the pitch 4 deg) its
-    spread is about 104 px at 30 deg and 67 at 15 (wide, and about right); along the trade, under 20 px
-    (far too narrow)."""
+    Apart, not along the horizon's trade (:func:`~popup.estimators.pf.focal_std_over_pitch`'s, a
+    correlation of about -1 at the reported stds): on the study's pole viewpoints with f unknown
+    (``docs/EVALUATION.md``) the errors of f and the pitch correlate -0.76 / -0.88 at 30 deg (riding /
+    static) and +0.37 / -0.37 at 15 deg, where f's prior bounds cut the trade short, and the horizon row
+    ``f tan(pitch)`` is off by an RMS 47 / 56 and 72 / 57 px.  Drawn apart at the reported stds (f about
+    140 px, the pitch 4 deg) its spread is about 104 px at 30 deg and 67 at 15 (wide, and about right);
+    along the trade, under 20 px (far too narrow)."""
     post = tracks.posterior
     f = float(post.f) if post is not None and post.f is not None else float(tracks.camera.f)
     f_std = float(post.f_std) if post is not None and np.isfinite(post.f_std) else 0.0

@@ -385,8 +385,7 @@ def _reference_ratios(pos: NDArray, ori: NDArray, ref_pos: NDArray, ref_ori: NDA
 def _at_distance(pos: NDArray, distance: NDArray, ref_pos: NDArray, ref_distance: NDArray) -> float:
     """The median position error's ratio to the reference's at the viewpoint's own true distances
     (:func:`popup.study.stats.distance_matched_median`; NaN where they cannot be matched)."""
-    seen = np.isfinite(pos)
-    ref = distance_matched_median(distance[seen], ref_pos, ref_distance) if len(ref_pos) else float("nan")
+    ref = distance_matched_median(distance[np.isfinite(pos)], ref_pos, ref_distance)
     return float(np.nanmedian(pos) / ref) if np.isfinite(ref) and ref > 0 else float("nan")
 
 
@@ -418,16 +417,16 @@ def viewpoint_tables(runs: list[Run], cameras: list[dict[str, float]], views: li
                     true = seen[r.sequence, view].attitude or (0.0, 0.0)
                     pitch_err.append(cam["pitch"] - true[0])
                     roll_err.append(cam["roll"] - true[1])
+            ref_name = viewpoint_name(cond, ref_view)
+            ref_pos = pool(ref_name, "position")
             per[cond] = {"frames": int(len(pos)), "position_median_m": float(np.nanmedian(pos)),
                          "orientation_median_rad": float(np.nanmedian(ori)),
                          "position_ratio_to_level_pf": float(np.nanmedian(pos) / level_pos),
                          "orientation_ratio_to_level_pf": float(np.nanmedian(ori) / level_ori),
                          "reference": ref_view,
-                         **_reference_ratios(pos, ori, pool(viewpoint_name(cond, ref_view), "position"),
-                                             pool(viewpoint_name(cond, ref_view), "orientation")),
+                         **_reference_ratios(pos, ori, ref_pos, pool(ref_name, "orientation")),
                          "position_ratio_to_reference_at_distance": _at_distance(
-                             pos, pool(name, "distance"), pool(viewpoint_name(cond, ref_view), "position"),
-                             pool(viewpoint_name(cond, ref_view), "distance")),
+                             pos, pool(name, "distance"), ref_pos, pool(ref_name, "distance")),
                          "pitch_error_median_rad": float(np.nanmedian(np.abs(pitch_err))) if pitch_err else np.nan,
                          "roll_error_median_rad": float(np.nanmedian(np.abs(roll_err))) if roll_err else np.nan}
         out[view] = per

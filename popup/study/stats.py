@@ -164,7 +164,7 @@ def distance_matched_median(distance: NDArray, ref_values: NDArray, ref_distance
     have = np.bincount(ref_bin, minlength=bins) / len(rd)
     if np.any((want > 0) & (have == 0)):
         return float("nan")
-    w = np.where(have[ref_bin] > 0, want[ref_bin] / np.maximum(have[ref_bin], 1e-12), 0.0)
+    w = want[ref_bin] / have[ref_bin]  # every reference state's bin holds it, so have > 0 there
     order = np.argsort(v)
     cum = np.cumsum(w[order])
     return float(v[order][np.searchsorted(cum, 0.5 * cum[-1])])
