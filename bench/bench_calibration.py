@@ -4,7 +4,7 @@ For each sequence: the study's clip and simulated crowd (``popup.study.clips``, 
 ``pf`` as ``popup reconstruct`` runs it (the outlier filter, then
 :func:`popup.estimators.pf.estimate_video`, the shared focal length), then at every sampled frame the error
 against the truth in units of the reported std, for x, z [m], yaw (mod pi), the shared f and the estimated
-pitch (a camera whose attitude is searched); and the same
+pitch and camera height (a camera whose attitude is searched); and the same
 coverage from the central intervals of 200 joint samples (:func:`popup.estimators.posterior.joint_samples`,
 as ``popup scene --samples`` draws them), which must
 agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
@@ -49,7 +49,7 @@ from popup.study.evaluate import HELD_OUT, TUNING, _clip_seed
 
 SIGMAS = (1, 2, 3)
 GAUSSIAN = (68.3, 95.4, 99.7)
-QUANTITIES = ("x", "z", "yaw", "f", "pitch")
+QUANTITIES = ("x", "z", "yaw", "f", "pitch", "height")
 
 
 def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, known_ground: bool,
@@ -86,12 +86,15 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
     g = tracks.ground
     if g is not None and g.attitude != "given" and clip.attitude is not None:  # one pitch per clip, no samples
         out["pitch"].append((abs(g.pitch - clip.attitude[0]) / g.pitch_std if g.pitch_std > 0 else np.inf, np.nan))
+        h_true = view.height if view.height is not None else KITTI_CAMERA_HEIGHT
+        out["height"].append((abs(g.height - h_true) / g.height_std if g.height_std > 0 else np.inf, np.nan))
     position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
     heading = np.degrees(np.abs(np.angle(np.exp(1j * (est.states[est.ok, 3] - truth.states[est.ok, 3])))))
     point = {"position_median_m": float(np.median(position)), "f_error_px": float(f_err), "f_std_px": float(f_std),
              "f_px": float(f), "position_m": position, "heading_deg": heading,
              "turn_deg_s": turn_rate_deg_s(truth.states[:, 3], truth.times),
-             "pitch": "" if g is None else f", pitch {np.degrees(g.pitch):.1f} +- {np.degrees(g.pitch_std):.1f} deg"}
+             "pitch": "" if g is None else f", pitch {np.degrees(g.pitch):.1f} +- {np.degrees(g.pitch_std):.1f} deg, "
+                                           f"height {g.height:.2f} +- {g.height_std:.2f} m"}
     return {k: np.array(v).reshape(-1, 2) for k, v in out.items()}, point
 
 
@@ -161,7 +164,7 @@ def main() -> None:
               f"{point['position_median_m']:.2f} m, "
               f"f {point['f_px']:.0f} +- {point['f_std_px']:.1f} px (error {point['f_error_px']:.0f}){point['pitch']}; "
               + ", ".join(f"{k} within 1/2 std {100 * np.mean(v[:, 0] <= 1):.0f}/{100 * np.mean(v[:, 0] <= 2):.0f}%"
-                          for k, v in errs.items() if k not in ("f", "pitch")), flush=True)
+                          for k, v in errs.items() if k not in ("f", "pitch", "height")), flush=True)
     print(f"\n{args.particles} particles, viewpoint {args.viewpoint}, ground {args.ground}, seed {args.seed}, "
           f"options {args.option or 'default'}")
     print(f"coverage [%] of the reported 1/2/3-sigma (a calibrated Gaussian: {GAUSSIAN}); in brackets the "
