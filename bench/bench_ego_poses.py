@@ -4,12 +4,14 @@
         [--particles 10000] [--seed 0]
 
 For every clip the study would choose (its target, its sampled frames) the paper's crowd is simulated
-with the study's seed, and ``pf`` reconstructs it twice: as ``popup reconstruct`` does without poses
-(the camera frame), and with the clip's oxts poses (``--ego-poses``: the world, each target filtered
-moving and parked, f from the parked ones' parallax).  Prints per clip the motion model kept and its
-log odds, f and its std [px], and the median position [m] and orientation [deg] errors; then, pooled
-over the clips and per split (tuning 0000-0010, held-out 0011-0020), the median errors and how often
-x and z fall within 1, 2 and 3 reported std (issue 13's band: 63-73 / 93-97 at 1 / 2 std).
+with the study's seed, and ``pf`` reconstructs it three times: as ``popup reconstruct`` does without
+poses (the camera frame), with the clip's oxts poses (``--ego-poses``: the world, each target filtered
+moving and parked, f from the parked ones' parallax), and with the poses and the target given moving
+(``--moving``: the study's targets are moving cars, as an engineer who watched the clip knows).  Prints
+per clip the motion model kept and its log odds, f and its std [px], and the median position [m] and
+orientation [deg] errors; then, pooled over the clips and per split (tuning 0000-0010, held-out
+0011-0020), the median errors and how often x and z fall within 1, 2 and 3 reported std (issue 13's
+band: 63-73 / 93-97 at 1 / 2 std).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from popup.annotations import with_motions
 from popup.errors import InputError
 from popup.estimators.reconstruct import reconstruct
 from popup.geometry import orientation_error
@@ -28,12 +31,15 @@ from popup.study.clips import check_sequence, load_clip, simulate_clip
 from popup.study.crowd import CrowdModel
 from popup.study.evaluate import HELD_OUT, _clip_seed
 
-CONDITIONS = ("camera frame", "ego poses")
+CONDITIONS = ("camera frame", "ego poses", "poses, moving")
 
 
-def run(ann, truth, particles: int, seed: int, poses) -> dict:
-    """One reconstruction scored against the clip's one target: per-state errors and std ratios."""
+def run(ann, truth, particles: int, seed: int, poses, moving: bool = False) -> dict:
+    """One reconstruction scored against the clip's one target (given ``moving``: ``--moving`` it):
+    per-state errors and std ratios."""
     start = time.perf_counter()
+    if moving:
+        ann = with_motions(ann, [t.id for t in ann.targets])
     tracks = reconstruct(ann, "pf", particles=particles, seed=seed, progress=False, ego_poses=poses).tracks
     est, true = tracks.tracks[0], truth.tracks[0]
     ok = est.has_pose
@@ -65,8 +71,8 @@ def main() -> None:
         _, paths = check_sequence(args.kitti, clip.sequence)
         sim = simulate_clip(clip, CrowdModel.paper(), _clip_seed(args.seed, clip.sequence))
         for cond in CONDITIONS:
-            poses = read_oxts_poses(paths.oxts, paths.calib) if cond == "ego poses" else None
-            r = run(sim.annotations, clip.truth, args.particles, args.seed, poses)
+            poses = read_oxts_poses(paths.oxts, paths.calib) if cond != "camera frame" else None
+            r = run(sim.annotations, clip.truth, args.particles, args.seed, poses, cond == "poses, moving")
             pooled.setdefault((cond, clip.sequence in HELD_OUT), []).append(r)
             odds = "" if r["odds"] is None else f"{r['odds']:+.0f}"
             print(f"{clip.sequence}  {cond:12s}  {r['seconds']:7.1f}  {r['motion']:6s}  {odds:>11s}  "

@@ -8,6 +8,7 @@ the file and the JSON path.  Coordinates are source-image pixels.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -16,7 +17,7 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import ENTRIES, Camera, Dimensions
+from .geometry import ENTRIES, MOTIONS, MOVING, PARKED, Camera, Dimensions
 from .jsondoc import JsonDoc, check_format, image_size
 from .lens import Distortion, parse_distortion, undistort_points
 
@@ -92,8 +93,12 @@ class CameraSpec(NamedTuple):
 
 
 class Target(NamedTuple):
+    """A vehicle to reconstruct: its id, its dimensions [m], and its ``motion`` when the user knows it
+    (:data:`~popup.geometry.MOTIONS`; None: the lines decide, where the camera's motion is known)."""
+
     id: str
     dimensions: Dimensions
+    motion: str | None = None
 
 
 class Annotations(NamedTuple):
@@ -161,8 +166,11 @@ def _parse_targets(td_list: JsonDoc) -> tuple[Target, ...]:
         tid = td["id"].str()
         if any(t.id == tid for t in targets):
             raise td["id"].fail(f"duplicate target id '{tid}'")
-        d = td["dimensions"]
-        targets.append(Target(tid, Dimensions(*(d[k].number(positive=True) for k in ENTRIES))))
+        d, mv = td["dimensions"], td.get("motion")
+        motion = None if mv is None else mv.str()
+        if motion is not None and motion not in MOTIONS:
+            raise mv.fail(f"expected {', '.join(MOTIONS)} or null, found '{motion}'")  # type: ignore[union-attr]
+        targets.append(Target(tid, Dimensions(*(d[k].number(positive=True) for k in ENTRIES)), motion))
     if not targets:
         raise td_list.fail("expected at least one target")
     return tuple(targets)
@@ -297,6 +305,21 @@ def with_camera(ann: Annotations, f: float | None = None, cx: float | None = Non
                                             moving=cam.moving if moving is None else moving))
 
 
+def with_motions(ann: Annotations, moving: Iterable[str] = (), parked: Iterable[str] = ()) -> Annotations:
+    """``ann`` with the targets named in ``moving`` and ``parked`` (``--moving``, ``--parked``) given that
+    motion, replacing the file's; every other target keeps its own."""
+    given: dict[str, str] = {}
+    ids = [t.id for t in ann.targets]
+    for flag, motion, names in (("--moving", MOVING, moving), ("--parked", PARKED, parked)):
+        for name in names:
+            if name not in ids:
+                raise InputError(None, flag, f"no target '{name}' in the annotations (they have {', '.join(ids)})")
+            if given.get(name, motion) != motion:
+                raise InputError(None, flag, f"target '{name}' is given both moving and parked")
+            given[name] = motion
+    return ann._replace(targets=tuple(t._replace(motion=given.get(t.id, t.motion)) for t in ann.targets))
+
+
 def load_annotations(path: str | Path) -> Annotations:
     """Read and validate a ``popup.annotations/1`` file."""
     path = Path(path)
@@ -340,7 +363,8 @@ def annotations_to_json(ann: Annotations, relative_to: Path | None = None) -> di
                        for fr in ann.video.frames],
         },
         "camera": camera_json(ann.camera),
-        "targets": [{"id": t.id, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions)))} for t in ann.targets],
+        "targets": [{"id": t.id, "dimensions": dict(zip(ENTRIES, map(float, t.dimensions))),
+                     **({} if t.motion is None else {"motion": t.motion})} for t in ann.targets],
         "submissions": [
             {
                 "worker": s.worker,

@@ -57,6 +57,10 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                         "filters in the world and finds the vehicles that stand still (give popup scene the same)")
     p.add_argument("--calib", type=Path, default=None,
                    help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
+    for motion in ("moving", "parked"):
+        p.add_argument(f"--{motion}", action="append", default=[], metavar="ID[,ID]",
+                       help=f"with --ego-poses: targets you know are {motion}, whatever their lines favour "
+                            "(repeatable; overrides the annotations' targets[].motion)")
     p.add_argument("--out", type=Path, required=True, help="output folder (built whole, then moved into place)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -80,7 +84,7 @@ def _pf_with_f_range(text: str, method: str):
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
-    from .annotations import load_annotations, with_camera
+    from .annotations import load_annotations, with_camera, with_motions
     from .calibration import read_camera_file
     from .estimators.reconstruct import EGO_POSES_FILE, reconstruct, save_reconstruction
     from .files import output_folder
@@ -93,6 +97,11 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
         ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion, pitch=cam.pitch,
                           roll=cam.roll, height=cam.height, moving=cam.moving)
     ann = with_camera(ann, args.f, args.cx, args.cy)
+    ids = {m: [i for text in getattr(args, m) for i in text.split(",") if i] for m in ("moving", "parked")}
+    ann = with_motions(ann, ids["moving"], ids["parked"])
+    if (ids["moving"] or ids["parked"]) and poses is None:
+        print("popup reconstruct: warning: --moving and --parked choose between the two motion models of a "
+              "camera whose poses are known; without --ego-poses every vehicle has one", file=sys.stderr)
     options = None if args.f_range is None else _pf_with_f_range(args.f_range, args.method)
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:

@@ -64,6 +64,11 @@ from numpy.typing import NDArray
 ENTRIES = ("length", "width", "height")
 """Dimension-line entry names, in the order used for arrays everywhere."""
 
+MOVING, PARKED = "moving", "parked"
+MOTIONS = (MOVING, PARKED)
+"""A vehicle's motion models (:mod:`popup.estimators.pf`): ``moving`` drives it by white acceleration
+noise; ``parked`` (only with the camera's motion known) holds it nearly still in the world."""
+
 # Corner indices of the four parallel cuboid edges of each entry (KITTI
 # devkit corner order: 0-3 bottom face, 4-7 top face; 0, 1, 5, 4 the front).
 EDGES = np.array(

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import ENTRIES, Camera, Dimensions, camera_from_ground_rotation
+from .geometry import ENTRIES, MOTIONS, MOVING, Camera, Dimensions, camera_from_ground_rotation
 from .jsondoc import JsonDoc, check_format, image_size
 
 STATE_FIELDS = ("x", "y", "z", "yaw", "f")
@@ -49,21 +49,16 @@ WITH_POSE = (OK, PREDICTED)
 """Statuses whose state has numbers."""
 
 
-MOVING, PARKED = "moving", "parked"
-MOTIONS = (MOVING, PARKED)
-"""The filter's motion models (:mod:`popup.estimators.pf`): ``moving`` drives the vehicle by white
-acceleration noise; ``parked`` (only with the camera's motion known) holds it nearly still in the world."""
-
-
 class FilterSummary(NamedTuple):
     """The ``pf`` forward pass of one target, frame by frame (all of its frames): the filtered mean
     ``(K, 6)`` and covariance ``(K, 6, 6)`` of ``[x, y, z, vx, vy, vz]`` [m, m/s] in the ground frame
     of :attr:`Tracks.ground` (the camera frame when that is None; the world of :class:`CameraMotion` when
     the camera's motion was known), the axial (mod pi) filtered yaw ``(K,)`` [rad] and its variance ``(K,)``
-    [rad^2], at ``times (K,)`` [s]; the motion model it was filtered with (:data:`MOTIONS`) and, when both
-    were tried, ``log p(lines | parked) - log p(lines | moving)`` [nats]; and how far its camera-frame
-    depth follows the focal length, ``d log z / d log f`` (1: as deep as f is long; less for a parked car
-    whose parallax under a known motion pins its depth)."""
+    [rad^2], at ``times (K,)`` [s]; the motion model it was filtered with (:data:`popup.geometry.MOTIONS`)
+    and, when both were tried, ``log p(lines | parked) - log p(lines | moving)`` [nats]; whether that
+    model was the user's word (``motion_given``) rather than the lines' verdict; and how far its
+    camera-frame depth follows the focal length, ``d log z / d log f`` (1: as deep as f is long; less for
+    a parked car whose parallax under a known motion pins its depth)."""
 
     times: NDArray[np.float64]
     mean: NDArray[np.float64]
@@ -73,6 +68,7 @@ class FilterSummary(NamedTuple):
     motion: str = MOVING
     parked_log_odds: float | None = None
     depth_elasticity: float = 1.0
+    motion_given: bool = False
 
 
 class CameraMotion(NamedTuple):
@@ -204,6 +200,7 @@ def tracks_to_json(tracks: Tracks) -> dict[str, Any]:
                                 "yaw": p.yaw.tolist(), "yaw_var": p.yaw_var.tolist(), "motion": p.motion,
                                 **({} if p.parked_log_odds is None else
                                    {"parked_log_odds": round(float(p.parked_log_odds), 3)}),
+                                **({"motion_given": True} if p.motion_given else {}),
                                 "depth_elasticity": round(float(p.depth_elasticity), 6)}
         out_tracks.append(doc)
     out = {
@@ -336,12 +333,14 @@ def _parse_summary(pd: JsonDoc, n: int) -> FilterSummary:
     motion = MOVING if mv is None else mv.str()
     if motion not in MOTIONS:
         raise mv.fail(f"expected one of {', '.join(MOTIONS)}, found '{motion}'")  # type: ignore[union-attr]
-    odds, el = pd.get("parked_log_odds"), pd.get("depth_elasticity")
+    odds, el, given = pd.get("parked_log_odds"), pd.get("depth_elasticity"), pd.get("motion_given")
     elasticity = 1.0 if el is None else el.number(nonnegative=True)
     if elasticity > 1.0:
         raise el.fail(f"expected a number in [0, 1], found {elasticity}")  # type: ignore[union-attr]
+    if given is not None and not isinstance(given.value, bool):
+        raise given.fail(f"expected true, false or null, found {given.value!r}")
     return FilterSummary(**arrays, motion=motion, parked_log_odds=None if odds is None else odds.number(),
-                         depth_elasticity=elasticity)
+                         depth_elasticity=elasticity, motion_given=given is not None and bool(given.value))
 
 
 def _parse_posterior(tp: JsonDoc, tracks: list[Track]) -> TracksPosterior:

@@ -22,11 +22,11 @@ from popup.estimators.moving_camera import camera_motion, frame_poses, heading_r
 from popup.estimators.pf import PFConfig, from_frame, in_frame
 from popup.estimators.posterior import joint_samples
 from popup.estimators.reconstruct import reconstruct
-from popup.geometry import Camera, Dimensions, homogeneous, world_from_camera_rotation
+from popup.geometry import MOVING, PARKED, Camera, Dimensions, homogeneous, world_from_camera_rotation
 from popup.poses import EgoPoses, write_pose_csv
 from popup.scene import load_scene
 from popup.study.crowd import CrowdModel, simulate_crowd
-from popup.tracks import MOVING, OK, PARKED, Track, Tracks, load_tracks, save_tracks
+from popup.tracks import OK, Track, Tracks, load_tracks, save_tracks
 
 CAMERA = Camera(f=720.0, cx=620.0, cy=180.0, width=1242, height=375)
 TIMES = np.arange(0.0, 3.01, 0.5)
@@ -219,6 +219,63 @@ def test_reconstruct_cli_takes_the_poses_and_refuses_ones_that_miss_a_frame(driv
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "params.ego_poses" in err[0] and "ego-poses.csv" in err[0]
     assert not (tmp_path / "lost.json").exists()
+
+
+@pytest.mark.slow  # the drive reconstructed three times (20 s)
+def test_a_motion_the_user_gives_overrules_the_lines_and_says_so(drive, tmp_path, capsys):
+    """``--parked moving --moving parked-left``: both cars take the model they were given, the tracks file
+    says it was given and keeps the lines' verdict, and the summary prints both."""
+    from popup.annotations import save_annotations
+
+    truth, ann, ego, tracks, _ = drive
+    save_annotations(ann, tmp_path / "ann.json")
+    write_pose_csv(ego, tmp_path / "drive.csv")
+    assert main(["reconstruct", str(tmp_path / "ann.json"), "--ego-poses", str(tmp_path / "drive.csv"),
+                 "--particles", "6000", "--parked", "moving", "--moving", "parked-left",
+                 "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "moving: 7 of 7 frames from their lines; parked (given; the lines: parked -" in out
+    assert "parked-left: 7 of 7 frames from their lines; moving (given; the lines: parked +" in out
+    given = load_tracks(tmp_path / "out" / "tracks.json").by_target()
+    lines = tracks.by_target()
+    assert {k: (t.posterior.motion, t.posterior.motion_given) for k, t in given.items()} == {
+        "parked": (PARKED, False), "parked-left": (MOVING, True), "moving": (PARKED, True)}
+    # The odds are still the lines' own verdict (measured: -116 and +19 nats at f 888 px; without the
+    # user's word -95 and +27 at 728 px: the car wrongly given parked joined the parallax search for f).
+    assert given["moving"].posterior.parked_log_odds < -50.0
+    assert given["parked-left"].posterior.parked_log_odds > FAST.parked_prior_nats
+    # A car that drives away at 14 m/s, forced still in the world, is placed far from where it is.
+    err = np.linalg.norm(given["moving"].states[:, :3] - truth.by_target()["moving"].states[:, :3], axis=1)
+    ok = np.linalg.norm(lines["moving"].states[:, :3] - truth.by_target()["moving"].states[:, :3], axis=1)
+    assert np.median(err) > 3.0 * np.median(ok)
+
+
+def test_an_unknown_or_contradicted_motion_is_a_one_line_error(tmp_path, capsys):
+    """``--moving`` / ``--parked`` naming a target the annotations lack, or both for one target; a target
+    motion in the file that is not one: exit 2, one line naming the flag or the field, nothing written."""
+    import json as _json
+
+    from popup.annotations import load_annotations, save_annotations, with_motions
+
+    truth = _truth(_camera_poses())
+    ann = simulate_crowd(truth, (CAMERA.width, CAMERA.height), model=replace(CrowdModel.paper(), workers=2),
+                         seed=3)
+    save_annotations(with_motions(ann, ["moving"]), tmp_path / "ann.json")
+    doc = _json.loads((tmp_path / "ann.json").read_text())
+    assert [t.get("motion") for t in doc["targets"]] == [None, None, "moving"]
+    assert [t.motion for t in load_annotations(tmp_path / "ann.json").targets] == [None, None, MOVING]
+    for flags, where in ((["--moving", "bus"], "--moving"), (["--parked", "moving,truck"], "--parked"),
+                         (["--moving", "parked", "--parked", "parked"], "--parked")):
+        assert main(["reconstruct", str(tmp_path / "ann.json"), *flags, "--out", str(tmp_path / "out"),
+                     "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and where in err[0] and not (tmp_path / "out").exists(), err
+    doc["targets"][0]["motion"] = "flying"
+    (tmp_path / "bad.json").write_text(_json.dumps(doc))
+    assert main(["reconstruct", str(tmp_path / "bad.json"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.json" in err[0] and "targets[0].motion" in err[0] and "parked" in err[0]
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow  # a parked car reconstructed twice (5 s)

@@ -71,14 +71,14 @@ sample size drops below half.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from ..geometry import Dimensions, camera_from_ground_rotation
-from ..tracks import ESTIMATED, GIVEN, LEVEL, MOVING, PARKED, CameraGround, CameraMotion
+from ..geometry import MOVING, PARKED, Dimensions, camera_from_ground_rotation
+from ..tracks import ESTIMATED, GIVEN, LEVEL, CameraGround, CameraMotion
 from .engine import Kernels
 from .likelihood import paper_err
 from .moving_camera import FramePose, camera_motion, covariances_in_frames, frame_poses, states_in_frames
@@ -294,6 +294,7 @@ class TargetEstimate(NamedTuple):
     motion: str = MOVING  # the motion model it was filtered with
     parked_log_odds: float | None = None  # log p(lines | parked) - log p(lines | moving) when both were tried
     depth_elasticity: float = 1.0  # d log z / d log f: how far the depth follows f
+    motion_given: bool = False  # the motion model was the user's word, not the evidence's verdict
 
 
 def transition(dt: float, config: PFConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -693,17 +694,20 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
 def estimate_motion_model(obs: list[FrameLines], dims: Dimensions, f: float | None, cx: float, cy: float,
                           config: PFConfig, seed: list[int], kernels: Kernels, f_std: float,
                           ground: NDArray | None, height: float | None, motion: CameraMotion,
-                          elasticity: float = 1.0) -> TargetEstimate:
+                          elasticity: float = 1.0, given: str | None = None) -> TargetEstimate:
     """One target under a camera of known ``motion``, filtered ``moving`` and ``parked`` (each seeded
     ``seed``; ``elasticity``, the parked depth's ``d log z / d log f``); the parked estimate when its
-    evidence beats the moving one's by ``parked_prior_nats``."""
+    evidence beats the moving one's by ``parked_prior_nats``, or the ``given`` model's (the user's word;
+    the odds are still reported)."""
     runs = {model: estimate_target(obs, dims, f, cx, cy, config, np.random.default_rng(seed), kernels, f_std,
                                    ground, height, motion, model, elasticity if model == PARKED else 1.0)
             for model in (MOVING, PARKED)}
     moving, parked = runs[MOVING], runs[PARKED]
     if moving.forward_pass is None or parked.forward_pass is None:
-        return moving
+        return runs[given or MOVING]._replace(motion_given=given is not None)
     odds = parked.forward_pass.log_evidence - moving.forward_pass.log_evidence
+    if given is not None:
+        return runs[given]._replace(parked_log_odds=float(odds), motion_given=True)
     best = parked if odds > config.parked_prior_nats else moving
     return best._replace(parked_log_odds=float(odds))
 
@@ -1172,7 +1176,7 @@ def _parallax(obs: list[FrameLines], estimate: TargetEstimate, motion: CameraMot
 def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: float | None, cx: float, cy: float,
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
                    roll: float | None = None, height: float | None = None,
-                   world_from_camera: NDArray | None = None,
+                   world_from_camera: NDArray | None = None, motions: Sequence[str | None] | None = None,
                    progress: Callable[[int], None] = _no_progress) -> VideoEstimate:
     """Every target of one video with the camera they share: the ground attitude (unless given, or
     ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
@@ -1182,11 +1186,12 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera, and
     ``world_from_camera`` ``(K, 4, 4)``, one per frame, its poses when it moves and they are known: then
     each target is filtered in the world, both moving and parked (:func:`estimate_motion_model`; the ground
-    and focal searches stay in the camera frame).
+    and focal searches stay in the camera frame), keeping the model ``motions[i]`` where the user gave one.
     ``progress(n)`` is called as each ``n`` single-target filter runs finish (:func:`filter_runs`
     counts them).
     """
     usable = [(obs, dims) for obs, dims in observations if any(len(o.entries) for o in obs)]
+    given = list(motions) if motions is not None else [None] * len(observations)
     search = None
     attitude = GIVEN  # one angle given and the other not searched (shared_ground off) is taken as 0
     if config.shared_ground or pitch is not None or roll is not None:
@@ -1220,7 +1225,7 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
                 progress(1)
             else:
                 out.append(estimate_motion_model(obs, dims, f_use, cx, cy, cfg, [seed, i], kernels, f_std,
-                                                 ground, h, motion, elasticity.get(i, 1.0)))
+                                                 ground, h, motion, elasticity.get(i, 1.0), given[i]))
                 progress(2)
         return out
 

@@ -35,7 +35,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..tracks import ESTIMATED, PARKED, FilterSummary, Tracks
+from ..geometry import PARKED
+from ..tracks import ESTIMATED, FilterSummary, Tracks
 from .moving_camera import states_in_frames
 from .pf import LINEAR, ForwardPass, PFConfig, rts_smooth, transition
 

@@ -64,9 +64,11 @@ class Reconstruction(NamedTuple):
             counts = {s: t.status.count(s) for s in (OK, PREDICTED, UNOBSERVED, UNDERDETERMINED) if s in t.status}
             p = t.posterior
             odds = None if p is None else p.parked_log_odds
-            motion = "" if p is None or odds is None else (
-                f"; {p.motion} (parked {odds:+.1f} nats against moving)" if odds > -1e4 else
-                f"; {p.motion} (parked below -10000 nats against moving)")
+            verdict = "" if odds is None else (f"parked {odds:+.1f} nats against moving" if odds > -1e4 else
+                                               "parked below -10000 nats against moving")
+            motion = "" if p is None or odds is None and not p.motion_given else (
+                f"; {p.motion} (given{'; the lines: ' + verdict if verdict else ''})" if p.motion_given
+                else f"; {p.motion} ({verdict})")
             out.append(f"{t.target}: {counts.get(OK, 0)} of {len(t.status)} frames from their lines"
                        + "".join(f", {n} {s}" for s, n in counts.items() if s != OK) + motion)
         post = self.tracks.posterior
@@ -183,7 +185,8 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
     with _progress(total, problem.progress, "pf (ground, focal length, targets)", unit="filter") as bar:
         video = estimate_video(obs, problem.f, problem.cx, problem.cy, cfg, problem.seed, problem.kernels,
                                pitch=known.pitch, roll=known.roll, height=known.height,
-                               world_from_camera=problem.world_from_camera, progress=bar.update)
+                               world_from_camera=problem.world_from_camera,
+                               motions=[t.motion for t, _ in problem.observations], progress=bar.update)
         bar.update(total - bar.n)  # the height tie's runs, when its targets did not need it
     out = [(e.states, e.std, e.ok) for e in video.targets]
     f_use, f_std = video.camera.f, video.camera.f_std
@@ -205,7 +208,8 @@ def _summary(obs: tuple[Target, list[FrameLines]], est: TargetEstimate, f: float
     if not cfg.smoother or f is None or est.forward_pass is None or not est.ok.any():
         return None
     return summary_of(est.forward_pass, np.array([o.time for o in obs[1]]))._replace(
-        motion=est.motion, parked_log_odds=est.parked_log_odds, depth_elasticity=est.depth_elasticity)
+        motion=est.motion, parked_log_odds=est.parked_log_odds, depth_elasticity=est.depth_elasticity,
+        motion_given=est.motion_given)
 
 
 class Estimator(NamedTuple):
