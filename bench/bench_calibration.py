@@ -4,7 +4,8 @@ For each sequence: the study's clip and simulated crowd (``popup.study.clips``, 
 ``pf`` as ``popup reconstruct`` runs it (the outlier filter, then
 :func:`popup.estimators.pf.estimate_video`, the shared focal length), then at every sampled frame the error
 against the truth in units of the reported std, for x, z [m], yaw (mod pi), the shared f and the estimated
-pitch and camera height (a camera whose attitude is searched); and the same
+pitch and camera height (a camera whose attitude is searched; KITTI's own camera's height against its
+nominal mounting, 1.65 m up); and the same
 coverage from the central intervals of 200 joint samples (:func:`popup.estimators.posterior.joint_samples`,
 as ``popup scene --samples`` draws them), which must
 agree with the std's since the samples have the smoother's marginals.  Prints a table per split (the
@@ -82,10 +83,14 @@ def clip_errors(kitti: Path, sequence: str, config: PFConfig, particles: int, kn
                 rank = float(np.mean(np.abs(pos[:, i, j] - est.states[i, j]) < abs(err)))
             out[name].append((abs(err) / est.std[i, j], rank))
     f_err = abs(f - f_true)
-    out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - f) < f_err))))
+    if f_std > 0 or f_err > 0:  # not a given f
+        out["f"].append((f_err / f_std if f_std > 0 else np.inf, float(np.mean(np.abs(f_k - f) < f_err))))
     g = tracks.ground
-    if g is not None and g.attitude != "given" and clip.attitude is not None:  # one pitch per clip, no samples
-        out["pitch"].append((abs(g.pitch - clip.attitude[0]) / g.pitch_std if g.pitch_std > 0 else np.inf, np.nan))
+    if g is not None and g.attitude != "given":  # one pitch per clip, no samples
+        if clip.attitude is not None:
+            out["pitch"].append((abs(g.pitch - pitch) / g.pitch_std if g.pitch_std > 0 else np.inf, np.nan))
+        # KITTI's own camera against its nominal mounting, 1.65 m over the road near the car: the road
+        # under the vehicles farther ahead may slope, so that truth is approximate.
         h_true = view.height if view.height is not None else KITTI_CAMERA_HEIGHT
         out["height"].append((abs(g.height - h_true) / g.height_std if g.height_std > 0 else np.inf, np.nan))
     position = np.linalg.norm(est.states[est.ok, :3] - truth.states[est.ok, :3], axis=1)
@@ -113,6 +118,8 @@ def coverage_rows(parts: dict[str, list[np.ndarray]]) -> dict[str, dict[str, flo
     rows = {}
     for k, chunks in parts.items():
         v = np.concatenate(chunks) if chunks else np.zeros((0, 2))
+        if not len(v):
+            continue
         rows[k] = {"n": len(v), **{f"std{s}": float(100 * np.mean(v[:, 0] <= s)) for s in SIGMAS},
                    **{f"samples{s}": float(100 * np.nanmean(v[:, 1] <= g / 100)) if np.isfinite(v[:, 1]).any()
                       else float("nan") for s, g in zip(SIGMAS, GAUSSIAN)}}

@@ -76,9 +76,15 @@ def test_the_ground_is_found_and_keeps_boxes_upright(pitch_deg):
     # perfect crowd's peaks at the truth); position 0.31 / 0.39 m, orientation 3.0 / 5.0 deg; at 25 deg
     # without the shared ground 0.54 m and 17.8 deg.
     assert abs(np.degrees(cam.pitch) - pitch_deg) < 3.5 and abs(np.degrees(cam.roll)) < 3.0, cam
-    # The pitch's std is the parabola's with the search's own error (PFConfig.pitch_search_std_deg) added.
-    assert np.radians(FAST.pitch_search_std_deg) <= cam.pitch_std < np.radians(5.0), np.degrees(cam.pitch_std)
-    assert np.radians(FAST.roll_search_std_deg) <= cam.roll_std < np.radians(3.0), np.degrees(cam.roll_std)
+    if pitch_deg:
+        # The pitch's std is the parabola's with the search's own error (PFConfig.pitch_search_std_deg) added.
+        assert np.radians(FAST.pitch_search_std_deg) <= cam.pitch_std < np.radians(5.0), np.degrees(cam.pitch_std)
+        assert np.radians(FAST.roll_search_std_deg) <= cam.roll_std < np.radians(3.0), np.degrees(cam.roll_std)
+    else:
+        # Kept level: the tilt left is the road's (PFConfig.level_tilt_std_deg), and the height counts it.
+        assert cam.pitch_std == cam.roll_std == pytest.approx(np.radians(FAST.level_tilt_std_deg))
+        assert np.radians(FAST.level_tilt_std_deg) * 10.0 < cam.height_std < 1.0, cam.height_std
+        assert abs(cam.height - 1.65) < 2.0 * cam.height_std
     assert cam.height == pytest.approx(6.0 if pitch_deg else 1.65, abs=1.2)
     if pitch_deg:
         # The pole's height counts its pitch's 4-deg std: about the cars' 15-25 m times 0.07 rad.
@@ -153,7 +159,7 @@ def test_the_reported_height_counts_the_attitudes_std():
     assert height_std_over_attitude(cars, pitch, 0.0, roll, 0.0, 0.3) == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize("name", ["pitch_search_std_deg", "roll_search_std_deg"])
+@pytest.mark.parametrize("name", ["pitch_search_std_deg", "roll_search_std_deg", "level_tilt_std_deg"])
 @pytest.mark.parametrize("value", [-1.0, 90.0])
 def test_the_searchs_own_errors_are_angles(name, value):
     with pytest.raises(InputError, match=name):

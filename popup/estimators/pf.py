@@ -218,6 +218,12 @@ class PFConfig(NamedTuple):
     or not on evidence noisy by tens of nats.  Fitted on the study's tuning clips 0000-0010 re-seen from
     its pole viewpoints (true roll 0; kept square in 78 of 88 runs, the rest 0.3-6 deg off: RMS 1.42 deg,
     against a parabola's std of tenths of a degree); held-out RMS 0.81 deg."""
+    level_tilt_std_deg: float = 1.0
+    """The pitch's and roll's std [deg] when the ground search keeps the level camera: then the tilt left is
+    the road under the vehicles against the camera's own, not the search's error.  A road's cross slope
+    is about 2% (1.1 deg) and its grade changes by as much; on KITTI's level clips the camera's height
+    over the vehicles' plane is off its nominal 1.65 m by an angle of RMS 0.58 deg (tuning clips) and 0.93
+    deg (held-out) times their distance.  The camera height's std counts it."""
     min_height: float = 0.5
     """On a shared ground the camera is at least this far above it [m]: a bottom centre less deep below
     the camera is penalised (a one-sided Gaussian of 0.1 m), so an attitude that needs vehicles above the
@@ -235,7 +241,7 @@ class PFConfig(NamedTuple):
         for name in ("line_correlation", "frame_correlation"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(None, name, f"expected a correlation in [0, 1], found {getattr(self, name)!r}")
-        for name in ("pitch_search_std_deg", "roll_search_std_deg"):
+        for name in ("pitch_search_std_deg", "roll_search_std_deg", "level_tilt_std_deg"):
             if not 0.0 <= getattr(self, name) < 90.0:
                 raise InputError(None, name, f"expected [0, 90) deg, found {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_prob < 1.0 or not 0.0 <= self.hidden_edge < 1.0:
@@ -1199,6 +1205,8 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
             search = ground_search(usable, cx, cy, config, seed, kernels, f, pitch, roll, progress)
             pitch_, p_std, roll_, r_std = search.pitch, search.pitch_std, search.roll, search.roll_std
             attitude = LEVEL if search.level else ESTIMATED
+            if search.level:
+                p_std = r_std = float(np.radians(config.level_tilt_std_deg))
         else:
             pitch_, p_std = (0.0, float("nan")) if pitch is None else (float(pitch), 0.0)
             roll_, r_std = (0.0, float("nan")) if roll is None else (float(roll), 0.0)
@@ -1245,7 +1253,7 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         tied = config._replace(height_sigma=float(np.hypot(config.height_sigma, h_std)))
         targets = each_target(tied, h)
     modelled = ground is not None and (search is not None or pitch is not None or roll is not None)
-    if height is None and attitude == ESTIMATED:
+    if height is None and attitude in (ESTIMATED, LEVEL):
         # The tie above holds at the attitude found; what is reported also counts that attitude's own std.
         h_std = height_std_over_attitude(targets, pitch_, p_std, roll_, r_std, h_std)
     plane = CameraGround(pitch_, p_std, roll_, r_std, h, h_std, attitude) if modelled else None
