@@ -54,6 +54,7 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from .errors import InputError
 from .geometry import Camera, homogeneous, world_from_camera_rotation
@@ -252,7 +253,8 @@ def _feature_tracks(images: Iterable[tuple[int, NDArray]], boxes: _VehicleBoxes,
     ids = np.zeros(0, np.int64)
     next_id = 0
     gray0: NDArray | None = None
-    for k, (index, gray) in enumerate(images):
+    for k, (index, gray) in enumerate(tqdm(images, desc="egomotion: tracking", unit="frame", file=sys.stderr,
+                                           disable=not progress, leave=False)):
         here = boxes.at(index)
         if gray0 is not None:
             p1, ok = _track(gray0, gray, pts)
@@ -272,10 +274,6 @@ def _feature_tracks(images: Iterable[tuple[int, NDArray]], boxes: _VehicleBoxes,
         obs_px.append(pts.astype(float))
         indices.append(int(index))
         gray0 = gray
-        if progress:
-            print(f"\regomotion: tracking frame {index}", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
     if not obs_frame:
         return _Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))), np.zeros(0, np.int64)
     found = _Observations(np.concatenate(obs_frame), np.concatenate(obs_track), np.concatenate(obs_px))
