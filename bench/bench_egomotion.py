@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_egomotion.py [--scene scenes/kitti-0001] [--pitch-known]
     .venv/bin/python bench/bench_egomotion.py --kitti ../shared/data/kitti_tracking --sequence 0000
-    .venv/bin/python bench/bench_egomotion.py --scenes   # reconstruct + popup scene --ego-poses auto vs oxts
+    .venv/bin/python bench/bench_egomotion.py --scenes   # the dash-cam path, auto poses vs oxts, both filters
 
 Prints the distance travelled, the end-point and mean per-frame translation
 errors relative to it, the rotation errors [deg] and the run time.  The
@@ -48,9 +48,12 @@ def _world_errors(scene_path: Path, truth) -> np.ndarray:
 
 
 def dashcam_scenes(sample: Path) -> None:
-    """``popup reconstruct`` then ``popup scene --ego-poses auto`` and ``--ego-poses oxts`` on ``sample``: the
-    cars' median world error [m] with each, their ratio (issue 10's line: 1.5x) and the estimated ego path's
-    end-point error over the distance travelled (the line: 3%), with KITTI's intrinsics and with the f and
+    """The dash-cam path on ``sample`` two ways, each with ``auto`` poses (estimated from the video) against
+    the oxts poses: the camera frame's filter then ``popup scene --ego-poses auto`` / ``oxts``, and the
+    world's filter, ``popup reconstruct --ego-poses auto`` / ``oxts`` then ``popup scene``.  Prints the
+    cars' median world error [m] with each, their ratio (issue 10's line: 1.5x), the estimated ego path's
+    end-point error over the distance travelled (the line: 3%) and the largest contact probability of a
+    pair of cars (kitti-0001's are parked: none touches); with KITTI's intrinsics and with the f and
     principal point the annotations give (the crowd's f, estimated from the lines)."""
     import tempfile
 
@@ -65,27 +68,37 @@ def dashcam_scenes(sample: Path) -> None:
     truth = build_scene(load_tracks(sample / "truth.json", family="popup.truth"), ego_poses=poses)
     ego_true = truth.actor("ego").pose
     travelled = float(np.linalg.norm(np.diff(ego_true[:, :2], axis=0), axis=1).sum())
+    oxts = [str(sample / "oxts.txt"), "--calib", str(sample / "calib.txt")]
     c = calib.camera
     for name, given in (("KITTI's intrinsics", ["--f", str(c.f), "--cx", str(c.cx), "--cy", str(c.cy)]),
                         ("the crowd's f", [])):
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp)
-            start = time.perf_counter()
-            assert popup(["reconstruct", str(sample / "annotations.json"), *given, "--out", str(out / "rec"),
-                          "--quiet"]) == 0
-            tracks = out / "rec" / "tracks.json"
-            assert popup(["scene", str(tracks), "--ego-poses", "auto", "--out", str(out / "auto.json")]) == 0
-            assert popup(["scene", str(tracks), "--ego-poses", str(sample / "oxts.txt"), "--calib",
-                          str(sample / "calib.txt"), "--out", str(out / "oxts.json")]) == 0
-            f = load_tracks(tracks).camera.f
-            e_auto = float(np.median(_world_errors(out / "auto.json", truth)))
-            e_oxts = float(np.median(_world_errors(out / "oxts.json", truth)))
-            ego = load_scene(out / "auto.json").actor("ego").pose
-            end = float(np.linalg.norm(ego[-1, :2] - ego_true[-1, :2]))
-            print(f"{name} (f {f:.1f} px): cars' median world error {e_auto:.2f} m with --ego-poses auto, "
-                  f"{e_oxts:.2f} m with the oxts poses ({e_auto / e_oxts:.2f}x); ego end-point error {end:.2f} m "
-                  f"= {100 * end / travelled:.1f}% of {travelled:.1f} m ({time.perf_counter() - start:.0f} s)",
-                  flush=True)
+        for filtered in ("camera frame", "world"):
+            with tempfile.TemporaryDirectory() as tmp:
+                out, start, f = Path(tmp), time.perf_counter(), {}
+                for poses_from in ("auto", "oxts"):
+                    flag = ["--ego-poses", *(["auto"] if poses_from == "auto" else oxts)]
+                    rec = out / f"rec-{poses_from}"
+                    if filtered == "world" or poses_from == "auto":
+                        assert popup(["reconstruct", str(sample / "annotations.json"), *given,
+                                      *(flag if filtered == "world" else []), "--out", str(rec), "--quiet"]) == 0
+                    else:
+                        rec = out / "rec-auto"  # one camera-frame reconstruction, placed both ways
+                    placed = [] if filtered == "world" else flag
+                    scene = out / f"{poses_from}.json"
+                    assert popup(["scene", str(rec / "tracks.json"), *placed, "--out", str(scene)]) == 0
+                    f[poses_from] = load_tracks(rec / "tracks.json").camera.f
+                e_auto = float(np.median(_world_errors(out / "auto.json", truth)))
+                e_oxts = float(np.median(_world_errors(out / "oxts.json", truth)))
+                auto = load_scene(out / "auto.json")
+                ego = auto.actor("ego").pose
+                end = float(np.linalg.norm(ego[-1, :2] - ego_true[-1, :2]))
+                contact = max((np.nan if cl.probability is None else cl.probability for cl in auto.collisions),
+                              default=0.0)
+                print(f"{name}, the {filtered}'s filter (f {f['auto']:.1f} px auto, {f['oxts']:.1f} oxts): cars' "
+                      f"median world error {e_auto:.2f} m with auto poses, {e_oxts:.2f} m with the oxts poses "
+                      f"({e_auto / e_oxts:.2f}x); ego end-point error {end:.2f} m = {100 * end / travelled:.1f}% "
+                      f"of {travelled:.1f} m; largest contact probability {contact:.2f} "
+                      f"({time.perf_counter() - start:.0f} s)", flush=True)
 
 
 def main() -> None:

@@ -8,6 +8,7 @@ exit code is 2.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -52,9 +53,13 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--f-range", default=None, metavar="LO,HI",
                    help="pf: the focal length's prior range [px] when f is unknown (default: 500-1000 px scaled to "
                         "the frames' width, a 64-102 deg horizontal field of view; a 140-deg dash-cam needs less)")
-    p.add_argument("--ego-poses", type=Path, default=None,
-                   help="a moving camera's poses at every annotated frame: KITTI oxts (.txt) or a pose CSV; pf then "
-                        "filters in the world and finds the vehicles that stand still (give popup scene the same)")
+    p.add_argument("--ego-poses", default=None,
+                   help="a moving camera's poses at every annotated frame: KITTI oxts (.txt), a pose CSV, or auto "
+                        "(estimated from the video frames the annotations point at, as popup egomotion does); pf "
+                        "then filters in the world and finds the vehicles that stand still")
+    p.add_argument("--camera-height", type=float, default=None,
+                   help="with --ego-poses auto: the camera's height over the road [m], the motion's metric scale "
+                        "(default: the annotations' camera.height, else KITTI's 1.65)")
     p.add_argument("--calib", type=Path, default=None,
                    help="KITTI calib file for --ego-poses oxts (default: ../calib/<same name>)")
     for motion in ("moving", "parked"):
@@ -83,15 +88,32 @@ def _pf_with_f_range(text: str, method: str):
     return PFConfig(f_bounds=(lo, hi))
 
 
+def _camera_height(given: float | None, annotated: float | None) -> float | None:
+    """The camera's height over the road [m]: ``--camera-height``, else the annotations'; None: not known."""
+    from .errors import InputError
+
+    if given is not None and not (math.isfinite(given) and given > 0):
+        raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {given}")
+    return given if given is not None else annotated
+
+
 def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations, with_camera, with_motions
     from .calibration import read_camera_file
+    from .egomotion import annotated_egomotion, annotated_frames, ego_poses
+    from .egomotion import summary as egomotion_summary
+    from .errors import InputError
     from .estimators.reconstruct import EGO_POSES_FILE, reconstruct, save_reconstruction
     from .files import output_folder
-    from .scene_builder.placement import read_ego_poses
+    from .poses import EgoPoses
+    from .scene_builder.placement import KITTI_CAMERA_HEIGHT, read_ego_poses
 
     ann = load_annotations(args.annotations)
-    poses = None if args.ego_poses is None else read_ego_poses(args.ego_poses, args.calib)
+    auto = args.ego_poses == "auto"
+    poses = None if args.ego_poses is None or auto else read_ego_poses(Path(args.ego_poses), args.calib)
+    if args.camera_height is not None and not auto:
+        raise InputError(None, "--camera-height", "sets the scale of --ego-poses auto; give it to popup scene "
+                                                  "for a static camera")
     if args.camera is not None:
         cam = read_camera_file(args.camera)
         ann = with_camera(ann, cam.camera.f, cam.camera.cx, cam.camera.cy, cam.distortion, pitch=cam.pitch,
@@ -99,16 +121,35 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     ann = with_camera(ann, args.f, args.cx, args.cy)
     ids = {m: [i for text in getattr(args, m) for i in text.split(",") if i] for m in ("moving", "parked")}
     ann = with_motions(ann, ids["moving"], ids["parked"])
-    if (ids["moving"] or ids["parked"]) and poses is None:
+    if auto:
+        if args.method != "pf":
+            raise InputError(None, "--ego-poses", f"only --method pf filters with the camera's poses, not "
+                                                  f"{args.method}")
+        height = _camera_height(args.camera_height, ann.camera.height)
+        annotated_frames(ann)  # no frame images: refused before minutes of estimation
+    if (ids["moving"] or ids["parked"]) and poses is None and not auto:
         print("popup reconstruct: warning: --moving and --parked choose between the two motion models of a "
               "camera whose poses are known; without --ego-poses every vehicle has one", file=sys.stderr)
     options = None if args.f_range is None else _pf_with_f_range(args.f_range, args.method)
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
-        result = reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
-                             seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=poses,
-                             options=options)
+        def run(ego: EgoPoses | None):
+            return reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
+                               seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=ego,
+                               options=options)
+
+        if auto:
+            # The camera frame's filter first, for f and the vehicles to mask; then the world's, with the motion.
+            motion = annotated_egomotion(ann, run(None).tracks, height or KITTI_CAMERA_HEIGHT, not args.quiet)
+            if height is None:
+                print(f"popup reconstruct: warning: the camera's height over the road is not known: "
+                      f"{KITTI_CAMERA_HEIGHT} m is assumed (KITTI's roof rig) for the metric scale of its motion "
+                      "(--camera-height or the annotations' camera.height sets it)", file=sys.stderr)
+            poses = ego_poses(motion, tmp / EGO_POSES_FILE)
+        result = run(poses)
         save_reconstruction(result, args.annotations, tmp)
+    if auto:
+        print(f"egomotion: {egomotion_summary(motion)}")
     for line in result.summary():
         print(line)
     kept = f" and the poses it used, {args.out / EGO_POSES_FILE}" if result.ego_poses is not None else ""

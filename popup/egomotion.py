@@ -56,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from .annotations import Annotations
 from .errors import InputError
 from .geometry import Camera, homogeneous, world_from_camera_rotation
 from .lens import Distortion, undistort_points
@@ -741,6 +742,30 @@ def folder_frames(folder: str | Path) -> list[tuple[int, Path]]:
     if all(p.stem.isdigit() for p in files):
         return sorted((int(p.stem), p) for p in files)
     return list(enumerate(files))
+
+
+def annotated_frames(ann: Annotations, first: int | None = None, last: int | None = None) -> list[tuple[int, Path]]:
+    """Every frame of the folder the annotations' images are in, from ``first`` to ``last`` (default: the
+    first and the last annotated one): the video between the sampled frames, which ``--ego-poses auto``
+    tracks features through."""
+    images = [fr.image for fr in ann.video.frames if fr.image is not None]
+    if not images:
+        raise InputError(ann.source, "video.frames", "--ego-poses auto needs the frame images")
+    indices = [fr.index for fr in ann.video.frames]
+    return frames_between(images[0].parent, min(indices) if first is None else first,
+                          max(indices) if last is None else last)
+
+
+def annotated_egomotion(ann: Annotations, tracks: Tracks, camera_height_m: float,
+                        progress: bool = True) -> EgoMotion:
+    """``--ego-poses auto``: the camera's motion over the tracks' span of :func:`annotated_frames`, with
+    the tracks' focal length, the annotations' lens and known attitude, the tracks' vehicles masked out,
+    its metric scale from the road ``camera_height_m`` [m] below the camera."""
+    span = np.concatenate([t.frames for t in tracks.tracks])
+    frames = annotated_frames(ann, int(span.min()), int(span.max()))
+    cam = tracks.camera
+    return estimate_egomotion(frames, Camera(cam.f, cam.cx, cam.cy, cam.width, cam.height), ann.camera.distortion,
+                              camera_height_m, ann.camera.pitch, ann.camera.roll, tracks, progress)
 
 
 def video_images(video: Path, camera: Camera) -> Iterable[tuple[int, NDArray]]:

@@ -11,6 +11,7 @@ from popup.cli import main
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 ANN = SCENES / "synthetic-crash" / "annotations.json"
+KITTI_0001 = SCENES / "kitti-0001"
 
 
 def _one_line_error(capsys, *needles: str) -> str:
@@ -114,3 +115,28 @@ def test_popup_scene_copies_a_users_road_beside_the_scene(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["road"]["source"] == "scene-road.xodr" and (out.parent / "scene-road.xodr").is_file()
     assert Path(load_scene(out).road.source) == (out.parent / "scene-road.xodr").resolve()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--ego-poses", "auto", "--method", "baseline"], "--ego-poses"),
+    (["--ego-poses", "auto", "--camera-height", "-1"], "--camera-height"),
+    (["--camera-height", "1.4"], "--camera-height"),
+])
+def test_reconstruct_refuses_what_auto_poses_cannot_use(tmp_path, capsys, args, needle):
+    assert main(["reconstruct", str(KITTI_0001 / "annotations.json"), *args, "--out", str(tmp_path / "rec"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err
+    assert not (tmp_path / "rec").exists()
+
+
+def test_reconstruct_auto_needs_the_frame_images_before_it_estimates(tmp_path, capsys):
+    ann = json.loads((KITTI_0001 / "annotations.json").read_text())
+    for fr in ann["video"]["frames"]:
+        fr.pop("image")
+    (tmp_path / "annotations.json").write_text(json.dumps(ann))
+    assert main(["reconstruct", str(tmp_path / "annotations.json"), "--ego-poses", "auto",
+                 "--out", str(tmp_path / "rec"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "annotations.json" in err and "needs the frame images" in err
+    assert not (tmp_path / "rec").exists()

@@ -63,3 +63,32 @@ def test_auto_needs_the_frames_the_annotations_point_at(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "needs the frame images" in err
     assert not (tmp_path / "scene.json").exists()
+
+
+def test_reconstruct_filters_in_the_world_of_the_auto_poses(tmp_path, capsys):
+    """``popup reconstruct --ego-poses auto`` on a calibrated dash-cam: the camera's motion from the frames,
+    then the world's filter with its parked model, and the poses kept beside the tracks for ``popup
+    scene``.  The parked pair that the camera frame's filter sets touching (contact probability 0.63
+    through ``popup scene --ego-poses auto``) stays apart, and the cars land nearer their places."""
+    assert main(["reconstruct", str(SAMPLE / "annotations.json"), "--ego-poses", "auto", "--particles", "6000",
+                 "--f", "721.5377", "--cx", "609.5593", "--cy", "172.854", "--out", str(tmp_path / "rec"),
+                 "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert "egomotion: 31 camera poses, frames 0..30" in out
+    assert "1.65 m is assumed" in err and len(err.strip().splitlines()) == 1
+    tracks = load_tracks(tmp_path / "rec" / "tracks.json")
+    assert tracks.params["ego_poses"] == "ego-poses.csv" and (tmp_path / "rec" / "ego-poses.csv").is_file()
+    assert tracks.posterior is not None and tracks.posterior.camera_motion is not None
+    assert {t.target: t.posterior.motion for t in tracks.tracks} == {f"kitti-{i}": "parked" for i in (4, 5, 6)}
+    assert main(["scene", str(tmp_path / "rec" / "tracks.json"), "--out", str(tmp_path / "scene.json")]) == 0
+    scene = load_scene(tmp_path / "scene.json")
+    assert scene.source["ego_poses"].endswith("ego-poses.csv")
+    # Measured (bench_egomotion.py --scenes, 10000 particles): the largest contact probability 0.02, the
+    # cars' median world error 0.72 m, against 1.36 m for the camera frame's filter placed with the same
+    # kind of poses (the first test) and 0.34 m for the world's filter with the oxts poses.
+    assert all(c.probability is not None and c.probability < 0.2 for c in scene.collisions), scene.collisions
+    truth = build_scene(load_tracks(SAMPLE / "truth.json", family="popup.truth"),
+                        ego_poses=read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt"))
+    error = np.median(_world_errors(scene, truth))
+    assert error < 1.0, error
+

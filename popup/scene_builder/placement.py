@@ -10,9 +10,9 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from ..annotations import load_annotations
-from ..egomotion import ego_poses, estimate_egomotion, folder_frames
+from ..egomotion import annotated_egomotion, annotated_frames, ego_poses
 from ..errors import InputError
-from ..geometry import Camera, cuboid_corners, homogeneous, rotation_zyx, world_from_camera_rotation
+from ..geometry import cuboid_corners, homogeneous, rotation_zyx, world_from_camera_rotation
 from ..kitti import read_oxts_poses
 from ..poses import EgoPoses, read_pose_csv
 from ..tracks import Track, Tracks
@@ -36,8 +36,7 @@ def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
 def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | None,
                    progress: bool = True) -> tuple[EgoPoses, float | None]:
     """``--ego-poses auto``: the camera's motion estimated from the video frames the annotations point at
-    (every frame of their folder over the tracks' span), with the tracks' focal length, the annotations'
-    lens and known attitude, the tracks' vehicles masked out (:func:`popup.egomotion.estimate_egomotion`).
+    (:func:`popup.egomotion.annotated_egomotion`).
 
     Returns the poses and the camera height [m] their scale rests on when it is known (``camera_height``,
     else the annotations' ``camera.height``); None when it was assumed (KITTI's rig,
@@ -47,16 +46,9 @@ def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | Non
         raise InputError(tracks_path, "params.annotations", "--ego-poses auto needs the annotations the tracks "
                                                            "came from (popup reconstruct records them)")
     ann = load_annotations(Path(tracks_path).parent / named)
-    images = [fr.image for fr in ann.video.frames if fr.image is not None]
-    if not images:
-        raise InputError(ann.source, "video.frames", "--ego-poses auto needs the frame images")
-    span = np.concatenate([t.frames for t in tracks.tracks])
-    frames = [(i, p) for i, p in folder_frames(images[0].parent) if span.min() <= i <= span.max()]
-    cam = tracks.camera
     known = camera_height or ann.camera.height
-    motion = estimate_egomotion(frames, Camera(cam.f, cam.cx, cam.cy, cam.width, cam.height), ann.camera.distortion,
-                                known or KITTI_CAMERA_HEIGHT, ann.camera.pitch, ann.camera.roll, tracks, progress)
-    return ego_poses(motion, images[0].parent), known
+    motion = annotated_egomotion(ann, tracks, known or KITTI_CAMERA_HEIGHT, progress)
+    return ego_poses(motion, annotated_frames(ann)[0][1].parent), known
 
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
