@@ -221,7 +221,7 @@ class PFConfig(NamedTuple):
     level_tilt_std_deg: float = 1.0
     """The pitch's and roll's std [deg] when the ground search keeps the level camera: then the tilt left is
     the road under the vehicles against the camera's own, not the search's error.  A road's cross slope
-    is about 2% (1.1 deg) and its grade changes by as much; on KITTI's level clips the camera's height
+    is about 2% (1.1 deg), and its grade changes along it; on KITTI's level clips the camera's height
     over the vehicles' plane is off its nominal 1.65 m by an angle of RMS 0.58 deg (tuning clips) and 0.93
     deg (held-out) times their distance.  The camera height's std counts it."""
     min_height: float = 0.5
