@@ -32,7 +32,10 @@ def test_auto_ego_poses_place_the_cars_as_well_as_the_oxts_poses(tmp_path, capsy
     assert main(["reconstruct", str(SAMPLE / "annotations.json"), "--f", "721.5377", "--cx", "609.5593",
                  "--cy", "172.854", "--out", str(tmp_path / "rec"), "--quiet"]) == 0
     tracks = tmp_path / "rec" / "tracks.json"
+    capsys.readouterr()
     assert main(["scene", str(tracks), "--ego-poses", "auto", "--out", str(tmp_path / "auto.json")]) == 0
+    # Camera-frame tracks placed with poses: the scene says where the world's filter is.
+    assert capsys.readouterr().err.count("give the camera's poses to popup reconstruct --ego-poses too") == 1
     assert main(["scene", str(tracks), "--ego-poses", str(SAMPLE / "oxts.txt"), "--calib", str(SAMPLE / "calib.txt"),
                  "--out", str(tmp_path / "oxts.json")]) == 0
     poses = read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt")
@@ -81,6 +84,7 @@ def test_reconstruct_filters_in_the_world_of_the_auto_poses(tmp_path, capsys):
     assert tracks.posterior is not None and tracks.posterior.camera_motion is not None
     assert {t.target: t.posterior.motion for t in tracks.tracks} == {f"kitti-{i}": "parked" for i in (4, 5, 6)}
     assert main(["scene", str(tmp_path / "rec" / "tracks.json"), "--out", str(tmp_path / "scene.json")]) == 0
+    assert "popup reconstruct --ego-poses too" not in capsys.readouterr().err
     scene = load_scene(tmp_path / "scene.json")
     assert scene.source["ego_poses"].endswith("ego-poses.csv")
     # Measured (bench_egomotion.py --scenes, 10000 particles): the largest contact probability 0.02, the

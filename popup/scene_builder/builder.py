@@ -164,6 +164,13 @@ def moving_placement(poses: EgoPoses, clock: Clock, camera_height: float | None)
     return Placement(at_scene, at_times, ego_actor(at_scene, clock.times, height), info)
 
 
+CAMERA_FRAME_TRACKS = (
+    "these tracks were filtered in the camera frame, each car's depth on its own: give the camera's poses to "
+    "popup reconstruct --ego-poses too (a file, or auto) and it filters every car in the world, moving or "
+    "parked (on kitti-0001 its parked pair's contact probability drops from 0.6 to 0.04)")
+"""``popup scene``'s warning when it places camera-frame ``pf`` tracks with a moving camera's poses."""
+
+
 def common_drift(actors: list[Actor], rate: float) -> str | None:
     """A one-line warning when every vehicle of a static camera's scene moves the same way at the same
     speed, faster than :data:`DRIFT_SPEED` (what a camera that moved itself would show); else None."""
@@ -276,6 +283,9 @@ def build_scene(tracks: Tracks, *, camera_height: float | None = None, pitch: fl
     drift = common_drift(actors, rate) if place.ego is None else None
     if drift is not None:
         src["warnings"] = [*src.get("warnings", []), drift]
+    if ego_poses is not None and tracks.method == "pf" and (
+            tracks.posterior is None or tracks.posterior.camera_motion is None):
+        src["warnings"] = [*src.get("warnings", []), CAMERA_FRAME_TRACKS]
     cam = place.world_from_camera
     collisions = scene_collisions(actors, clock.times)
     cameras = None
