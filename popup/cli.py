@@ -134,9 +134,10 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
         def run(ego: EgoPoses | None):
+            # Auto poses take their metric scale from the f the lines gave: their parallax cannot tell f.
             return reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
                                seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=ego,
-                               options=options)
+                               options=options, poses_scaled_by_f=auto and ann.camera.f is None)
 
         if auto:
             # The camera frame's filter first, for f and the vehicles to mask; then the world's, with the motion.

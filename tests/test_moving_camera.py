@@ -293,3 +293,18 @@ def test_a_camera_that_stands_still_leaves_f_to_the_camera_frame_search():
     # Measured without the gate (parallax_travel 0): 705.9 against 705.3 px.
     assert with_ego.posterior.f == without.posterior.f and with_ego.posterior.f_std == without.posterior.f_std
     assert with_ego.tracks[0].posterior.depth_elasticity == 1.0
+
+
+@pytest.mark.slow  # the drive reconstructed three times (20 s)
+def test_poses_scaled_by_f_leave_f_to_the_camera_frame_search(drive):
+    """Poses whose metric scale was set with the estimated f (``--ego-poses auto``): the parked cars'
+    parallax only echoes that f, so f and its std stay the camera-frame search's and the parked depths
+    follow f (elasticity 1), where true poses pin both (the drive: 724.7 +- 55.1 px, elasticity < 1)."""
+    _, ann, ego, tracks, without = drive
+    echoed = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego, poses_scaled_by_f=True).tracks
+    assert echoed.posterior.f == without.posterior.f and echoed.posterior.f_std == without.posterior.f_std
+    assert tracks.posterior.f_std < 0.8 * without.posterior.f_std
+    assert {t.target: t.posterior.motion for t in echoed.tracks} == {
+        "parked": PARKED, "parked-left": PARKED, "moving": MOVING}
+    assert all(t.posterior.depth_elasticity == 1.0 for t in echoed.tracks)
+    assert tracks.by_target()["parked"].posterior.depth_elasticity < 1.0

@@ -1183,7 +1183,7 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
                    config: PFConfig, seed: int, kernels: Kernels, *, pitch: float | None = None,
                    roll: float | None = None, height: float | None = None,
                    world_from_camera: NDArray | None = None, motions: Sequence[str | None] | None = None,
-                   progress: Callable[[int], None] = _no_progress) -> VideoEstimate:
+                   focal_parallax: bool = True, progress: Callable[[int], None] = _no_progress) -> VideoEstimate:
     """Every target of one video with the camera they share: the ground attitude (unless given, or
     ``shared_ground`` is off: level), then the focal length at that attitude (unless given, or
     ``shared_focal`` is off: per particle), then each target (seeded ``[seed, i]``).
@@ -1192,7 +1192,9 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
     estimate); ``pitch``, ``roll`` [rad] and ``height`` [m] are what the user knows of the camera, and
     ``world_from_camera`` ``(K, 4, 4)``, one per frame, its poses when it moves and they are known: then
     each target is filtered in the world, both moving and parked (:func:`estimate_motion_model`; the ground
-    and focal searches stay in the camera frame), keeping the model ``motions[i]`` where the user gave one.
+    and focal searches stay in the camera frame), keeping the model ``motions[i]`` where the user gave one;
+    the parked ones' parallax then finds f unless ``focal_parallax`` is off (poses whose metric scale was
+    itself set with the estimated f: their parallax cannot tell it).
     ``progress(n)`` is called as each ``n`` single-target filter runs finish (:func:`filter_runs`
     counts them).
     """
@@ -1238,7 +1240,7 @@ def estimate_video(observations: list[tuple[list[FrameLines], Dimensions]], f: f
         return out
 
     targets = each_target(config, height)
-    if motion is not None and f is None and config.shared_focal:
+    if motion is not None and f is None and config.shared_focal and focal_parallax:
         parked = [(i, obs, dims) for i, ((obs, dims), e) in enumerate(zip(observations, targets))
                   if e.motion == PARKED and _parallax(obs, e, motion) >= config.parallax_travel]
         if len(parked) >= config.parallax_targets:

@@ -131,6 +131,7 @@ class Problem(NamedTuple):
     progress: bool
     known: CameraSpec | None = None  # what the annotations know of the camera's pose over the ground
     world_from_camera: NDArray | None = None  # (K, 4, 4) a moving camera's known poses, one per frame
+    poses_scaled_by_f: bool = False  # their metric scale was set with the f the estimator searches
 
 
 class Estimates(NamedTuple):
@@ -186,7 +187,8 @@ def _pf(problem: Problem, cfg: PFConfig) -> Estimates:
         video = estimate_video(obs, problem.f, problem.cx, problem.cy, cfg, problem.seed, problem.kernels,
                                pitch=known.pitch, roll=known.roll, height=known.height,
                                world_from_camera=problem.world_from_camera,
-                               motions=[t.motion for t, _ in problem.observations], progress=bar.update)
+                               motions=[t.motion for t, _ in problem.observations],
+                               focal_parallax=not problem.poses_scaled_by_f, progress=bar.update)
         bar.update(total - bar.n)  # the height tie's runs, when its targets did not need it
     out = [(e.states, e.std, e.ok) for e in video.targets]
     f_use, f_std = video.camera.f, video.camera.f_std
@@ -259,14 +261,15 @@ def with_focal_bounds(cfg: Any, width_px: float) -> Any:
 def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = None, particles: int | None = None,
                 seed: int = 0, engine: str = "auto", progress: bool = True,
                 options: PFConfig | PaperPFConfig | BaselineConfig | None = None,
-                ego_poses: EgoPoses | None = None) -> Reconstruction:
+                ego_poses: EgoPoses | None = None, poses_scaled_by_f: bool = False) -> Reconstruction:
     """Filter outliers and estimate every target's per-frame state with ``method``.
 
     ``options`` (of the method's config type) overrides its configuration (the evaluation's ablations);
     ``particles`` and ``window`` (paper-pf), when given, override its fields.  ``ego_poses``, a moving
     camera's poses at every frame of the video, let ``pf`` filter in the world (vehicles that stand still
     filtered as parked: :func:`~popup.estimators.pf.estimate_motion_model`); the tracks stay in the camera
-    frame.
+    frame.  ``poses_scaled_by_f``: the poses' metric scale was set with this video's estimated f (``popup
+    reconstruct --ego-poses auto``), so the parked cars' parallax is not asked for f.
     """
     cfg = method_config(method, options, window=window, particles=particles)
     if ego_poses is not None and method != "pf":
@@ -279,7 +282,7 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
                       ann.camera.cy, seed, kernels(engine), progress, ann.camera,
                       None if ego_poses is None else
                       interpolate_poses(ego_poses, np.array([fr.index for fr in ann.video.frames], dtype=float),
-                                        "the annotations"))
+                                        "the annotations"), poses_scaled_by_f)
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
 
