@@ -8,7 +8,6 @@ exit code is 2.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -88,15 +87,6 @@ def _pf_with_f_range(text: str, method: str):
     return PFConfig(f_bounds=(lo, hi))
 
 
-def _camera_height(given: float | None, annotated: float | None) -> float | None:
-    """The camera's height over the road [m]: ``--camera-height``, else the annotations'; None: not known."""
-    from .errors import InputError
-
-    if given is not None and not (math.isfinite(given) and given > 0):
-        raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {given}")
-    return given if given is not None else annotated
-
-
 def _run_reconstruct(args: argparse.Namespace) -> int:
     from .annotations import load_annotations, with_camera, with_motions
     from .calibration import read_camera_file
@@ -106,7 +96,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     from .estimators.reconstruct import EGO_POSES_FILE, reconstruct, save_reconstruction
     from .files import output_folder
     from .poses import EgoPoses
-    from .scene_builder.placement import KITTI_CAMERA_HEIGHT, read_ego_poses
+    from .scene_builder.placement import KITTI_CAMERA_HEIGHT, checked_camera_height, read_ego_poses
 
     ann = load_annotations(args.annotations)
     auto = args.ego_poses == "auto"
@@ -125,7 +115,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
         if args.method != "pf":
             raise InputError(None, "--ego-poses", f"only --method pf filters with the camera's poses, not "
                                                   f"{args.method}")
-        height = _camera_height(args.camera_height, ann.camera.height)
+        height = checked_camera_height(args.camera_height) or ann.camera.height
         annotated_frames(ann)  # no frame images: refused before minutes of estimation
     if (ids["moving"] or ids["parked"]) and poses is None and not auto:
         print("popup reconstruct: warning: --moving and --parked choose between the two motion models of a "

@@ -744,15 +744,20 @@ def folder_frames(folder: str | Path) -> list[tuple[int, Path]]:
     return list(enumerate(files))
 
 
-def annotated_frames(ann: Annotations, first: int | None = None, last: int | None = None) -> list[tuple[int, Path]]:
-    """Every frame of the folder the annotations' images are in, from ``first`` to ``last`` (default: the
-    first and the last annotated one): the video between the sampled frames, which ``--ego-poses auto``
-    tracks features through."""
+def frames_folder(ann: Annotations) -> Path:
+    """The folder the annotations' frame images are in (``--ego-poses auto`` needs them)."""
     images = [fr.image for fr in ann.video.frames if fr.image is not None]
     if not images:
         raise InputError(ann.source, "video.frames", "--ego-poses auto needs the frame images")
+    return images[0].parent
+
+
+def annotated_frames(ann: Annotations, first: int | None = None, last: int | None = None) -> list[tuple[int, Path]]:
+    """Every frame of :func:`frames_folder`, from ``first`` to ``last`` (default: the first and the last
+    annotated one): the video between the sampled frames, which ``--ego-poses auto`` tracks features
+    through."""
     indices = [fr.index for fr in ann.video.frames]
-    return frames_between(images[0].parent, min(indices) if first is None else first,
+    return frames_between(frames_folder(ann), min(indices) if first is None else first,
                           max(indices) if last is None else last)
 
 

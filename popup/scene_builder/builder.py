@@ -64,6 +64,7 @@ from .collisions import apart_at_start, sampled_collisions, scene_collisions
 from .placement import (
     KITTI_CAMERA_HEIGHT,
     auto_ego_poses,
+    checked_camera_height,
     estimate_attitude,
     level_frame,
     ok_states,
@@ -200,8 +201,7 @@ def _static_height(tracks: Tracks, rate: float, camera_height: float | None, ego
     said the camera is static; refuses a moving camera without poses (never silently static)."""
     if not math.isfinite(rate) or rate <= 0:
         raise InputError(None, "--rate", f"expected a positive rate [Hz], found {rate}")
-    if camera_height is not None and (not math.isfinite(camera_height) or camera_height <= 0):
-        raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {camera_height}")
+    checked_camera_height(camera_height)
     if ego_poses is not None or camera_height is not None:
         return camera_height
     g = tracks.ground

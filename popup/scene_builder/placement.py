@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from ..annotations import load_annotations
-from ..egomotion import annotated_egomotion, annotated_frames, ego_poses
+from ..egomotion import annotated_egomotion, ego_poses, frames_folder
 from ..errors import InputError
 from ..geometry import cuboid_corners, homogeneous, rotation_zyx, world_from_camera_rotation
 from ..kitti import read_oxts_poses
@@ -33,6 +33,13 @@ def read_ego_poses(path: Path, calib_path: Path | None = None) -> EgoPoses:
     return read_pose_csv(path) if path.suffix.lower() == ".csv" else read_oxts_poses(path, calib_path)
 
 
+def checked_camera_height(height: float | None) -> float | None:
+    """``--camera-height`` [m] when it is a height above the ground (> 0), else a one-line error; None passes."""
+    if height is not None and (not math.isfinite(height) or height <= 0):
+        raise InputError(None, "--camera-height", f"expected a height above the ground > 0 m, found {height}")
+    return height
+
+
 def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | None,
                    progress: bool = True) -> tuple[EgoPoses, float | None]:
     """``--ego-poses auto``: the camera's motion estimated from the video frames the annotations point at
@@ -48,7 +55,7 @@ def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | Non
     ann = load_annotations(Path(tracks_path).parent / named)
     known = camera_height or ann.camera.height
     motion = annotated_egomotion(ann, tracks, known or KITTI_CAMERA_HEIGHT, progress)
-    return ego_poses(motion, annotated_frames(ann)[0][1].parent), known
+    return ego_poses(motion, frames_folder(ann)), known
 
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
