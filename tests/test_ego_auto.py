@@ -88,8 +88,8 @@ def test_reconstruct_filters_in_the_world_of_the_auto_poses(tmp_path, capsys):
     scene = load_scene(tmp_path / "scene.json")
     assert scene.source["ego_poses"].endswith("ego-poses.csv")
     # Measured (bench_egomotion.py --scenes, 10000 particles): the largest contact probability 0.02, the
-    # cars' median world error 0.72 m, against 1.36 m for the camera frame's filter placed with the same
-    # kind of poses (the first test) and 0.34 m for the world's filter with the oxts poses.
+    # cars' median world error 0.77 m, against 1.36 m for the camera frame's filter placed with the same
+    # kind of poses (the first test) and 0.23 m for the world's filter with the oxts poses.
     assert all(c.probability is not None and c.probability < 0.2 for c in scene.collisions), scene.collisions
     truth = build_scene(load_tracks(SAMPLE / "truth.json", family="popup.truth"),
                         ego_poses=read_ego_poses(SAMPLE / "oxts.txt", SAMPLE / "calib.txt"))

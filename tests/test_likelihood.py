@@ -58,3 +58,29 @@ def test_systematic_resampling_keeps_the_weights():
     counts = np.bincount(idx, minlength=1000)
     np.testing.assert_array_less(np.abs(counts - 1000 * w / w.sum()), 1.0 + 1e-9)
     assert effective_sample_size(np.zeros(50)) == 50.0
+
+
+
+def test_shrunk_roughening_keeps_a_static_position_spread_and_plain_roughening_widens_it():
+    """Liu and West's shrinkage: after resampling and jitter the position's weighted mean and spread are the
+    cloud's (a parked car's position is a static parameter), where plain roughening widens the spread by
+    ``1 + h^2`` (8% in variance at 20,000 particles) at every resampling.  The yaw, which can hold two
+    modes, is roughened plainly either way."""
+    from popup.estimators.pf import YAW, Cloud, Z, roughened_resample
+
+    rng = np.random.default_rng(4)
+    n = 20_000
+    p = np.vstack([rng.normal(0, 1.0, n), rng.normal(1.6, 0.1, n), rng.normal(40.0, 3.0, n),
+                   rng.normal(0, 2.0, (3, n)), rng.uniform(1.0, 2.0, n)])
+    log_w = -0.5 * ((p[Z] - 41.0) / 4.0) ** 2  # weighted: z's mean 40.36 m, std 2.40 m
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    z_mean, z_var = w @ p[Z], w @ (p[Z] - w @ p[Z]) ** 2
+    cloud = Cloud(p, np.full(n, 720.0), log_w)
+    h2 = (4.0 / (n * 6)) ** (1.0 / 4)
+    shrunk = roughened_resample(cloud, np.random.default_rng(5), shrinkage=True).p
+    plain = roughened_resample(cloud, np.random.default_rng(5)).p
+    assert abs(shrunk[Z].mean() - z_mean) < 0.03  # [m]; the resampling's own noise is ~0.02
+    assert abs(shrunk[Z].var() / z_var - 1.0) < 0.03
+    assert abs(plain[Z].var() / z_var - (1.0 + h2)) < 0.03
+    np.testing.assert_array_equal(shrunk[YAW], plain[YAW])

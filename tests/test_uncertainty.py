@@ -70,8 +70,8 @@ def test_the_crash_is_near_certain_and_its_range_holds_the_true_time(crash_scene
 
 @pytest.mark.slow
 def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
-    # Filtered in the world as parked, their depths at 46.5 and 52.1 m come out 47.5 +- 2.3 and 52.7 +- 2.8 m,
-    # 5.2 m apart (camera frame: 43.4 and 44.1 m, contact probability 0.62); measured p 0.01.
+    # Filtered in the world as parked, their depths at 46.5 and 52.1 m come out 46.3 +- 1.9 and 51.4 +- 2.5 m,
+    # 5.1 m apart (camera frame: 43.4 and 44.1 m, contact probability 0.62); measured p 0.01.
     pairs = {c.actors: c.probability for c in load_scene(kitti_scene).collisions}
     assert pairs.get(("kitti-4", "kitti-6"), 0.0) < 0.2
 
@@ -80,7 +80,7 @@ def test_the_parked_cars_of_kitti_0001_are_unlikely_to_touch(kitti_scene):
 def test_kitti_0001s_parked_cars_are_found_parked_and_pin_f(kitti_scene):
     tracks = load_tracks(kitti_scene.parent / "tracks.json")
     assert [t.posterior.motion for t in tracks.tracks] == ["parked"] * 3  # all three stand at the kerb
-    # f from their parallax: 746.2 +- 66.5 px (true 721.5); the camera frame's search gave 700.8 +- 130.6.
+    # f from their parallax: 726.7 +- 49.9 px (true 721.5); the camera frame's search gave 705.0 +- 133.9.
     post = tracks.posterior
     assert abs(post.f - 721.5377) < 2.0 * post.f_std and post.f_std < 0.6 * 130.6
     truth = load_tracks(KITTI / "truth.json", family="popup.truth").by_target()
@@ -88,7 +88,7 @@ def test_kitti_0001s_parked_cars_are_found_parked_and_pin_f(kitti_scene):
         true = truth[t.target]
         rows = np.searchsorted(true.frames, t.frames)
         err = np.linalg.norm(t.states[:, [0, 2]] - true.states[rows][:, [0, 2]], axis=1)
-        assert np.median(err) < 1.2  # [m] measured 0.24-0.96 (with KITTI's f 0.32-0.39; camera frame 0.46-1.51)
+        assert np.median(err) < 1.2  # [m] measured 0.25-0.38 (plainly roughened 0.24-0.96; camera frame 0.46-1.51)
         assert np.all(err < 2.0 * np.hypot(t.std[:, 0], t.std[:, 2]))
 
 

@@ -131,6 +131,8 @@ class PFConfig(NamedTuple):
     """Posterior draws per frame that score each focal length in the ground search."""
     temper: int = 8
     """Most tempering stages per frame."""
+    shrinkage: bool = False
+    """Roughen with kernel shrinkage (:func:`roughened_resample`): set by :meth:`parked`."""
     uniform_fraction: float = 0.05
     min_speed: float = 1.5
     """[m/s] below this yaw is not resolved from motion."""
@@ -197,6 +199,14 @@ class PFConfig(NamedTuple):
     parallax_grid: int = 11
     """Focal lengths over the prior's range (:meth:`PFConfig.focal_range`) at which
     :func:`parallax_focal_search` filters each parked target."""
+    parked_shrinkage: bool = True
+    """Roughen a ``parked`` vehicle's position with Liu and West's kernel shrinkage (:func:`roughened_resample`):
+    it is a static parameter, and plain roughening widens the cloud at every resampling (up to 8 times a
+    frame, with tempering), which lets a parked filter follow a moving car for little evidence.  KITTI
+    0018's target, driving ahead at about 5 m/s: parked by +13 nats with plain roughening (its filtered
+    mean drifting 11 m, where the model allows 2; 7.25 m error), moving by 2 nats with shrinkage (2.06 m).
+    kitti-0001's parked cars with the oxts poses and the crowd's f (``bench/bench_egomotion.py --scenes``):
+    median world error 0.89 to 0.33 m, f from their parallax 726.7 +- 49.9 px (true 721.5)."""
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
@@ -264,7 +274,8 @@ class PFConfig(NamedTuple):
         return self._replace(accel_sigma=self.parked_accel_sigma, yaw_sigma=min(self.yaw_sigma, self.parked_yaw_sigma),
                              vertical_accel_sigma=min(self.vertical_accel_sigma, self.parked_accel_sigma),
                              speed_prior=self.parked_speed_prior,
-                             vertical_speed_prior=min(self.vertical_speed_prior, self.parked_speed_prior))
+                             vertical_speed_prior=min(self.vertical_speed_prior, self.parked_speed_prior),
+                             shrinkage=self.parked_shrinkage)
 
 
 # Rows of a particle cloud: position [m], velocity [m/s] in the camera frame, yaw [rad].
@@ -453,8 +464,12 @@ class Summary(NamedTuple):
     f_stats: NDArray[np.float64]  # (2,)
 
 
-def roughened_resample(cloud: Cloud, rng: np.random.Generator) -> Cloud:
-    """Systematic resampling, then Gaussian roughening of the pose (not the velocities); weights reset."""
+def roughened_resample(cloud: Cloud, rng: np.random.Generator, shrinkage: bool = False) -> Cloud:
+    """Systematic resampling, then Gaussian roughening of the pose (not the velocities); weights reset.
+
+    With ``shrinkage`` each resampled position is first drawn towards the cloud's weighted mean by
+    ``sqrt(1 - h^2)`` (Liu and West 2001), so the jitter keeps the cloud's spread instead of widening it:
+    for a position that is a static parameter, as a parked car's is."""
     p, fs, log_w, _ = cloud
     n = len(log_w)
     w = normalised_weights(log_w)
@@ -462,9 +477,17 @@ def roughened_resample(cloud: Cloud, rng: np.random.Generator) -> Cloud:
     # Roughen the pose only (Silverman's factor for 4 dimensions): jittering the
     # velocities too would keep them from ever being learnt.
     h = (4.0 / (n * 6)) ** (1.0 / 8)
-    std = np.sqrt(np.maximum(((p - (p @ w)[:, None]) ** 2) @ w, 1e-12))
+    mean = p @ w
+    std = np.sqrt(np.maximum(((p - mean[:, None]) ** 2) @ w, 1e-12))
     std[[VX, VY, VZ]] = 0.0
-    p = p[:, idx] + h * std[:, None] * rng.standard_normal(p.shape)
+    jitter = h * std[:, None] * rng.standard_normal(p.shape)
+    p = p[:, idx]
+    if shrinkage:
+        # The position only: the yaw's cloud can hold two modes (length and width swapped), which
+        # shrinking would merge into a heading between them.
+        pos = [X, Y, Z]
+        p[pos] = mean[pos, None] + np.sqrt(1.0 - h * h) * (p[pos] - mean[pos, None])
+    p = p + jitter
     p[YAW] = np.mod(p[YAW], np.pi)
     return Cloud(p, fs[idx], np.zeros(n), cloud.log_z)
 
@@ -493,7 +516,7 @@ def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, 
     done = 0.0
     for stage in range(config.temper):
         if stage:
-            cloud = roughened_resample(cloud, rng)
+            cloud = roughened_resample(cloud, rng, config.shrinkage)
         ll = _frame_loglik(cloud.p, cloud.fs, obs, dims, cx, cy, config, kernels, ground, height, pose)
         phi = 1.0 - done
         if stage < config.temper - 1 and effective_sample_size(cloud.log_w + phi * ll) < n / 2:
@@ -580,14 +603,14 @@ def forward(obs: list[FrameLines], dims: Dimensions, f: float | str, cx: float, 
             if k == first:
                 # One frame says nothing about velocity: resample the pose and draw the
                 # velocity afresh from its prior, so the cloud keeps every speed.
-                cloud = roughened_resample(cloud, rng)
+                cloud = roughened_resample(cloud, rng, config.shrinkage)
                 _draw_velocities(cloud.p, config, rng)
         best[k], mean[k], cov[k], yaw[k], yaw_var[k], f_stats[k] = summarise(cloud, None if poses is None else poses[k])
         if keep and len(obs[k].entries):
             draw = systematic_resample(cloud.log_w, rng)[:: max(n // keep, 1)]
             clouds.append(cloud.p[:, draw].copy())
         if effective_sample_size(cloud.log_w) < n / 2 and k < K - 1:
-            cloud = roughened_resample(cloud, rng)
+            cloud = roughened_resample(cloud, rng, config.shrinkage)
     best[:first] = best[first]
     f_stats[:first] = f_stats[first]
     return ForwardPass(mean, cov, yaw, yaw_var, best, f_stats, tuple(clouds), cloud.log_z, frame_z,
@@ -862,8 +885,8 @@ def parallax_focal_search(parked: list[tuple[int, list[FrameLines], Dimensions]]
     as :func:`focal_search` does, are added.  How far its depth follows f under that posterior (its
     *elasticity*, the posterior-weighted slope of log depth on log f: 1 without parallax, 0 where the
     parallax alone fixes it) is what f's uncertainty leaves in its depth.
-    Measured on kitti-0001 (three parked cars, true f 721.5 px): 746.2 +- 66.5 px, against the camera
-    frame's 700.8 +- 130.6."""
+    Measured on kitti-0001 (three parked cars, true f 721.5 px; the demo): 726.7 +- 49.9 px, against the
+    camera frame's 705.0 +- 133.9."""
     lo, hi = config.focal_range()
     grid = np.geomspace(lo, hi, config.parallax_grid)
     total = np.zeros(len(grid))
