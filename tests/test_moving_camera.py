@@ -309,3 +309,27 @@ def test_poses_scaled_by_f_leave_f_to_the_camera_frame_search(drive):
         "parked": PARKED, "parked-left": PARKED, "moving": MOVING}
     assert all(t.posterior.depth_elasticity == 1.0 for t in echoed.tracks)
     assert tracks.by_target()["parked"].posterior.depth_elasticity < 1.0
+
+
+@pytest.mark.slow  # one reconstruction of a real clip (10 s)
+def test_a_car_driving_ahead_on_kitti_0018_is_not_passed_off_as_parked():
+    """KITTI 0018's study target drives ahead of the ego at about 5 m/s, 42 to 19 m away.  With plainly
+    roughened parked filters its parked filter drifted after it and won by +13 nats, placing it 7.25 m off;
+    the shrunk parked filter (``PFConfig.parked_shrinkage``) loses, by 2 nats (measured, 10,000 particles,
+    the study's crowd and seed; filter seeds 1 and 2: by 1 and 13), and the moving model places it 2.06 m
+    off (1.50, 1.86)."""
+    from conftest import KITTI
+
+    from popup.kitti import read_oxts_poses
+    from popup.study.clips import check_sequence, load_clip, simulate_clip
+    from popup.study.evaluate import _clip_seed
+
+    clip = load_clip(KITTI, "0018")
+    _, paths = check_sequence(KITTI, "0018")
+    ann = simulate_clip(clip, CrowdModel.paper(), _clip_seed(0, "0018")).annotations
+    tracks = reconstruct(ann, "pf", particles=10_000, seed=0, progress=False,
+                         ego_poses=read_oxts_poses(paths.oxts, paths.calib)).tracks
+    est, true = tracks.tracks[0], clip.truth.tracks[0]
+    assert est.posterior.motion == MOVING
+    assert est.posterior.parked_log_odds < PFConfig().parked_prior_nats - 3.0
+    assert np.median(np.linalg.norm(est.states[:, :3] - true.states[:, :3], axis=1)) < 3.5  # [m]
