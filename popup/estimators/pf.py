@@ -122,6 +122,19 @@ class PFConfig(NamedTuple):
     """Initial velocity spread across the ground [m/s]."""
     vertical_speed_prior: float = 1.0
     """Initial velocity spread along the camera's y axis [m/s]."""
+    world_lateral_speed: float | None = 1.0
+    """In the world of a moving camera's poses, the ``moving`` model's velocity spread across the vehicle's
+    heading [m/s] (along it: ``speed_prior``), and its velocity turns with its yaw: a car drives along
+    its length.  None: the camera frame's velocity, as free sideways as along (:meth:`in_world`).  The
+    smoother and the posterior sampler keep the isotropic :func:`transition`, looser across the heading
+    than the filter.  On the study's 18 clips with their oxts poses (``bench/bench_ego_poses.py``, each a
+    lone moving car): pooled median 1.35 to 1.25 m on the lines' verdict (0002's car no longer parked) and
+    1.25 to 1.18 m with each car given moving (camera frame 1.21 m); kitti-0001's parked cars stay parked,
+    by 10-19 nats rather than 15-27."""
+    world_lateral_accel: float = 0.5
+    """White acceleration noise across the heading [m/s^2] in that world (along it: ``accel_sigma``)."""
+    lateral_speed_prior: float | None = None
+    """Set by :meth:`in_world`: the velocity's spread across the heading [m/s]; None: isotropic."""
     bounds: tuple[tuple[float, float], ...] = ((-60.0, 60.0), (-10.0, 30.0), (1.0, 140.0))
     """Where the initial cloud may put a bottom centre: x, y, z [m].  Wider than the paper's in y, so
     an elevated traffic camera (vehicles far below the optical axis) is covered."""
@@ -204,13 +217,14 @@ class PFConfig(NamedTuple):
     it is a static parameter, and plain roughening widens the cloud at every resampling (up to 8 times a
     frame, with tempering), which lets a parked filter follow a moving car for little evidence.  KITTI
     0018's target, driving ahead at about 5 m/s: parked by +13 nats with plain roughening (its filtered
-    mean drifting 11 m, where the model allows 2; 7.25 m error), moving by 2 nats with shrinkage (2.06 m).
+    mean drifting 11 m, where the model allows 2; 7.25 m error), moving by 2 nats with shrinkage (2.06 m;
+    by 9 nats, 2.18 m, once the moving car drives along its heading: :attr:`world_lateral_speed`).
     kitti-0001's parked cars with the oxts poses and the crowd's f (``bench/bench_egomotion.py --scenes``):
     median world error 0.89 to 0.33 m, f from their parallax 726.7 +- 49.9 px (true 721.5)."""
     parked_prior_nats: float = 5.0
     """With the camera's motion known each target is filtered both ``moving`` and ``parked`` and the
     parked model is kept when its evidence beats the moving one's by more than this [nats].  Measured on
-    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 12-23 nats; the synthetic drive of
+    kitti-0001 (three parked cars, 10.5 m/s ego): parked by 10-19 nats; the synthetic drive of
     ``tests/test_moving_camera.py``: its car driving away, moving by 230 nats and more."""
     f_bounds: tuple[float, float] | None = None
     """The focal length's prior range [px] (log-uniform); None: the paper's 500-1000 px.
@@ -245,7 +259,10 @@ class PFConfig(NamedTuple):
                             "ground_particles": 1, "fine_particles": 1, "parallax_grid": 2, "parallax_targets": 1,
                             "level_confirmations": 0},
                      positive=("sigma_px", "outlier_px", "accel_sigma", "walk_sigma", "yaw_sigma", "f_sigma",
-                               "parked_accel_sigma", "parked_speed_prior", "parked_yaw_sigma"))
+                               "parked_accel_sigma", "parked_speed_prior", "parked_yaw_sigma", "world_lateral_accel"))
+        if self.world_lateral_speed is not None and not self.world_lateral_speed > 0.0:
+            raise InputError(None, "world_lateral_speed", f"expected a speed > 0 [m/s] or null, "
+                             f"found {self.world_lateral_speed!r}")
         if self.motion not in ("cv", "random-walk"):
             raise InputError(None, "motion", f"expected 'cv' or 'random-walk', found {self.motion!r}")
         for name in ("line_correlation", "frame_correlation"):
@@ -268,6 +285,12 @@ class PFConfig(NamedTuple):
     def focal_range(self) -> tuple[float, float]:
         """:attr:`f_bounds`, or the paper's 500-1000 px when unset [px]."""
         return BOUNDS[4] if self.f_bounds is None else (float(self.f_bounds[0]), float(self.f_bounds[1]))
+
+    def in_world(self) -> PFConfig:
+        """This configuration for a ``moving`` vehicle in the world of a moving camera's poses: its velocity
+        along its heading (:attr:`world_lateral_speed`).  In the camera frame of a moving camera a car's
+        velocity is its own minus the camera's, which has no reason to follow its heading."""
+        return self._replace(lateral_speed_prior=self.world_lateral_speed)
 
     def parked(self) -> PFConfig:
         """This configuration for a vehicle that stands still in the world (``parked_*`` fields)."""
@@ -404,7 +427,7 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
     proposal (made in the camera frame, then turned into the ground frame); with ``pose``, in the world."""
     bounds = np.array(config.bounds)
     lo, hi = bounds.T
-    p = np.empty((7, n))
+    p = np.zeros((7, n))  # the yaw 0 until drawn: velocities along the heading are redrawn at the first frame
     p[[X, Y, Z]] = lo[:3, None] + (hi - lo)[:3, None] * rng.random((3, n))
     _draw_velocities(p, config, rng)
     p[YAW] = np.pi * rng.random(n)
@@ -425,10 +448,23 @@ def _initial_cloud(obs: FrameLines, dims: Dimensions, f: NDArray, cx: float, cy:
 
 
 def _draw_velocities(p: NDArray, config: PFConfig, rng: np.random.Generator) -> None:
-    """Velocities from their prior, in place: ``speed_prior`` across the ground, less vertically."""
+    """Velocities from their prior, in place: ``speed_prior`` across the ground, less vertically; with
+    :attr:`PFConfig.lateral_speed_prior`, ``speed_prior`` along each particle's heading and that across."""
     n = p.shape[1]
-    p[[VX, VZ]] = config.speed_prior * rng.standard_normal((2, n))
+    if config.lateral_speed_prior is None:
+        p[[VX, VZ]] = config.speed_prior * rng.standard_normal((2, n))
+    else:
+        along = config.speed_prior * rng.standard_normal((n,))
+        across = config.lateral_speed_prior * rng.standard_normal((n,))
+        p[[VX, VZ]] = _from_heading(along, across, p[YAW])
     p[VY] = config.vertical_speed_prior * rng.standard_normal(n)
+
+
+def _from_heading(along: NDArray, across: NDArray, yaw: NDArray) -> NDArray[np.float64]:
+    """Ground-plane vectors ``(2, n)`` (x, z) from their components along the heading ``(cos yaw, -sin yaw)``
+    and across it ``(sin yaw, cos yaw)`` (:mod:`popup.geometry`'s yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([along * c + across * s, -along * s + across * c])
 
 
 def _near(p: NDArray, i: int) -> NDArray[np.bool_]:
@@ -498,12 +534,41 @@ def predict(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, floa
     p, fs, log_w, log_z = cloud
     n = len(log_w)
     F, Q = transition(dt, config)
+    if config.lateral_speed_prior is not None and config.motion == "cv":
+        return _predict_along_heading(cloud, dt, config, f_walk, rng, F, Q)
     L = np.linalg.cholesky(Q + 1e-12 * np.eye(LINEAR))
     p[:LINEAR] = F @ p[:LINEAR] + L @ rng.standard_normal((LINEAR, n))
     p[YAW] = np.mod(p[YAW] + config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n), np.pi)
     if f_walk is not None:
         fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), *f_walk)
     return Cloud(p, fs, log_w, log_z)
+
+
+def _predict_along_heading(cloud: Cloud, dt: float, config: PFConfig, f_walk: tuple[float, float] | None,
+                           rng: np.random.Generator, F: NDArray, Q: NDArray) -> Cloud:
+    """:func:`predict` for a car that drives along its length: the yaw walks and the velocity turns with
+    it, then the acceleration (constant over ``dt``) is ``accel_sigma`` along the new heading and
+    :attr:`PFConfig.world_lateral_accel` across it; vertically as :func:`transition` says."""
+    p, fs, log_w, log_z = cloud
+    n = len(log_w)
+    turn = config.yaw_sigma * np.sqrt(dt) * rng.standard_normal(n)
+    p[[VX, VZ]] = _from_heading(*_to_heading(p[VX], p[VZ], p[YAW]), p[YAW] + turn)
+    p[YAW] = np.mod(p[YAW] + turn, np.pi)
+    accel = _from_heading(config.accel_sigma * rng.standard_normal(n),
+                          config.world_lateral_accel * rng.standard_normal(n), p[YAW])
+    p[[X, Z]] += p[[VX, VZ]] * dt + 0.5 * dt * dt * accel
+    p[[VX, VZ]] += dt * accel
+    vertical = np.linalg.cholesky(Q[np.ix_([Y, VY], [Y, VY])] + 1e-12 * np.eye(2))
+    p[[Y, VY]] = F[np.ix_([Y, VY], [Y, VY])] @ p[[Y, VY]] + vertical @ rng.standard_normal((2, n))
+    if f_walk is not None:
+        fs = np.clip(fs + config.f_sigma * np.sqrt(dt) * rng.standard_normal(n), *f_walk)
+    return Cloud(p, fs, log_w, log_z)
+
+
+def _to_heading(vx: NDArray, vz: NDArray, yaw: NDArray) -> tuple[NDArray, NDArray]:
+    """The inverse of :func:`_from_heading`: components along and across the heading."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return vx * c - vz * s, vx * s + vz * c
 
 
 def tempered_update(cloud: Cloud, obs: FrameLines, dims: Dimensions, cx: float, cy: float, config: PFConfig,
@@ -674,7 +739,7 @@ def estimate_target(obs: list[FrameLines], dims: Dimensions, f: float | None, cx
         return TargetEstimate(np.full((K, 5), np.nan), np.full((K, 5), np.nan), np.zeros(K, dtype=bool),
                               np.full(K, np.nan), np.full(K, np.nan))
     times = np.array([o.time for o in obs])
-    run = config.parked() if model == PARKED else config
+    run = config.parked() if model == PARKED else config.in_world() if motion is not None else config
     fp = forward(obs, dims, "walk" if f is None else f, cx, cy, config.particles, run, rng,
                  kernels, ground=ground, height=height, poses=None if motion is None else frame_poses(motion))
     if config.smoother:
