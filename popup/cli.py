@@ -124,19 +124,21 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
     # The output folder is claimed first: a path that cannot be written fails before minutes of estimation.
     with output_folder(args.out, force=args.force) as tmp:
         def run(ego: EgoPoses | None):
-            # Auto poses take their metric scale from the f the lines gave: their parallax cannot tell f.
+            # Poses scaled through f (auto ones, or a pose CSV from popup egomotion) say so
+            # (EgoPoses.scale_focal_px): their parallax cannot tell f.
             return reconstruct(ann, method=args.method, window=args.window, particles=args.particles,
                                seed=args.seed, engine=args.engine, progress=not args.quiet, ego_poses=ego,
-                               options=options, poses_scaled_by_f=auto and ann.camera.f is None)
+                               options=options)
 
         if auto:
             # The camera frame's filter first, for f and the vehicles to mask; then the world's, with the motion.
-            motion = annotated_egomotion(ann, run(None).tracks, height or KITTI_CAMERA_HEIGHT, not args.quiet)
+            first = run(None).tracks
+            motion = annotated_egomotion(ann, first, height or KITTI_CAMERA_HEIGHT, not args.quiet)
             if height is None:
                 print(f"popup reconstruct: warning: the camera's height over the road is not known: "
                       f"{KITTI_CAMERA_HEIGHT} m is assumed (KITTI's roof rig) for the metric scale of its motion "
                       "(--camera-height or the annotations' camera.height sets it)", file=sys.stderr)
-            poses = ego_poses(motion, tmp / EGO_POSES_FILE)
+            poses = ego_poses(motion, tmp / EGO_POSES_FILE, first.camera.f)
         result = run(poses)
         save_reconstruction(result, args.annotations, tmp)
     if auto:

@@ -672,9 +672,10 @@ def estimate_from_images(images: Iterable[tuple[int, NDArray]], camera: Camera, 
     return EgoMotion(index, world, step, inliers, ground_count, interpolated, p, r, scale_std, rms)
 
 
-def ego_poses(motion: EgoMotion, path: Path) -> EgoPoses:
-    """The estimate as :class:`~popup.poses.EgoPoses` (``path`` names where they are written)."""
-    return EgoPoses(motion.frames, motion.world_from_camera, Path(path))
+def ego_poses(motion: EgoMotion, path: Path, focal_px: float) -> EgoPoses:
+    """The estimate as :class:`~popup.poses.EgoPoses` (``path`` names where they are written), marked as
+    scaled through the focal length ``focal_px`` [px] it was estimated with."""
+    return EgoPoses(motion.frames, motion.world_from_camera, Path(path), float(focal_px))
 
 
 def kitti_attitude(world_from_camera: NDArray) -> tuple[float, float]:
@@ -845,7 +846,7 @@ def egomotion_cli(source: str | Path, tracks_path: str | Path | None, out_csv: s
         if len(missing):
             raise InputError(source, "frames", f"the tracks need frame {int(missing[0])}, which is not in the "
                                                f"video's frames {int(motion.frames[0])}..{int(motion.frames[-1])}")
-    write_pose_csv(ego_poses(motion, out_csv), out_csv)
+    write_pose_csv(ego_poses(motion, out_csv, camera.f), out_csv)
     return motion
 
 

@@ -8,7 +8,10 @@ The pose CSV has the header ``frame,x,y,z,roll,pitch,yaw`` and one row per
 source-video frame: ``x, y, z`` [m] the camera's optical centre; ``roll,
 pitch, yaw`` [rad] the rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` of a body frame
 whose x axis is the optical axis, y points left and z up (all zero: a level
-camera looking along world +x).
+camera looking along world +x).  Lines before the header that start with ``#`` are comments, but for
+``# scale_focal_px: 705.0``: the poses' metric scale was set through that focal length [px] (visual
+odometry scaled by the road at a camera height, :mod:`popup.egomotion`), so the parked cars' parallax
+cannot tell f (:func:`popup.estimators.reconstruct.reconstruct`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class EgoPoses(NamedTuple):
     frames: NDArray[np.int64]
     world_from_camera: NDArray[np.float64]
     path: Path
+    scale_focal_px: float | None = None  # the f [px] the metric scale was set through; None: its own (GPS/IMU)
 
 
 def read_pose_csv(path: Path) -> EgoPoses:
@@ -43,12 +47,24 @@ def read_pose_csv(path: Path) -> EgoPoses:
         lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
     except OSError as exc:
         raise InputError(path, "", f"cannot read poses: {exc.strerror}") from None
-    header = [h.strip() for h in lines[0].split(",")] if lines else []
+    comments = 0
+    scale_focal_px = None
+    while comments < len(lines) and lines[comments].lstrip().startswith("#"):
+        key, _, value = lines[comments].lstrip()[1:].partition(":")
+        if key.strip() == "scale_focal_px":
+            try:
+                scale_focal_px = float(value)
+            except ValueError:
+                scale_focal_px = math.nan
+            if not (math.isfinite(scale_focal_px) and scale_focal_px > 0):
+                raise InputError(path, "scale_focal_px", f"expected a focal length > 0 [px], found {value.strip()!r}")
+        comments += 1
+    header = [h.strip() for h in lines[comments].split(",")] if comments < len(lines) else []
     columns = list(CSV_COLUMNS)
     if header != columns:
-        raise InputError(path, "line 1", f"expected the header '{','.join(columns)}'")
+        raise InputError(path, f"line {comments + 1}", f"expected the header '{','.join(columns)}'")
     rows = []
-    for n, line in enumerate(lines[1:], 2):
+    for n, line in enumerate(lines[comments + 1:], comments + 2):
         try:
             values = [float(v) for v in line.split(",")]
         except ValueError:
@@ -63,7 +79,7 @@ def read_pose_csv(path: Path) -> EgoPoses:
     if np.any(np.diff(frames) <= 0):
         raise InputError(path, "frame", "expected increasing frame numbers")
     body = rotation_zyx(data[:, 4], data[:, 5], data[:, 6])
-    return EgoPoses(frames, homogeneous(body @ world_from_camera_rotation(), data[:, 1:4]), path)
+    return EgoPoses(frames, homogeneous(body @ world_from_camera_rotation(), data[:, 1:4]), path, scale_focal_px)
 
 
 def write_pose_csv(poses: EgoPoses, path: str | Path) -> Path:
@@ -73,7 +89,8 @@ def write_pose_csv(poses: EgoPoses, path: str | Path) -> Path:
     pitch = np.arcsin(np.clip(-body[:, 2, 0], -1.0, 1.0))
     roll = np.arctan2(body[:, 2, 1], body[:, 2, 2])
     yaw = np.arctan2(body[:, 1, 0], body[:, 0, 0])
-    rows = [",".join(CSV_COLUMNS)]
+    rows = [] if poses.scale_focal_px is None else [f"# scale_focal_px: {poses.scale_focal_px:.9g}"]
+    rows.append(",".join(CSV_COLUMNS))
     for k, frame in enumerate(poses.frames):
         x, y, z = poses.world_from_camera[k, :3, 3]
         rows.append(f"{int(frame)}," + ",".join(f"{v:.9g}" for v in (x, y, z, roll[k], pitch[k], yaw[k])))

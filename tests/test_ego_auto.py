@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from popup.cli import main
+from popup.poses import read_pose_csv
 from popup.scene import load_scene
 from popup.scene_builder import build_scene
 from popup.scene_builder.placement import read_ego_poses
@@ -49,7 +50,9 @@ def test_auto_ego_poses_place_the_cars_as_well_as_the_oxts_poses(tmp_path, capsy
     # The estimated poses are written beside the scene, in the pose CSV the scene names.
     csv = tmp_path / "auto-ego.csv"
     assert csv.is_file() and auto.source["ego_poses"] == str(csv)
-    assert csv.read_text().splitlines()[0] == "frame,x,y,z,roll,pitch,yaw"
+    # ... marked as scaled through the tracks' f, so popup reconstruct --ego-poses FILE knows it.
+    assert csv.read_text().splitlines()[:2] == ["# scale_focal_px: 721.5377", "frame,x,y,z,roll,pitch,yaw"]
+    assert read_pose_csv(csv).scale_focal_px == 721.5377
 
 
 def test_auto_needs_the_frames_the_annotations_point_at(tmp_path, capsys):

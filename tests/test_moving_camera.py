@@ -297,7 +297,7 @@ def test_a_camera_that_stands_still_leaves_f_to_the_camera_frame_search():
     assert with_ego.tracks[0].posterior.depth_elasticity == 1.0
 
 
-@pytest.mark.slow  # the drive reconstructed three times (20 s)
+@pytest.mark.slow  # the drive reconstructed four times (25 s)
 def test_poses_scaled_by_f_leave_f_to_the_camera_frame_search(drive):
     """Poses whose metric scale was set with the estimated f (``--ego-poses auto``): the parked cars'
     parallax only echoes that f, so f and its std stay the camera-frame search's and the parked depths
@@ -305,6 +305,9 @@ def test_poses_scaled_by_f_leave_f_to_the_camera_frame_search(drive):
     _, ann, ego, tracks, without = drive
     echoed = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego, poses_scaled_by_f=True).tracks
     assert echoed.posterior.f == without.posterior.f and echoed.posterior.f_std == without.posterior.f_std
+    # Poses that say so themselves (a pose CSV of popup egomotion: ``# scale_focal_px``) count the same.
+    marked = reconstruct(ann, "pf", progress=False, options=FAST, ego_poses=ego._replace(scale_focal_px=720.0)).tracks
+    assert marked.posterior.f == without.posterior.f and marked.posterior.f_std == without.posterior.f_std
     assert tracks.posterior.f_std < 0.8 * without.posterior.f_std
     assert {t.target: t.posterior.motion for t in echoed.tracks} == {
         "parked": PARKED, "parked-left": PARKED, "moving": MOVING}

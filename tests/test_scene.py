@@ -181,6 +181,31 @@ def test_bad_pose_csv(tmp_path):
     csv.write_text("frame,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,nan\n")
     with pytest.raises(InputError, match="line 2"):
         read_pose_csv(csv)
+    for value in ("-3", "many", "nan"):
+        csv.write_text(f"# scale_focal_px: {value}\nframe,x,y,z,roll,pitch,yaw\n0,1,2,3,0,0,0\n")
+        with pytest.raises(InputError, match=r"scale_focal_px: expected a focal length > 0 \[px\]"):
+            read_pose_csv(csv)
+    csv.write_text("# from a rig\nframe,x,y\n")
+    with pytest.raises(InputError, match="line 2: expected the header"):
+        read_pose_csv(csv)
+
+
+def test_a_pose_csv_keeps_the_focal_length_its_scale_came_through(tmp_path):
+    """``# scale_focal_px``: written by popup egomotion, read back; other comments are skipped, and a
+    file without it has a scale of its own (GPS/IMU)."""
+    from popup.geometry import homogeneous, world_from_camera_rotation
+    from popup.poses import EgoPoses, write_pose_csv
+
+    level = homogeneous(np.repeat(world_from_camera_rotation()[None], 3, 0),
+                        np.outer([0.0, 1.0, 2.0], [10.0, 0.5, 1.6]))
+    poses = EgoPoses(np.arange(3), level, tmp_path / "p.csv", 705.25)
+    text = write_pose_csv(poses, tmp_path / "p.csv").read_text()
+    assert text.startswith("# scale_focal_px: 705.25\nframe,x,y,z,roll,pitch,yaw\n")
+    back = read_pose_csv(tmp_path / "p.csv")
+    assert back.scale_focal_px == 705.25 and list(back.frames) == [0, 1, 2]
+    np.testing.assert_allclose(back.world_from_camera, poses.world_from_camera, atol=1e-12)
+    (tmp_path / "q.csv").write_text("# made by hand\n" + text.split("\n", 1)[1])
+    assert read_pose_csv(tmp_path / "q.csv").scale_focal_px is None
 
 
 def test_parse_rejects_bad_documents(static_scene):

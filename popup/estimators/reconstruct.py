@@ -268,8 +268,9 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
     ``particles`` and ``window`` (paper-pf), when given, override its fields.  ``ego_poses``, a moving
     camera's poses at every frame of the video, let ``pf`` filter in the world (vehicles that stand still
     filtered as parked: :func:`~popup.estimators.pf.estimate_motion_model`); the tracks stay in the camera
-    frame.  ``poses_scaled_by_f``: the poses' metric scale was set with this video's estimated f (``popup
-    reconstruct --ego-poses auto``), so the parked cars' parallax is not asked for f.
+    frame.  ``poses_scaled_by_f``: the poses' metric scale was set with this video's estimated f, so the
+    parked cars' parallax is not asked for f; poses that say so themselves (``EgoPoses.scale_focal_px``:
+    ``popup egomotion``'s, ``--ego-poses auto``) count as that.
     """
     cfg = method_config(method, options, window=window, particles=particles)
     if ego_poses is not None and method != "pf":
@@ -282,7 +283,8 @@ def reconstruct(ann: Annotations, method: str = "pf", *, window: int | None = No
                       ann.camera.cy, seed, kernels(engine), progress, ann.camera,
                       None if ego_poses is None else
                       interpolate_poses(ego_poses, np.array([fr.index for fr in ann.video.frames], dtype=float),
-                                        "the annotations"), poses_scaled_by_f)
+                                        "the annotations"),
+                      poses_scaled_by_f or (ego_poses is not None and ego_poses.scale_focal_px is not None))
     est = ESTIMATORS[method].run(problem, cfg)
     params: dict[str, Any] = {"seed": seed, "engine": engine, **_params(method, cfg)}
 

@@ -55,7 +55,7 @@ def auto_ego_poses(tracks: Tracks, tracks_path: Path, camera_height: float | Non
     ann = load_annotations(Path(tracks_path).parent / named)
     known = camera_height or ann.camera.height
     motion = annotated_egomotion(ann, tracks, known or KITTI_CAMERA_HEIGHT, progress)
-    return ego_poses(motion, frames_folder(ann)), known
+    return ego_poses(motion, frames_folder(ann), tracks.camera.f), known
 
 
 def ok_states(track: Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
