@@ -52,11 +52,8 @@ def read_pose_csv(path: Path) -> EgoPoses:
     while comments < len(lines) and lines[comments].lstrip().startswith("#"):
         key, _, value = lines[comments].lstrip()[1:].partition(":")
         if key.strip() == "scale_focal_px":
-            try:
-                scale_focal_px = float(value)
-            except ValueError:
-                scale_focal_px = math.nan
-            if not (math.isfinite(scale_focal_px) and scale_focal_px > 0):
+            scale_focal_px = _positive_number(value)
+            if scale_focal_px is None:
                 raise InputError(path, "scale_focal_px", f"expected a focal length > 0 [px], found {value.strip()!r}")
         comments += 1
     header = [h.strip() for h in lines[comments].split(",")] if comments < len(lines) else []
@@ -80,6 +77,15 @@ def read_pose_csv(path: Path) -> EgoPoses:
         raise InputError(path, "frame", "expected increasing frame numbers")
     body = rotation_zyx(data[:, 4], data[:, 5], data[:, 6])
     return EgoPoses(frames, homogeneous(body @ world_from_camera_rotation(), data[:, 1:4]), path, scale_focal_px)
+
+
+def _positive_number(text: str) -> float | None:
+    """``text`` as a finite number > 0, else None."""
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return value if math.isfinite(value) and value > 0 else None
 
 
 def write_pose_csv(poses: EgoPoses, path: str | Path) -> Path:
